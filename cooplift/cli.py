@@ -1,0 +1,94 @@
+"""The `cooplift` command line (CONTRACT.md). Parsing and exit codes live here; the work lives elsewhere."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cooplift.scenario import ScenarioError, load_scenario, summary
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad arguments as one line and exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cooplift", description="Cooperative aerial lifting with decentralised MPC.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    demo = sub.add_parser("demo", help="the paper's lift with a fourth drone joining mid-flight")
+    demo.add_argument("--out", help="run folder (default runs/<timestamp>)")
+    demo.add_argument("--viewer", choices=["none", "spawn", "web"], default="none")
+
+    check = sub.add_parser("check", help="validate a scenario and print its summary")
+    check.add_argument("scenario")
+
+    run = sub.add_parser("run", help="run a scenario")
+    run.add_argument("scenario")
+    run.add_argument("--local", action="store_true", help="one process, same math")
+    run.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    run.add_argument("--report", help="report path (default OUT/report.json)")
+    run.add_argument("--rrd", help="rerun recording path")
+    run.add_argument("--out", help="run folder (default runs/<timestamp>)")
+    run.add_argument("--quiet", action="store_true", help="no progress display")
+
+    bench = sub.add_parser("bench", help="benchmarks, JSON output")
+    bench.add_argument("name", choices=["sim", "mpc", "swarm"])
+    bench.add_argument("--json", dest="json_path", help="write the results here")
+    bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
+    return p
+
+
+def _check(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    print(summary(scenario))
+    print("ok")
+    return EXIT_OK
+
+
+def _demo(args: argparse.Namespace) -> int:
+    scenario = load_scenario(DEFAULT_SCENARIO)
+    print(summary(scenario))
+    print("The flight itself is not built yet (controller and mission issues); the scenario is valid.")
+    return EXIT_OK
+
+
+def _run(args: argparse.Namespace) -> int:
+    load_scenario(args.scenario)
+    print("cooplift: error: running a mission is not built yet (the mission issue)", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _bench(args: argparse.Namespace) -> int:
+    if args.name == "sim":
+        from benchmarks.sim import run
+
+        run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
+        return EXIT_OK
+    print(f"cooplift: error: benchmark {args.name!r} is not built yet", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench}[args.command]
+    try:
+        return handler(args)
+    except ScenarioError as exc:
+        print(f"cooplift: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("cooplift: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

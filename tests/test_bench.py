@@ -1,0 +1,18 @@
+"""Benchmarks run and write the JSON of CONTRACT.md (their figures are judged in the closing notes, not here)."""
+
+from __future__ import annotations
+
+import json
+
+from cooplift.cli import main
+
+
+def test_bench_sim_writes_contract_json(tmp_path, capsys):
+    path = tmp_path / "sim.json"
+    assert main(["bench", "sim", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    assert doc["benchmark"] == "sim" and doc["machine"]["cpus"] >= 1
+    assert [r["drones"] for r in doc["results"]] == [3, 16, 64]
+    for row in doc["results"]:
+        assert row["physics_dt"] == 0.001 and row["realtime_factor"] > 0 and row["us_per_substep"] > 0
+    assert "cooplift bench sim" in capsys.readouterr().out

@@ -1,0 +1,130 @@
+"""Scenario loading and every validation rule: a bad file in, exit 2 and the field named out."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from cooplift.cli import main
+from cooplift.scenario import ScenarioError, load_scenario, parse_scenario
+from tests.conftest import PAPER
+
+BASE = """
+name = "t"
+[sim]
+control_dt = 0.1
+physics_dt = 0.001
+duration = 30.0
+[vehicle]
+mass = 0.032
+[payload]
+mass = 0.01
+[[drones]]
+id = "d1"
+start = [0.0, 0.6, 0.0]
+[[drones]]
+id = "d2"
+start = [-0.35, 0.0, 0.0]
+[plan]
+waypoints = [[0.0, 0.0, 1.5]]
+"""
+
+
+def test_paper_scenario_has_the_original_parameters(paper):
+    assert paper.name == "paper-lift"
+    assert [d.id for d in paper.drones] == ["d1", "d2", "d3"]
+    assert paper.vehicle.mass == 0.032 and paper.vehicle.inertia == (16e-6, 16e-6, 29e-6)
+    assert paper.vehicle.arm == 0.033 and paper.vehicle.kappa == 0.01 and paper.vehicle.max_rotor_force == 0.15
+    p = paper.payload
+    assert (p.mass, p.start, p.rope_length, p.rope_stiffness, p.rope_damping) == (0.01, (0, 0.13, 0), 1, 0.11, 0.0222)
+    assert paper.plan.waypoints == ((0, 0, 1.5), (1.06, 0.44, 1.5), (1.5, 1.5, 1.5), (1.94, 0.44, 1.5), (0, 3, 1.5))
+    assert paper.plan.land and paper.events[0].join.id == "d4"
+    assert paper.sim.substeps == 100
+
+
+def test_per_drone_override_keeps_other_defaults():
+    s = parse_scenario(BASE.replace('id = "d2"', 'id = "d2"\nmass = 0.04'))
+    v = s.vehicles()
+    assert v["d2"].mass == 0.04 and v["d1"].mass == 0.032 and v["d2"].arm == v["d1"].arm
+
+
+def test_scenario_is_frozen():
+    s = parse_scenario(BASE)
+    with pytest.raises(AttributeError):
+        s.vehicle.mass = 1.0  # type: ignore[misc]
+
+
+def test_payload_is_optional():
+    s = parse_scenario(BASE.replace("[payload]\nmass = 0.01\n", ""))
+    assert s.payload is None
+
+
+BAD = [
+    # (description, edit of BASE, field named in the error)
+    ("unknown top-level key", lambda t: "colour = 'red'\n" + t, "colour"),
+    ("unknown key in a table", lambda t: t.replace("mass = 0.032", "mass = 0.032\nwings = 2"), "vehicle.wings"),
+    ("unknown key in a drone", lambda t: t.replace('id = "d1"', 'id = "d1"\nhat = 1'), "drones[0].hat"),
+    ("wrong type", lambda t: t.replace("mass = 0.032", 'mass = "heavy"'), "vehicle.mass"),
+    ("bool for a number", lambda t: t.replace("duration = 30.0", "duration = true"), "sim.duration"),
+    ("infinite number", lambda t: t.replace("mass = 0.032", "mass = inf"), "vehicle.mass"),
+    ("nan", lambda t: t.replace("mass = 0.01", "mass = nan"), "payload.mass"),
+    ("zero mass", lambda t: t.replace("mass = 0.032", "mass = 0.0"), "vehicle.mass"),
+    ("negative rope length", lambda t: t.replace("mass = 0.01", "mass = 0.01\nrope_length = -1.0"),
+     "payload.rope_length"),
+    ("zero time step", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.0"), "sim.physics_dt"),
+    ("control_dt not a multiple", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.003"), "sim.control_dt"),
+    ("malformed id", lambda t: t.replace('id = "d1"', 'id = "D 1!"'), "drones[0].id"),
+    ("duplicate id", lambda t: t.replace('id = "d2"', 'id = "d1"'), "drones"),
+    ("short vector", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [0.0, 0.6]"), "drones[0].start"),
+    ("underground start", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [0.0, 0.6, -1.0]"),
+     "drones[0].start"),
+    ("team cannot lift", lambda t: t.replace("mass = 0.032", "mass = 0.032\nmax_rotor_force = 0.06"), "drones"),
+    ("no plan", lambda t: t.replace("[plan]\nwaypoints = [[0.0, 0.0, 1.5]]", ""), "plan"),
+    ("empty waypoints", lambda t: t.replace("waypoints = [[0.0, 0.0, 1.5]]", "waypoints = []"), "plan.waypoints"),
+    ("join id taken", lambda t: t + '[[events]]\nat = 5.0\njoin = { id = "d2", start = [1.0, 1.0, 0.0] }\n',
+     "events"),
+    ("event after the end", lambda t: t + '[[events]]\nat = 50.0\njoin = { id = "d9", start = [1.0, 1.0, 0.0] }\n',
+     "events"),
+    ("bad controller backend", lambda t: t + '[controller]\nbackend = "magic"\n', "controller.backend"),
+    ("invalid TOML", lambda t: t + "\n[sim\n", "invalid TOML"),
+]
+
+
+@pytest.mark.parametrize("what,edit,field", BAD, ids=[b[0] for b in BAD])
+def test_bad_scenario_exits_2_naming_the_field(what, edit, field, write_toml, capsys):
+    path = write_toml(edit(BASE))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"{path}: ")
+    assert f": {field}" in message, message
+    assert main(["check", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and len(captured.err.strip().splitlines()) == 1 and field in captured.err
+
+
+def test_missing_file_is_one_line(tmp_path, capsys):
+    assert main(["check", str(tmp_path / "nope.toml")]) == 2
+    assert "cannot read file" in capsys.readouterr().err
+
+
+def test_check_prints_summary(capsys):
+    assert main(["check", str(PAPER)]) == 0
+    out = capsys.readouterr().out
+    assert "3 drones" in out and "thrust margin: 1.73x" in out and "d4 joins" in out
+
+
+def test_console_script_bad_file_no_traceback(write_toml):
+    path = write_toml(BASE.replace("mass = 0.032", "mass = -1.0"))
+    proc = subprocess.run([sys.executable, "-m", "cooplift.cli", "check", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "vehicle.mass" in proc.stderr
+
+
+def test_bad_arguments_exit_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run"])
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
