@@ -1,0 +1,215 @@
+"""agents: linear model vs physics, observer, steady-state target, MPC backends vs CVXPY, fallback, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.controller import Controller, ControllerInputError
+from agents.model import continuous, discretize, hover_input, hover_model
+from agents.mpc import DaqpBackend, MPCProblem, OsqpBackend, Solution, free_response_map
+from agents.observer import augmented, observer_gain
+from agents.target import SteadyStateTarget
+from cooplift.scenario import ControllerConfig
+from cooplift.state import LIN_DIM, PITCH, PITCH_RATE, RATE, ROLL, ROLL_RATE, VEL, drone_at_rest, from_linear
+from simhost.physics import drone_derivative
+from tests.helpers import DT, G, V, fly
+
+cvxpy_mpc = pytest.importorskip("benchmarks.cvxpy_mpc")
+
+
+def _f12(x12: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The simhost physics seen in the linear model's coordinates: d/dt of (pos, vel, Z-Y-X Euler, body rates)."""
+    x13 = from_linear(x12)
+    out = np.zeros(13)
+    drone_derivative(x13, u, V.mass, np.array(V.inertia), V.arm, V.kappa, np.zeros(3), G, out)
+    roll, pitch = x12[6], x12[7]
+    euler_rates = np.array([  # Z-Y-X Euler-angle rates from body rates
+        [1, np.sin(roll) * np.tan(pitch), np.cos(roll) * np.tan(pitch)],
+        [0, np.cos(roll), -np.sin(roll)],
+        [0, np.sin(roll) / np.cos(pitch), np.cos(roll) / np.cos(pitch)],
+    ]) @ x12[9:12]
+    return np.r_[out[0:3], out[VEL], euler_rates, out[RATE]]
+
+
+def test_continuous_model_is_the_jacobian_of_the_physics_at_hover():
+    model = continuous(V, G)
+    x0, u0 = np.r_[0, 0, 1.0, np.zeros(9)], hover_input(V, G)
+    assert np.abs(_f12(x0, u0)).max() < 1e-12  # hover is an equilibrium of both
+    h = 1e-6
+    jx = np.column_stack([(_f12(x0 + h * e, u0) - _f12(x0 - h * e, u0)) / (2 * h) for e in np.eye(12)])
+    ju = np.column_stack([(_f12(x0, u0 + h * e) - _f12(x0, u0 - h * e)) / (2 * h) for e in np.eye(4)])
+    np.testing.assert_allclose(jx, model.A, atol=1e-6)
+    np.testing.assert_allclose(ju, model.B, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(model.b + model.B @ u0, 0.0, atol=1e-12)
+
+
+def test_zoh_and_euler_discretisations():
+    c = continuous(V, G)
+    euler = discretize(c, DT, "euler")
+    np.testing.assert_allclose(euler.A, np.eye(12) + c.A * DT)
+    np.testing.assert_allclose(euler.B, c.B * DT)
+    zoh = discretize(c, DT, "zoh")
+    # exact for the double integrator: z(dt) = z0 + vz dt + (F/m - g) dt^2 / 2
+    assert zoh.B[2, 0] == pytest.approx(DT**2 / 2 / V.mass) and zoh.b[2] == pytest.approx(-G * DT**2 / 2)
+    with pytest.raises(ValueError):
+        discretize(c, DT, "rk4")
+
+
+def test_observer_poles_are_the_requested_ones():
+    model = hover_model(V, G, DT)
+    poles = np.arange(93, 108) / 130
+    Aa, _, _, _ = augmented(model)
+    C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, 3))])
+    eig = np.linalg.eigvals(Aa - observer_gain(model, poles) @ C)
+    np.testing.assert_allclose(np.sort(eig.real), poles, atol=1e-8)
+    assert np.abs(eig.imag).max() < 1e-8
+
+
+@pytest.mark.parametrize("force_n", [(0.2 * V.mass * G, 0, 0),
+                                     (0.2 * V.mass * G / np.sqrt(2), 0, -0.2 * V.mass * G / np.sqrt(2))],
+                         ids=["sideways", "sideways-and-down"])
+def test_observer_finds_a_constant_force_within_3_percent_in_3_s(force_n):
+    run = fly((0, 0, 1), seconds=8, start=(0, 0, 1), force_n=force_n, onset_s=2.0)
+    err = np.linalg.norm(run["est"] - force_n, axis=1) / np.linalg.norm(force_n)
+    after = run["t"] >= 2.0 + 3.0 + DT  # the estimate at tick k was formed from measurements up to k - 1
+    assert err[after].max() <= 0.03
+
+
+def test_target_equals_cvxpy():
+    model = hover_model(V, G, DT)
+    R = 100 * np.eye(4)
+    target = SteadyStateTarget(model, R)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        p, yaw, d = rng.uniform(-2, 2, 3), rng.uniform(-0.5, 0.5), rng.uniform(-0.06, 0.06, 3)
+        x, u = target.solve(p, yaw, d)
+        xr, ur = cvxpy_mpc.cvxpy_target(model, R, p, yaw, d)
+        np.testing.assert_allclose(x, xr, atol=1e-8)
+        np.testing.assert_allclose(u, ur, atol=1e-8)
+        np.testing.assert_allclose(model.A @ x + model.B @ u + model.b + model.Bd @ d, x, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def closed_loop_qps():
+    """200 QPs from a closed loop: a step from the ground to (1, 1, 1.5), then to (-1, 0, 1), under a sideways
+    force (constraints active on many ticks)."""
+    run = fly((1, 1, 1.5), seconds=10, force_n=(0, 0.2 * V.mass * G, 0), record_w=True)
+    run2 = fly((-1, 0, 1.0), seconds=10, start=(1, 1, 1.5), record_w=True)
+    ctl = run["ctl"]
+    return ctl.problem, run["ws"] + run2["ws"]
+
+
+@pytest.fixture(scope="module")
+def reference_solutions(closed_loop_qps):
+    problem, ws = closed_loop_qps
+    ref = cvxpy_mpc.CvxpyMPC(problem, rebuild=False, solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11,
+                             tol_feas=1e-11)
+    return [ref.solve(w) for w in ws]
+
+
+@pytest.mark.parametrize("backend,tol", [(DaqpBackend, 1e-6), (OsqpBackend, 5e-5)], ids=["daqp", "osqp"])
+def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps, reference_solutions):
+    """Tolerance 1e-4 N on u0 (Clarabel at 1e-11 gaps is the truth); DAQP is exact to ~1e-8, OSQP (eps 1e-5 and
+    polishing) to ~1e-5. Every plan respects every constraint within the solver's tolerance tol (DAQP's primal
+    tolerance 1e-6; OSQP's residual bound eps_abs + eps_rel * max(|A z|), about 1e-5 * (1 + 3) here)."""
+    problem, ws = closed_loop_qps
+    solver = backend(problem)
+    idx, lim, slack_of = problem.constrained_rows()
+    gamma, free = free_response_map(problem)
+    for w, (u_ref, _, status) in zip(ws, reference_solutions, strict=True):
+        assert status == "optimal"
+        sol: Solution = solver.solve(w)
+        assert sol.ok, sol.status
+        np.testing.assert_allclose(sol.u_n[0], u_ref[0], atol=1e-4)
+        assert sol.u_n.min() >= -tol and sol.u_n.max() <= problem.max_force_n + tol
+        x = gamma @ sol.u_n.reshape(-1) + free @ w
+        excess = np.abs(x[idx]) - lim - sol.slack[slack_of]
+        assert excess.max() <= tol, excess.max()
+        assert sol.slack.min() >= -tol
+
+
+def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps):
+    """The exact penalty: whenever the hard-constrained problem is feasible, the slack stays at zero."""
+    import cvxpy as cp
+
+    problem, ws = closed_loop_qps
+    solver = DaqpBackend(problem)
+    model = problem.model
+    checked = 0
+    for w in ws[::4]:
+        sol = solver.solve(w)
+        if sol.slack.max() <= 1e-7:
+            continue
+        c = model.b + model.Bd @ w[12:15]
+        prob, _, s = cvxpy_mpc._mpc(problem, w[:12], c, w[15:27], w[27:31])
+        hard = cp.Problem(prob.objective, prob.constraints + [s == 0])
+        hard.solve(solver="CLARABEL")
+        assert hard.status == "infeasible", "slack used although the hard problem was feasible"
+        checked += 1
+    assert checked < len(ws[::4])
+
+
+class _FailingBackend:
+    """A backend whose solver always fails (to exercise the fallback path)."""
+
+    def __init__(self, problem: MPCProblem) -> None:
+        self.problem = problem
+
+    def solve(self, w):
+        n = self.problem.horizon
+        return Solution(np.full((n, 4), np.nan), np.zeros(4), False, "failed", 0, 0.0)
+
+
+def test_fallback_shifts_the_last_plan_then_hovers_and_never_emits_garbage():
+    ctl = Controller(V, G, DT)
+    x = drone_at_rest((0, 0, 1))
+    ctl.step(x, (0.5, 0, 1), 0.0)
+    plan = ctl._plan.copy()
+    ctl.backend = _FailingBackend(ctl.problem)
+    outs = [ctl.step(x, (0.5, 0, 1), DT * (k + 1)) for k in range(ctl.cfg.horizon + 3)]
+    assert all(o.fallback for o in outs) and ctl.fallbacks == len(outs)
+    np.testing.assert_allclose(outs[0].rotor_forces_n, plan[1])
+    np.testing.assert_allclose(outs[-1].rotor_forces_n, outs[-1].target_input)
+    for o in outs:
+        assert np.all(np.isfinite(o.rotor_forces_n))
+        assert o.rotor_forces_n.min() >= 0 and o.rotor_forces_n.max() <= V.max_rotor_force
+
+
+@pytest.mark.parametrize("bad", [
+    dict(state=np.full(13, np.nan)), dict(state=np.zeros(12)), dict(ref_pos_m=(0, 0)),
+    dict(ref_pos_m=(0, np.inf, 1)), dict(t_s=np.nan), dict(state="abc"), dict(state=np.r_[np.zeros(6), 2, 0, 0, 0,
+                                                                                           np.zeros(3)])])
+def test_bad_input_is_refused_and_leaves_the_controller_unchanged(bad):
+    ctl = Controller(V, G, DT)
+    good = dict(state=drone_at_rest((0, 0, 1)), ref_pos_m=(0, 0, 1), t_s=0.0)
+    ctl.step(**good)
+    z, ticks, last = ctl.observer.z.copy(), ctl.ticks, ctl._last
+    with pytest.raises(ControllerInputError):
+        ctl.step(**{**good, "t_s": DT, **bad})
+    assert np.array_equal(ctl.observer.z, z) and ctl.ticks == ticks and ctl._last is last
+
+
+def test_time_must_not_go_backwards():
+    ctl = Controller(V, G, DT)
+    ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 1.0)
+    with pytest.raises(ControllerInputError, match="backwards"):
+        ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 0.5)
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_controller_output_is_complete_for_every_backend(backend):
+    """Conformance of every backend through the Controller: shapes, finiteness, diagnostics."""
+    ctl = Controller(V, G, DT, ControllerConfig(backend=backend, horizon=12))
+    out = ctl.step(drone_at_rest((0, 0, 1)), (0.3, 0, 1), 0.0)
+    assert out.rotor_forces_n.shape == (4,) and out.predicted_states.shape == (13, 12)
+    assert out.force_estimate_n.shape == (3,) and out.target_state.shape == (12,) and out.target_input.shape == (4,)
+    assert out.solve_ms >= 0 and out.step_ms >= out.solve_ms and out.status.startswith(backend) and not out.fallback
+    assert np.all(np.isfinite(out.predicted_states))
+
+
+def test_predicted_plan_respects_the_limits_in_a_step():
+    out = Controller(V, G, DT).step(drone_at_rest((0, 0, 1)), (3, -2, 2), 0.0)
+    lim_t, lim_r = np.deg2rad(15), np.deg2rad(10)
+    assert np.abs(out.predicted_states[1:, [ROLL, PITCH]]).max() <= lim_t + 1e-6
+    assert np.abs(out.predicted_states[1:-1, [ROLL_RATE, PITCH_RATE]]).max() <= lim_r + 1e-6
