@@ -108,11 +108,12 @@ def reference_solutions(closed_loop_qps):
     return [ref.solve(w) for w in ws]
 
 
-@pytest.mark.parametrize("backend,tol", [(DaqpBackend, 1e-6), (OsqpBackend, 5e-5)], ids=["daqp", "osqp"])
+@pytest.mark.parametrize("backend,tol", [(DaqpBackend, 1e-6), (OsqpBackend, 1e-4)], ids=["daqp", "osqp"])
 def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps, reference_solutions):
     """Tolerance 1e-4 N on u0 (Clarabel at 1e-11 gaps is the truth); DAQP is exact to ~1e-8, OSQP (eps 1e-5 and
     polishing) to ~1e-5. Every plan respects every constraint within the solver's tolerance tol (DAQP's primal
-    tolerance 1e-6; OSQP's residual bound eps_abs + eps_rel * max(|A z|), about 1e-5 * (1 + 3) here)."""
+    tolerance 1e-6; for OSQP 1e-4: its residual bound eps_abs + eps_rel max|A z| is ~4e-5 per row, and the plan
+    is re-predicted here through the exact model, where the dynamics residuals of 25 steps add up)."""
     problem, ws = closed_loop_qps
     solver = backend(problem)
     idx, lim, slack_of = problem.constrained_rows()
