@@ -114,7 +114,8 @@ class Controller:
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)
-        predicted = np.vstack([x, (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)])
+        states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)
+        predicted = np.vstack([x, states])
 
         self._last = (x, quat.copy(), u)
         self._t_s = t_s

@@ -74,6 +74,7 @@ class MPCProblem:
 @dataclass(frozen=True)
 class Solution:
     u_n: np.ndarray  # (N, 4) planned rotor forces [N]
+    states: np.ndarray  # (N, 12) predicted x_1..x_N of the plan (the solver's own, for the sparse problem)
     slack: np.ndarray  # (4,) violation of (roll, pitch, roll rate, pitch rate) limits [rad, rad/s]
     ok: bool
     status: str
@@ -151,6 +152,7 @@ class DaqpBackend:
         self.lim = np.r_[lim, lim]
         self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
+        self.Gamma, self.M = Gamma, M
         self.model = daqp.Model()
         self._set_up = False
         self.nu = nu
@@ -168,7 +170,8 @@ class DaqpBackend:
         dt_ms = (time.perf_counter() - t0) * 1e3
         z = np.asarray(z)
         ok = flag >= 1 and bool(np.all(np.isfinite(z)))
-        return Solution(z[:self.nu].reshape(-1, N_INPUTS), z[self.nu:], ok, f"daqp:{flag}",
+        states = (self.Gamma @ z[:self.nu] + self.M @ w).reshape(-1, LIN_DIM)
+        return Solution(z[:self.nu].reshape(-1, N_INPUTS), states, z[self.nu:], ok, f"daqp:{flag}",
                         int(info.get("iterations", -1)) if isinstance(info, dict) else -1, dt_ms)
 
 
@@ -217,9 +220,17 @@ class OsqpBackend:
         self.u = np.r_[np.zeros(nx), np.full(nu, problem.max_force_n), np.full(N_SLACK, inf), np.r_[lim, lim]]
         self.solver = osqp.OSQP()
         self._setup_args = (P, np.zeros(nz), Acon, self.l, self.u)
+        # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible
         self._setup_kw = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True, verbose=False,
-                              warm_starting=True)
+                              warm_starting=True, adaptive_rho_interval=25)
         self.solver.setup(*self._setup_args, **self._setup_kw)
+        self._last_x: np.ndarray | None = None
+
+    def _shifted(self, x: np.ndarray) -> np.ndarray:
+        """The last solution moved one step on (the usual MPC warm start): x_2..x_N, x_N; u_1..u_{N-1}, u_{N-1}."""
+        n, m = LIN_DIM, N_INPUTS
+        X, U = x[:self.nx], x[self.nx:self.nx + self.nu]
+        return np.concatenate([X[n:], X[-n:], U[m:], U[-m:], x[self.nx + self.nu:]])
 
     def solve(self, w: np.ndarray) -> Solution:
         rhs = self.E @ w
@@ -228,12 +239,16 @@ class OsqpBackend:
         q = self.Fq @ w
         t0 = time.perf_counter()
         self.solver.update(q=q, l=self.l, u=self.u)
+        if self._last_x is not None:
+            self.solver.warm_start(x=self._shifted(self._last_x))
         res = self.solver.solve(raise_error=False)
         dt_ms = (time.perf_counter() - t0) * 1e3
         status = str(res.info.status)
-        ok = res.info.status_val in (1,) and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        ok = res.info.status_val == 1 and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        self._last_x = res.x.copy() if ok else None
         x = res.x if res.x is not None else np.full(self.nx + self.nu + N_SLACK, np.nan)
-        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[self.nx + self.nu:] * self.slack_unit, ok,
+        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[:self.nx].reshape(-1, LIN_DIM),
+                        x[self.nx + self.nu:] * self.slack_unit, ok,
                         f"osqp:{status}", int(res.info.iter), dt_ms)
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from agents.controller import Controller, ControllerInputError
 from agents.model import continuous, discretize, hover_input, hover_model
-from agents.mpc import DaqpBackend, MPCProblem, OsqpBackend, Solution, free_response_map
+from agents.mpc import DaqpBackend, MPCProblem, OsqpBackend, Solution
 from agents.observer import augmented, observer_gain
 from agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig
@@ -112,19 +112,19 @@ def reference_solutions(closed_loop_qps):
 def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps, reference_solutions):
     """Tolerance 1e-4 N on u0 (Clarabel at 1e-11 gaps is the truth); DAQP is exact to ~1e-8, OSQP (eps 1e-5 and
     polishing) to ~1e-5. Every plan respects every constraint within the solver's tolerance tol (DAQP's primal
-    tolerance 1e-6; for OSQP 1e-4: its residual bound eps_abs + eps_rel max|A z| is ~4e-5 per row, and the plan
-    is re-predicted here through the exact model, where the dynamics residuals of 25 steps add up)."""
+    tolerance 1e-6; for OSQP 1e-4: eps 1e-5 bounds the residual eps_abs + eps_rel max(|A z|, |z|) of its scaled
+    problem, which unscaled reaches ~6e-5 rad here, 0.004 deg).
+    The states checked are the solver's own (OSQP's satisfy the dynamics only to that residual)."""
     problem, ws = closed_loop_qps
     solver = backend(problem)
     idx, lim, slack_of = problem.constrained_rows()
-    gamma, free = free_response_map(problem)
     for w, (u_ref, _, status) in zip(ws, reference_solutions, strict=True):
         assert status == "optimal"
         sol: Solution = solver.solve(w)
         assert sol.ok, sol.status
         np.testing.assert_allclose(sol.u_n[0], u_ref[0], atol=1e-4)
         assert sol.u_n.min() >= -tol and sol.u_n.max() <= problem.max_force_n + tol
-        x = gamma @ sol.u_n.reshape(-1) + free @ w
+        x = sol.states.reshape(-1)
         excess = np.abs(x[idx]) - lim - sol.slack[slack_of]
         assert excess.max() <= tol, excess.max()
         assert sol.slack.min() >= -tol
@@ -159,7 +159,7 @@ class _FailingBackend:
 
     def solve(self, w):
         n = self.problem.horizon
-        return Solution(np.full((n, 4), np.nan), np.zeros(4), False, "failed", 0, 0.0)
+        return Solution(np.full((n, 4), np.nan), np.full((n, 12), np.nan), np.zeros(4), False, "failed", 0, 0.0)
 
 
 def test_fallback_shifts_the_last_plan_then_hovers_and_never_emits_garbage():
