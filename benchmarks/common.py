@@ -26,10 +26,10 @@ def emit(name: str, rows: list[dict], json_path: str | None, notes: dict | None 
     table = Table(title=f"cooplift bench {name}")
     keys = list(dict.fromkeys(k for r in rows for k in r))
     for k in keys:
-        table.add_column(k, justify="right")
+        table.add_column(k, justify="right", no_wrap=True)
     for r in rows:
         table.add_row(*(_fmt(r.get(k, "")) for k in keys))
-    Console(file=sys.stdout).print(table)
+    Console(file=sys.stdout, width=max(120, 14 * len(keys))).print(table)
     if json_path:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

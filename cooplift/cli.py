@@ -73,6 +73,11 @@ def _bench(args: argparse.Namespace) -> int:
 
         run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
         return EXIT_OK
+    if args.name == "mpc":
+        from benchmarks.mpc import run
+
+        run(args.json_path, ticks=30 if args.quick else 300)
+        return EXIT_OK
     print(f"cooplift: error: benchmark {args.name!r} is not built yet", file=sys.stderr)
     return EXIT_BAD_INPUT
 

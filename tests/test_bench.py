@@ -16,3 +16,17 @@ def test_bench_sim_writes_contract_json(tmp_path, capsys):
     for row in doc["results"]:
         assert row["physics_dt"] == 0.001 and row["realtime_factor"] > 0 and row["us_per_substep"] > 0
     assert "cooplift bench sim" in capsys.readouterr().out
+
+
+def test_bench_mpc_writes_contract_json(tmp_path):
+    path = tmp_path / "mpc.json"
+    assert main(["bench", "mpc", "--quick", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())["results"]
+    variants = {(r["variant"], r.get("horizon")) for r in rows}
+    for v in ("cooplift", "cooplift_osqp", "cvxpy_rebuild", "cvxpy_param"):
+        assert {(v, 10), (v, 20)} <= variants
+    for r in rows:
+        if r["variant"] == "memory":
+            assert r["rss_mb"] > 0
+        else:
+            assert 0 < r["p50_ms"] <= r["p99_ms"] <= r["max_ms"] and r["fallbacks"] == 0
