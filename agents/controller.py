@@ -85,12 +85,15 @@ class Controller:
         self.observer.z = None
         self._last, self._plan, self._plan_age, self._t_s = None, None, 0, -np.inf
 
-    def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0) -> ControlOutput:
-        """Measured drone state (13,) (layout cooplift.state), reference position [m; world ENU], time [s] ->
+    def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
+             ref_vel_m_s=None) -> ControlOutput:
+        """Measured drone state (13,) (layout cooplift.state), reference position [m; world ENU], time [s],
+        optionally the reference's velocity [m/s; world ENU] (a moving reference is then tracked without lag) ->
         rotor forces and diagnostics. Non-finite or wrongly shaped input raises ControllerInputError."""
         t0 = time.perf_counter()
         x13 = _vector("state", state, DRONE_DIM)
         ref = _vector("ref_pos_m", ref_pos_m, 3)
+        ref_vel = np.zeros(3) if ref_vel_m_s is None else _vector("ref_vel_m_s", ref_vel_m_s, 3)
         t_s, ref_yaw = _vector("t_s", [t_s], 1)[0], _vector("ref_yaw_rad", [ref_yaw_rad], 1)[0]
         if t_s < self._t_s:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
@@ -110,7 +113,7 @@ class Controller:
         u_last = self._last[2] if self._last is not None else self._hover
         d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
         x_inf, u_inf = self.target.solve(ref, ref_yaw, d_model)
-        w = pack_w(x, d_model, x_inf, u_inf)
+        w = pack_w(x, d_model, x_inf, u_inf, ref_vel)
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)

@@ -1,6 +1,6 @@
 """The MPC of paper eq. (17), built once per controller, with two solver backends behind one small interface.
 
-    min  sum_{k=1}^{N-1} |x_k - x_inf|_Q^2 + |x_N - x_inf|_P^2 + sum_{k=0}^{N-1} |u_k - u_inf|_R^2
+    min  sum_{k=1}^{N-1} |x_k - r_k|_Q^2 + |x_N - r_N|_P^2 + sum_{k=0}^{N-1} |u_k - u_inf|_R^2
          + w1 sum(s) + w2 |s|^2
     s.t. x_{k+1} = A x_k + B u_k + c,   c = b + Bd d   (d held constant over the horizon)
          0 <= u_k <= F_max
@@ -10,7 +10,10 @@
 
 The state limits are softened with an exact penalty (w1 exceeds the multipliers met in flight), so the problem stays
 feasible when a rope jerk pushes the drone past a limit, and is the hard-constrained problem whenever that one is
-feasible. The per-tick data is w = (x0, d, x_inf, u_inf, 1): every vector the solvers need is one mat-vec of it.
+feasible. The state reference r_k = x_inf + (k dt v, v, 0, 0) extends the paper's static target x_inf along the
+reference velocity v (zero for a fixed point, which is exactly eq. 17): a reference moving at constant speed is then
+tracked without lag. The per-tick data is w = (x0, d, x_inf, u_inf, v, 1): every vector the solvers need is one
+mat-vec of it.
 
 Backends: `DaqpBackend`, the condensed problem (inputs and slacks only) with the dual active-set solver DAQP,
 warm-started through its model update (fast default); `OsqpBackend`, the sparse problem (states and inputs) with
@@ -30,12 +33,13 @@ from agents.model import LinearModel
 from cooplift.state import LIN_DIM, N_DIST, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE
 
 N_SLACK = 4  # roll, pitch, roll rate, pitch rate
-# the per-tick data w = (x0, d, x_inf, u_inf, 1) and its parts
+# the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) and its parts
 W_X0 = slice(0, LIN_DIM)
 W_D = slice(W_X0.stop, W_X0.stop + N_DIST)
 W_XINF = slice(W_D.stop, W_D.stop + LIN_DIM)
 W_UINF = slice(W_XINF.stop, W_XINF.stop + N_INPUTS)
-W_DIM = W_UINF.stop + 1
+W_VREF = slice(W_UINF.stop, W_UINF.stop + 3)
+W_DIM = W_VREF.stop + 1
 SLACK_LINEAR = 1e5  # w1: exact-penalty weight per unit of violation [cost / rad or rad/s]
 SLACK_QUADRATIC = 1e2  # w2: keeps the Hessian positive definite
 
@@ -86,7 +90,7 @@ class Backend(Protocol):
     problem: MPCProblem
 
     def solve(self, w: np.ndarray) -> Solution:
-        """Solve for the per-tick data w = (x0, d, x_inf, u_inf, 1) (W_DIM,)."""
+        """Solve for the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) (W_DIM,)."""
         ...
 
 
@@ -107,6 +111,18 @@ def prediction_matrices(model: LinearModel, horizon: int) -> tuple[np.ndarray, n
         for j in range(k + 1):
             Gamma[k * n:(k + 1) * n, j * m:(j + 1) * m] = np.linalg.matrix_power(A, k - j) @ B
     return Phi, Gamma, Lam
+
+
+def reference_map(problem: MPCProblem) -> np.ndarray:
+    """(N*12, W_DIM) map of w to the stacked state reference r_1..r_N, r_k = x_inf + (k dt v, v, 0, 0)."""
+    N, dt = problem.horizon, problem.model.dt
+    out = np.zeros((N * LIN_DIM, W_DIM))
+    for k in range(1, N + 1):
+        rows = slice((k - 1) * LIN_DIM, k * LIN_DIM)
+        out[rows, W_XINF] = np.eye(LIN_DIM)
+        out[rows.start:rows.start + 3, W_VREF] = k * dt * np.eye(3)
+        out[rows.start + 3:rows.start + 6, W_VREF] = np.eye(3)
+    return out
 
 
 def free_response_map(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -132,9 +148,7 @@ class DaqpBackend:
         Gamma, M = free_response_map(problem)
         Qbar = problem.stage_weights()
         Rbar = np.kron(np.eye(N), problem.R)
-        # deviation of the free response from the target: M w - 1 x_inf
-        Mdev = M.copy()
-        Mdev[:, W_XINF] -= np.tile(np.eye(LIN_DIM), (N, 1))
+        Mdev = M - reference_map(problem)  # deviation of the free response from the reference
         H = np.zeros((nu + N_SLACK, nu + N_SLACK))
         H[:nu, :nu] = Gamma.T @ Qbar @ Gamma + Rbar
         H[nu:, nu:] = SLACK_QUADRATIC * np.eye(N_SLACK)
@@ -209,9 +223,9 @@ class OsqpBackend:
         E[:, W_D] = np.tile(problem.model.Bd, (N, 1))
         E[:, -1] = np.tile(problem.model.b, N)
         self.E = E
-        # q as a map of w: -Qbar 1 x_inf, -Rbar 1 u_inf, w1 / 2
+        # q as a map of w: -Qbar r, -Rbar 1 u_inf, w1 / 2
         Fq = np.zeros((nz, W_DIM))
-        Fq[:nx, W_XINF] = -(Qbar @ np.tile(np.eye(n), (N, 1)))
+        Fq[:nx] = -(Qbar @ reference_map(problem))
         Fq[nx:nx + nu, W_UINF] = -np.kron(np.eye(N), problem.R) @ np.tile(np.eye(m), (N, 1))
         Fq[nx + nu:, -1] = 0.5 * SLACK_LINEAR * slack_unit
         self.Fq = Fq
@@ -260,6 +274,7 @@ def make_backend(name: str, problem: MPCProblem) -> Backend:
     raise ValueError(f"unknown MPC backend {name!r} (daqp or osqp)")
 
 
-def pack_w(x0: np.ndarray, d: np.ndarray, x_inf: np.ndarray, u_inf: np.ndarray) -> np.ndarray:
+def pack_w(x0: np.ndarray, d: np.ndarray, x_inf: np.ndarray, u_inf: np.ndarray,
+           v_ref: np.ndarray | None = None) -> np.ndarray:
     """The per-tick data vector (W_DIM,)."""
-    return np.concatenate([x0, d, x_inf, u_inf, (1.0,)])
+    return np.concatenate([x0, d, x_inf, u_inf, np.zeros(3) if v_ref is None else v_ref, (1.0,)])

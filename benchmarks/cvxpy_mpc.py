@@ -8,17 +8,17 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 
-from agents.mpc import SLACK_LINEAR, SLACK_QUADRATIC, W_D, W_UINF, W_X0, W_XINF, MPCProblem
+from agents.mpc import SLACK_LINEAR, SLACK_QUADRATIC, W_D, W_UINF, W_VREF, W_X0, W_XINF, MPCProblem
 from cooplift.state import L_POS, LIN_DIM, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE, YAW
 
 _LIMITED = (ROLL, PITCH, ROLL_RATE, PITCH_RATE)
 
 
-def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf):
+def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf, v_ref):
     """Problem over X (N+1 states), U, s with data given as constants (rebuild) or Parameters (values set later).
 
-    The costs are written as quad_form(X, Q) - 2 (Q x_inf) @ X: the form that stays DPP-compliant, so the
-    parametrised problem compiles once (REFERENCE.md, the CVXPY recompilation trap)."""
+    The costs are written as quad_form(X, Q) - 2 (Q r) @ X: the form that stays DPP-compliant, so the
+    parametrised problem compiles once (REFERENCE.md, the CVXPY recompilation trap). r_k = x_inf + (k dt v, v, 0, 0)."""
     N, A, B = problem.horizon, problem.model.A, problem.model.B
     X = cp.Variable((N + 1, LIN_DIM))
     U = cp.Variable((N, N_INPUTS))
@@ -30,7 +30,9 @@ def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf):
         cost += cp.quad_form(U[k], problem.R) - 2 * (problem.R @ u_inf) @ U[k]
     for k in range(1, N + 1):
         W = problem.P if k == N else problem.Q
-        cost += cp.quad_form(X[k], W) - 2 * (W @ x_inf) @ X[k]
+        ramp = np.zeros((LIN_DIM, 3))
+        ramp[0:3], ramp[3:6] = k * problem.model.dt * np.eye(3), np.eye(3)
+        cost += cp.quad_form(X[k], W) - 2 * (W @ (x_inf + ramp @ v_ref)) @ X[k]
         cons += [cp.abs(X[k, ROLL]) <= problem.max_tilt_rad + s[0], cp.abs(X[k, PITCH]) <= problem.max_tilt_rad + s[1]]
         if k < N:
             cons += [cp.abs(X[k, ROLL_RATE]) <= problem.max_rate_rad_s + s[2],
@@ -49,17 +51,19 @@ class CvxpyMPC:
             self.p_c = cp.Parameter(LIN_DIM)
             self.p_xinf = cp.Parameter(LIN_DIM)
             self.p_uinf = cp.Parameter(N_INPUTS)
-            self.prob, self.U, self.s = _mpc(problem, self.p_x0, self.p_c, self.p_xinf, self.p_uinf)
+            self.p_vref = cp.Parameter(3)
+            self.prob, self.U, self.s = _mpc(problem, self.p_x0, self.p_c, self.p_xinf, self.p_uinf, self.p_vref)
 
     def solve(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
         """(U (N, 4), s (4,), status) for the per-tick data w of agents.mpc."""
         model = self.problem.model
-        x0, d, x_inf, u_inf = w[W_X0], w[W_D], w[W_XINF], w[W_UINF]
+        x0, d, x_inf, u_inf, v_ref = w[W_X0], w[W_D], w[W_XINF], w[W_UINF], w[W_VREF]
         c = model.b + model.Bd @ d
         if self.rebuild:
-            prob, U, s = _mpc(self.problem, x0, c, x_inf, u_inf)
+            prob, U, s = _mpc(self.problem, x0, c, x_inf, u_inf, v_ref)
         else:
             self.p_x0.value, self.p_c.value, self.p_xinf.value, self.p_uinf.value = x0, c, x_inf, u_inf
+            self.p_vref.value = v_ref
             prob, U, s = self.prob, self.U, self.s
         prob.solve(solver=self.solver, **self.opts)
         return U.value, s.value, prob.status

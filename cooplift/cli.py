@@ -54,16 +54,37 @@ def _check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool) -> int:
+    from cooplift.launch import fly_local, print_summary, run_folder, write_report
+
+    folder = run_folder(out)
+    path = Path(report_path) if report_path else folder / "report.json"
+    report = fly_local(scenario, realtime=realtime, quiet=quiet)
+    write_report(report, path)
+    print_summary(report, path)
+    return EXIT_OK if report["ok"] else EXIT_FAILED
+
+
 def _demo(args: argparse.Namespace) -> int:
     scenario = load_scenario(DEFAULT_SCENARIO)
+    if args.viewer != "none":
+        return _bad("--viewer: the rerun viewer is not built yet; use --viewer none")
     print(summary(scenario))
-    print("The flight itself is not built yet (controller and mission issues); the scenario is valid.")
-    return EXIT_OK
+    print("Flying in one process (the distributed runtime over Zenoh is not built yet).")
+    return _fly(scenario, args.out, None, realtime=False, quiet=False)
 
 
 def _run(args: argparse.Namespace) -> int:
-    load_scenario(args.scenario)
-    print("cooplift: error: running a mission is not built yet (the mission issue)", file=sys.stderr)
+    scenario = load_scenario(args.scenario)  # validate before anything starts
+    if not args.local:
+        return _bad("run: the distributed runtime is not built yet; use --local")
+    if args.rrd:
+        return _bad("--rrd: rerun recordings are not built yet")
+    return _fly(scenario, args.out, args.report, realtime=args.clock == "realtime", quiet=args.quiet)
+
+
+def _bad(message: str) -> int:
+    print(f"cooplift: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
 
 
@@ -78,8 +99,7 @@ def _bench(args: argparse.Namespace) -> int:
 
         run(args.json_path, ticks=30 if args.quick else 300)
         return EXIT_OK
-    print(f"cooplift: error: benchmark {args.name!r} is not built yet", file=sys.stderr)
-    return EXIT_BAD_INPUT
+    return _bad(f"benchmark {args.name!r} is not built yet (it needs the distributed runtime)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,7 +7,7 @@ import pytest
 
 from agents.controller import Controller, ControllerInputError
 from agents.model import continuous, discretize, hover_input, hover_model
-from agents.mpc import DaqpBackend, MPCProblem, OsqpBackend, Solution
+from agents.mpc import W_D, W_UINF, W_VREF, W_X0, W_XINF, DaqpBackend, MPCProblem, OsqpBackend, Solution
 from agents.observer import augmented, observer_gain
 from agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig
@@ -142,8 +142,8 @@ def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps
         sol = solver.solve(w)
         if sol.slack.max() <= 1e-7:
             continue
-        c = model.b + model.Bd @ w[12:15]
-        prob, _, s = cvxpy_mpc._mpc(problem, w[:12], c, w[15:27], w[27:31])
+        c = model.b + model.Bd @ w[W_D]
+        prob, _, s = cvxpy_mpc._mpc(problem, w[W_X0], c, w[W_XINF], w[W_UINF], w[W_VREF])
         hard = cp.Problem(prob.objective, prob.constraints + [s == 0])
         hard.solve(solver="CLARABEL")
         assert hard.status == "infeasible", "slack used although the hard problem was feasible"

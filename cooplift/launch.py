@@ -1,0 +1,109 @@
+"""The edge of a run: run folders, the progress display, the report file and the closing table."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from cooplift.mission import LocalMission
+from cooplift.scenario import Scenario
+
+
+def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
+    """The folder a run writes into: --out, or runs/<timestamp> with runs/latest pointing at it."""
+    if out:
+        folder = Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    folder = root / stamp
+    n = 1
+    while folder.exists():
+        n += 1
+        folder = root / f"{stamp}-{n}"
+    folder.mkdir()
+    latest = root / "latest"
+    if latest.is_symlink() or latest.exists():
+        latest.unlink()
+    latest.symlink_to(folder.name)
+    return folder
+
+
+def _finite_json(value):
+    """Replace non-finite floats by None so the report is strict JSON (and a NaN cannot hide in it)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_json(v) for v in value]
+    return value
+
+
+def write_report(report: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_finite_json(report), indent=2, allow_nan=False) + "\n")
+
+
+def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False) -> dict:
+    """Fly the scenario in one process with a progress display; returns the report."""
+    mission = LocalMission(scenario)
+    n_wp = len(scenario.plan.waypoints)
+    console = Console(file=sys.stderr)
+    wall0 = time.perf_counter()
+    columns = (TextColumn("[bold]{task.fields[status]}"), BarColumn(), TextColumn("t = {task.completed:5.1f} s"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=console, disable=quiet, transient=False) as progress:
+        task = progress.add_task("mission", total=scenario.sim.duration, status="starting")
+
+        def on_tick(m: LocalMission, t: float) -> None:
+            if realtime:  # pace the simulation on the wall clock
+                ahead = t - (time.perf_counter() - wall0)
+                if ahead > 0:
+                    time.sleep(ahead)
+            if round(t / scenario.sim.control_dt) % 5 == 0:
+                status = f"{m.phase:<8} waypoint {min(m.waypoint + 1, n_wp)}/{n_wp}  drones {len(m.world.ids)}"
+                progress.update(task, completed=t, status=status)
+
+        report = mission.run(on_tick)
+        progress.update(task, completed=report["sim_time_s"], status="done" if report["ok"] else "failed")
+    report["clock"] = "realtime" if realtime else "lockstep"
+    return report
+
+
+def _num(v, fmt: str = ".3f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def print_summary(report: dict, report_path: Path) -> None:
+    """The key figures of a run as a short table."""
+    console = Console()
+    head = (f"{'ok' if report['ok'] else 'FAILED: ' + str(report['failure'])}  |  sim {report['sim_time_s']:.1f} s in "
+            f"{report['wall_time_s']:.1f} s wall ({_num(report['realtime_factor'], '.0f')}x real time)  |  "
+            f"waypoints {report['waypoints_reached']}/{report['waypoints_total']}  |  min separation "
+            f"{_num(report['min_separation_m'], '.2f')} m  |  solve p50/p99 {_num(report['solve_ms']['p50'])}/"
+            f"{_num(report['solve_ms']['p99'])} ms, fallbacks {report['solver_fallbacks']}")
+    console.print(head)
+    table = Table(title=f"{report['scenario']} ({report['mode']})")
+    for col in ("drone", "track m", "tilt deg", "share", "F err N", "rope N", "joined s", "hooked s"):
+        table.add_column(col, justify="right")
+    for i, d in report["drones"].items():
+        table.add_row(i, _num(d["tracking_rmse_m"]), _num(d["max_tilt_deg"], ".1f"), _num(d["load_share"]),
+                      _num(d["disturbance_rmse_n"], ".4f"), _num(d["mean_rope_tension_n"], ".4f"),
+                      _num(d["joined_at_s"], ".1f"), _num(d["hooked_at_s"], ".1f"))
+    console.print(table)
+    box = report["box"]
+    if not box.get("virtual"):
+        errors = ", ".join(f"{e:.3f}" for e in box["waypoint_errors_m"])
+        console.print(f"box: waypoint errors [{errors}] m, max height {box['max_height_m']:.2f} m, final "
+                      f"({', '.join(f'{c:.2f}' for c in box['final_position_m'])}) m, landed {box['landed']}")
+    console.print(f"report: {report_path}")

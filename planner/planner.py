@@ -1,0 +1,246 @@
+"""The motion planner (pure): box waypoints in, one reference position per drone out, every control tick.
+
+It moves a reference point for the box along the waypoints with bounded speed and acceleration; every drone's
+reference is its formation slot around that point. It sees drone positions and the box (to advance, to hook joiners
+and to correct heights) but never tells a drone about the others or the box: a drone gets only its reference.
+
+Phases: gather (drones rise to slack slots around the box on the ground) -> liftoff (the ropes take the load over
+LOAD_S, then the box reference rises to the first waypoint) -> cruise (the other waypoints) -> setdown (the box to the
+ground under the last waypoint, then the ropes are let slack) -> landing (drones land clear of the box) -> done.
+A waypoint is reached when the box reference is there, the box is within tolerance and the team has been settled
+for settle_s. Loads change slowly on purpose: each drone's observer sees its rope only as an unknown force, and a
+force that ramps over seconds is one it can follow.
+
+A join re-forms the team: N+1 slots, minimum-squared-travel assignment, synchronised straight-line moves (the
+others to their new loaded slots, the joiner to a slack slot), the box held still; the joiner hooks at its slot,
+then takes its share over LOAD_S, and the cruise resumes once the team has settled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cooplift.scenario import Payload, Plan
+from planner.formation import Formation, Shaper, assign, formation, smoothstep
+
+ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
+LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
+SLACK_M = 0.05  # a slack slot leaves the rope this much shorter than its unstretched length
+SETTLE_RADIUS_M = 0.03  # every drone this close to its reference ...
+SETTLE_BOX_SPEED_M_S = 0.03  # ... and the box this slow: the team is settled
+HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot
+SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
+LANDED_Z_M = 0.02
+LANDING_RADIUS_M = 0.6  # drones land at least this far from the box
+HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
+HEIGHT_LIMIT_M = 0.3
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the planner sees at one tick (world ENU)."""
+
+    t_s: float
+    drone_pos_m: dict[str, np.ndarray]
+    drone_vel_m_s: dict[str, np.ndarray]
+    box_pos_m: np.ndarray | None  # None when there is no payload
+    box_vel_m_s: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    refs_m: dict[str, np.ndarray]  # reference position per drone [m; world ENU]
+    vels_m_s: dict[str, np.ndarray]  # the references' velocities [m/s; world ENU]
+    phase: str
+    waypoint: int  # index of the waypoint being approached; len(waypoints) once all are reached
+    events: list[dict] = field(default_factory=list)  # kinds: phase, liftoff, waypoint, hooked, box_landed, landed
+    done: bool = False
+    steady: bool = True  # no formation change (join, load take-up or release) is in progress
+
+
+class Planner:
+    def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
+                 drone_starts_m: dict[str, np.ndarray]) -> None:
+        self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
+        self.geometry_payload = payload or Payload()  # drones-only flies the same formation
+        self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
+        self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
+        self.phase = "gather"
+        self.wp = 0
+        self.ids: list[str] = list(drone_starts_m)
+        self.pending: set[str] = set()  # joined but not hooked yet
+        self.formation: Formation | None = None
+        self._slot: dict[str, np.ndarray] = {}  # loaded slot offset of each drone (relative to the box reference)
+        self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
+        self._off_from: dict[str, np.ndarray] = {}
+        self._off_to: dict[str, np.ndarray] = {}
+        self._t0, self._duration, self._t = 0.0, 0.0, 0.0
+        self._settled_since: float | None = None
+        self._z_corr = 0.0
+        self._box_left_ground = payload is None
+        self._released = False
+        self._events: list[dict] = []
+        self._reform(loaded=set())
+
+    # --- team changes ---------------------------------------------------------------------------------------
+    def join(self, drone_id: str, pos_m) -> None:
+        """A drone joins (on the ground at pos_m): re-form around the box with one more slot."""
+        if drone_id in self.ids:
+            raise ValueError(f"drone {drone_id!r} is already in the team")
+        self.ids.append(drone_id)
+        self.pending.add(drone_id)
+        self._refs[drone_id] = np.asarray(pos_m, dtype=float)
+        loaded = set(self.ids) - self.pending if self.phase not in ("gather", "landing", "done") else set()
+        self._reform(loaded)
+
+    def leave(self, drone_id: str) -> None:
+        """A drone leaves: re-form around the box with the others."""
+        self.ids.remove(drone_id)
+        self.pending.discard(drone_id)
+        self._refs.pop(drone_id, None)
+        if self.ids:
+            self._reform(set(self.ids) - self.pending if self.phase not in ("gather", "landing", "done") else set())
+
+    def _reform(self, loaded: set[str]) -> None:
+        """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
+        self.formation = formation(len(self.ids), self.geometry_payload, self.gravity)
+        goals = self.formation.offsets()
+        now = self._current_offsets()
+        slot = assign(np.array([now[i] for i in self.ids]), goals)
+        self._slot = {i: goals[slot[k]] for k, i in enumerate(self.ids)}
+        self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids})
+
+    def _slack(self, offset: np.ndarray) -> np.ndarray:
+        """The slot in the same direction with the rope just slack."""
+        return offset / np.linalg.norm(offset) * (self.geometry_payload.rope_length - SLACK_M)
+
+    def _current_offsets(self) -> dict[str, np.ndarray]:
+        lift = np.array([0.0, 0.0, self._z_corr])
+        return {i: self._refs[i] - self.box.pos - lift for i in self.ids}
+
+    def _move_to(self, targets: dict[str, np.ndarray], min_s: float = 1.0) -> None:
+        """Synchronised straight-line moves of every drone's offset to its target (one smoothstep for all)."""
+        self._off_from = self._current_offsets()
+        self._off_to = {i: targets.get(i, self._off_from[i]) for i in self.ids}
+        travel = max(np.linalg.norm(self._off_to[i] - self._off_from[i]) for i in self.ids)
+        self._t0, self._duration = self._t, max(1.5 * travel / self.plan.speed, min_s)  # smoothstep: 1.5x mean
+        self._settled_since = None
+
+    def _offset(self, drone_id: str) -> np.ndarray:
+        s = smoothstep((self._t - self._t0) / self._duration)
+        return self._off_from[drone_id] + s * (self._off_to[drone_id] - self._off_from[drone_id])
+
+    def _offset_rate(self, drone_id: str) -> np.ndarray:
+        s = min(max((self._t - self._t0) / self._duration, 0.0), 1.0)
+        return 6.0 * s * (1.0 - s) / self._duration * (self._off_to[drone_id] - self._off_from[drone_id])
+
+    @property
+    def moving(self) -> bool:
+        """A formation move is in progress."""
+        return self._t < self._t0 + self._duration
+
+    # --- one tick -------------------------------------------------------------------------------------------
+    def step(self, obs: Observation) -> PlanStep:
+        self._t = obs.t_s
+        self._events = []
+        holding = bool(self.pending) or self.moving
+        self.box.step(self._box_target(holding), self.dt)
+        box_obs, box_speed = self._observed_box(obs)
+        if self.phase == "cruise" and not holding and self.box.at_rest and self.payload is not None:
+            err = self.box.pos[2] - box_obs[2]
+            self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
+                                         HEIGHT_LIMIT_M))
+        lift = np.array([0.0, 0.0, self._z_corr])
+        self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
+        hooked = self._hook(obs)
+        settled = self._settled(obs, box_speed) and not holding and not hooked
+        self._advance(obs, box_obs, settled)
+        vels = {i: self.box.vel + self._offset_rate(i) for i in self.ids}
+        return PlanStep({i: r.copy() for i, r in self._refs.items()}, vels, self.phase, self.wp, self._events,
+                        self.phase == "done", not (self.pending or self.moving))
+
+    def _box_target(self, holding: bool) -> np.ndarray:
+        if holding or self.phase in ("gather", "landing", "done") or self._released:
+            return self.box.pos  # hold still (the shaper brakes smoothly if it was moving)
+        if self.phase in ("liftoff", "cruise"):
+            return self.waypoints[self.wp]
+        last = self.waypoints[-1]
+        return np.array([last[0], last[1], -SETDOWN_DEPTH_M])  # setdown
+
+    def _observed_box(self, obs: Observation) -> tuple[np.ndarray, float]:
+        """The box as seen, or without a payload the formation's centre as the drones fly it."""
+        if obs.box_pos_m is not None:
+            return obs.box_pos_m, float(np.linalg.norm(obs.box_vel_m_s))
+        centre = np.mean([obs.drone_pos_m[i] - (self._refs[i] - self.box.pos) for i in self.ids], axis=0)
+        speed = float(np.mean([np.linalg.norm(obs.drone_vel_m_s[i]) for i in self.ids]))
+        return centre, speed
+
+    def _hook(self, obs: Observation) -> bool:
+        """Hook pending joiners that have reached their slot, then let them take their share slowly."""
+        if self.moving:
+            return False
+        ready = [i for i in sorted(self.pending) if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < HOOK_RADIUS_M]
+        for i in ready:
+            self.pending.discard(i)
+            self._events.append({"kind": "hooked", "id": i})
+        if ready and self.phase not in ("gather", "landing", "done"):
+            self._move_to({i: self._slot[i] for i in ready}, min_s=LOAD_S)
+        return bool(ready)
+
+    def _settled(self, obs: Observation, box_speed: float) -> bool:
+        near = all(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < SETTLE_RADIUS_M for i in self.ids)
+        if not (near and box_speed < SETTLE_BOX_SPEED_M_S):
+            self._settled_since = None
+            return False
+        if self._settled_since is None:
+            self._settled_since = self._t
+        return self._t - self._settled_since >= self.plan.settle_s
+
+    def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
+        if not self._box_left_ground and box_obs[2] > 0.02:
+            self._box_left_ground = True
+            self._events.append({"kind": "liftoff"})
+        if self.phase == "gather":
+            if settled:
+                self._set_phase("liftoff")
+                self._move_to(self._slot, min_s=LOAD_S)  # the ropes take the load
+        elif self.phase in ("liftoff", "cruise"):
+            target = self.waypoints[self.wp]
+            error = float(np.linalg.norm(box_obs - target))
+            if settled and self.box.at_rest and np.allclose(self.box.pos, target) and error <= self.plan.tolerance:
+                self._events.append({"kind": "waypoint", "index": self.wp, "error_m": error})
+                self.wp += 1
+                if self.wp == len(self.waypoints):
+                    self._set_phase("setdown" if self.plan.land else "done")
+                elif self.phase == "liftoff":
+                    self._set_phase("cruise")
+        elif self.phase == "setdown":
+            on_ground = box_obs[2] <= 0.01 if self.payload is not None else True
+            if not self._released and settled and self.box.at_rest and on_ground:
+                self._events.append({"kind": "box_landed"})
+                self._released = True
+                self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=LOAD_S)
+            elif self._released and settled:
+                self._start_landing()
+        elif self.phase == "landing":
+            down = all(obs.drone_pos_m[i][2] < LANDED_Z_M and np.linalg.norm(obs.drone_vel_m_s[i]) < 0.1
+                       for i in self.ids)
+            if not self.moving and down:
+                self._events.append({"kind": "landed"})
+                self._set_phase("done")
+
+    def _start_landing(self) -> None:
+        """Land every drone radially outward of its slot, at least LANDING_RADIUS_M from the box, on the ground."""
+        self._set_phase("landing")
+        targets = {}
+        for i, off in self._current_offsets().items():
+            radial = off[:2] / max(np.linalg.norm(off[:2]), 1e-9) * max(np.linalg.norm(off[:2]), LANDING_RADIUS_M)
+            targets[i] = np.array([radial[0], radial[1], -self.box.pos[2] - self._z_corr])
+        self._move_to(targets)
+
+    def _set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self._settled_since = None
+        self._events.append({"kind": "phase", "phase": phase})
