@@ -38,6 +38,8 @@ def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 
     neighbouring slots are at least min_separation_m apart."""
     if n < 1:
         raise ValueError("a formation needs at least one drone")
+    if n == 1:
+        rope_angle_deg = 0.0  # a lone drone holds the box from straight above
     for angle in np.arange(rope_angle_deg, 80.0, 0.5):
         a = np.deg2rad(angle)
         tension = payload.mass * gravity / (n * np.cos(a))

@@ -236,7 +236,9 @@ class Planner:
         self._set_phase("landing")
         targets = {}
         for i, off in self._current_offsets().items():
-            radial = off[:2] / max(np.linalg.norm(off[:2]), 1e-9) * max(np.linalg.norm(off[:2]), LANDING_RADIUS_M)
+            r = float(np.linalg.norm(off[:2]))
+            direction = off[:2] / r if r > 1e-6 else np.array([1.0, 0.0])  # a lone drone above: land beside it
+            radial = direction * max(r, LANDING_RADIUS_M)
             targets[i] = np.array([radial[0], radial[1], -self.box.pos[2] - self._z_corr])
         self._move_to(targets)
 

@@ -1,0 +1,155 @@
+"""Golden closed-loop tests of the mission in one process (`cooplift run --local`), on the nonlinear simulator."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import msgspec
+import numpy as np
+import pytest
+
+from cooplift.cli import main
+from cooplift.mission import run_local
+from cooplift.scenario import load_scenario
+from tests.conftest import ROOT
+
+SCENARIOS = ROOT / "scenarios"
+
+
+def _no_nan(value) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, dict):
+        return all(_no_nan(v) for v in value.values())
+    if isinstance(value, list):
+        return all(_no_nan(v) for v in value)
+    return True
+
+
+@pytest.fixture(scope="module")
+def paper_report():
+    return run_local(load_scenario(SCENARIOS / "paper.toml"))
+
+
+def _segment(report, team):
+    return next(s for s in report["load_share_segments"] if s["team"] == team)
+
+
+def test_paper_lift_with_hot_join(paper_report):
+    r = paper_report
+    assert r["ok"] and r["failure"] is None, r["failure"]
+    assert r["waypoints_reached"] == r["waypoints_total"] == 5
+    assert max(r["box"]["waypoint_errors_m"]) <= 0.15
+    final = np.array(r["box"]["final_position_m"])
+    assert r["box"]["landed"] and np.linalg.norm(final - [0.0, 3.0, 0.0]) <= 0.2
+    assert r["min_separation_m"] >= 0.25
+    assert all(d["max_tilt_deg"] <= 16.0 for d in r["drones"].values())
+    three = _segment(r, ["d1", "d2", "d3"])["shares"]
+    four = _segment(r, ["d1", "d2", "d3", "d4"])["shares"]
+    assert all(abs(v - 1 / 3) <= 0.05 for v in three.values())
+    assert all(abs(v - 0.25) <= 0.05 for v in four.values())
+    for d in r["drones"].values():
+        assert d["disturbance_rmse_n"] <= 0.10 * d["mean_rope_tension_n"]
+    kinds = [(e["kind"], e.get("id")) for e in r["events"]]
+    assert ("join", "d4") in kinds and ("hooked", "d4") in kinds
+    assert r["drones"]["d4"]["joined_at_s"] == 25.0 and r["drones"]["d4"]["hooked_at_s"] > 25.0
+    assert r["solver_fallbacks"] == 0
+    assert _no_nan(r)
+    json.dumps(r, allow_nan=False)
+
+
+def test_references_move_at_bounded_speed(paper_report):
+    assert paper_report["max_reference_speed_m_s"] <= 0.3 + 1e-9  # plan.speed: no step jumps for the MPC
+
+
+@pytest.fixture(scope="module")
+def three_report():
+    return run_local(load_scenario(SCENARIOS / "paper-three.toml"))
+
+
+def test_three_drones_throughout(three_report):
+    r = three_report
+    assert r["ok"], r["failure"]
+    assert r["waypoints_reached"] == 5 and max(r["box"]["waypoint_errors_m"]) <= 0.15
+    assert all(abs(d["load_share"] - 1 / 3) <= 0.05 for d in r["drones"].values())
+    assert _no_nan(r)
+
+
+def test_drones_only_flies_the_same_path(three_report):
+    r = run_local(load_scenario(SCENARIOS / "drones-only.toml"))
+    assert r["ok"], r["failure"]
+    assert r["waypoints_reached"] == 5 and r["box"]["virtual"]
+    assert _no_nan(r)
+    # the paper's claim: the box does not significantly affect tracking (here: within 2 cm RMS of each other)
+    with_box = np.mean([d["tracking_rmse_m"] for d in three_report["drones"].values()])
+    without = np.mean([d["tracking_rmse_m"] for d in r["drones"].values()])
+    assert abs(with_box - without) <= 0.02
+
+
+def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):
+    text = (SCENARIOS / "paper-three.toml").read_text().replace("duration = 150.0", "duration = 30.0")
+    path = tmp_path / "short.toml"
+    path.write_text(text)
+    assert main(["run", str(path), "--local", "--quiet", "--out", str(tmp_path / "out")]) == 1
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["ok"] is False and "not reached" in report["failure"] and "duration" in report["failure"]
+    assert report["waypoints_reached"] < 5
+
+
+def test_same_scenario_same_final_state(paper_report):
+    again = run_local(load_scenario(SCENARIOS / "paper.toml"))
+    assert again["final_state"] == paper_report["final_state"]
+
+
+def test_run_writes_the_report_where_asked(tmp_path):
+    report = tmp_path / "r" / "report.json"
+    code = main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", str(tmp_path / "o"),
+                 "--report", str(report)])
+    assert code == 0
+    doc = json.loads(report.read_text())
+    assert doc["mode"] == "local" and doc["clock"] == "lockstep" and doc["ok"] is True
+    for key in ("scenario", "sim_time_s", "wall_time_s", "realtime_factor", "waypoints_reached", "waypoints_total",
+                "box", "drones", "min_separation_m", "solve_ms", "solver_fallbacks", "deadline_misses",
+                "rejected_messages", "events", "final_state"):
+        assert key in doc
+    assert set(doc["final_state"]) == {"d1", "d2", "d3"} and all(len(v) == 13 for v in doc["final_state"].values())
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["run", "SC"], "--local"),
+    (["run", "SC", "--local", "--rrd", "x.rrd"], "--rrd"),
+    (["demo", "--viewer", "web"], "--viewer"),
+])
+def test_what_is_not_built_yet_is_refused_before_anything_starts(argv, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = [str(SCENARIOS / "paper.toml") if a == "SC" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bad_scenario_starts_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    bad = tmp_path / "bad.toml"
+    bad.write_text((SCENARIOS / "paper.toml").read_text().replace("mass = 0.01 ", "mass = -0.01 "))
+    assert main(["run", str(bad), "--local"]) == 2
+    assert "payload.mass" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_report_is_a_plain_json_struct(paper_report):
+    """The report round-trips through a strict JSON codec unchanged."""
+    assert msgspec.json.decode(msgspec.json.encode(paper_report)) == json.loads(json.dumps(paper_report))
+
+
+def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo"]) == 0
+    latest = tmp_path / "runs" / "latest"
+    assert latest.is_symlink() and (latest / "report.json").is_file()
+    report = json.loads((latest / "report.json").read_text())
+    assert report["ok"] and report["scenario"] == "paper-lift"
+    out = capsys.readouterr().out
+    assert "waypoints 5/5" in out and "report:" in out

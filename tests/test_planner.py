@@ -1,0 +1,114 @@
+"""planner: formation statics, slot assignment, smooth bounded references, phases, hot-join (pure, no world)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cooplift.scenario import Payload, Plan
+from planner.formation import Shaper, assign, formation
+from planner.planner import Observation, Planner
+
+G = 9.81
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 8])
+def test_slots_hold_the_box_in_static_equilibrium(n):
+    p = Payload()
+    f = formation(n, p, G)
+    offsets = f.offsets()
+    lengths = np.linalg.norm(offsets, axis=1)
+    np.testing.assert_allclose(lengths, p.rope_length + f.tension_n / p.rope_stiffness)
+    pull = (p.rope_stiffness * (lengths - p.rope_length))[:, None] * offsets / lengths[:, None]
+    np.testing.assert_allclose(pull.sum(axis=0), [0, 0, p.mass * G], atol=1e-12)  # ropes carry exactly the box
+    assert f.separation_m >= 0.5
+
+
+def test_assignment_minimises_total_squared_travel():
+    rng = np.random.default_rng(1)
+    current, goals = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    best = assign(current, goals)
+
+
+    cost = min(sum(((current[i] - goals[p[i]]) ** 2).sum() for i in range(5)) for p in itertools.permutations(range(5)))
+    assert sum(((current[i] - goals[best[i]]) ** 2).sum() for i in range(5)) == pytest.approx(cost)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+def test_shaper_is_bounded_smooth_and_arrives(target):
+    sh = Shaper((0, 0, 0), 0.3, 0.1)
+    prev_v = np.zeros(3)
+    for _ in range(2000):
+        before = sh.pos.copy()
+        sh.step(np.array(target), 0.1)
+        v = (sh.pos - before) / 0.1
+        assert np.linalg.norm(v) <= 0.3 + 1e-9
+        assert np.linalg.norm(v - prev_v) <= 0.1 * 0.1 + 1e-9 or np.allclose(sh.pos, target)
+        prev_v = v
+    np.testing.assert_allclose(sh.pos, target, atol=1e-9)
+    assert sh.at_rest
+
+
+def _fly_ideally(planner: Planner, box_lag: bool = True, ticks: int = 3000, joins=None):
+    """Drones sit exactly on their references; the box follows the planner's box reference (or stays put
+    while the ropes are slack). Returns the list of PlanSteps."""
+    steps, pos = [], {i: r.copy() for i, r in planner._refs.items()}
+    box = planner.box.pos.copy()
+    for k in range(ticks):
+        t = k * 0.1
+        for at, i, start in joins or []:
+            if abs(t - at) < 1e-9:
+                planner.join(i, start)
+                pos[i] = np.array(start, dtype=float)
+        vel = {i: np.zeros(3) for i in pos}
+        obs = Observation(t, pos, vel, box.copy(), np.zeros(3))
+        step = planner.step(obs)
+        steps.append(step)
+        pos = {i: r.copy() for i, r in step.refs_m.items()}
+        if planner.phase not in ("gather",) and not (planner.phase == "liftoff" and planner.moving):
+            box = planner.box.pos.copy() if planner.box.pos[2] > 0 else np.r_[planner.box.pos[:2], 0.0]
+        if step.done:
+            break
+    return steps
+
+
+def test_phases_run_in_order_and_references_never_jump():
+    plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5)), settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    steps = _fly_ideally(planner)
+    assert steps[-1].done and planner.wp == 2
+    phases = [e["phase"] for s in steps for e in s.events if e["kind"] == "phase"]
+    assert phases == ["liftoff", "cruise", "setdown", "landing", "done"]
+    for prev, cur in zip(steps, steps[1:], strict=False):
+        for i in cur.refs_m:
+            assert np.linalg.norm(cur.refs_m[i] - prev.refs_m[i]) <= plan.speed * 0.1 + 1e-9
+    for r in steps[-1].refs_m.values():
+        assert r[2] == pytest.approx(0.0, abs=1e-9)  # landed ...
+        assert np.linalg.norm(r[:2] - [1, 0]) >= 0.6 - 1e-9  # ... clear of the box
+
+
+def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart():
+    plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5)), settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    steps = _fly_ideally(planner, joins=[(30.0, "d", (2.0, -1.0, 0.0))])
+    events = [e for s in steps for e in s.events]
+    assert [e["id"] for e in events if e["kind"] == "hooked"] == ["d"]
+    assert steps[-1].done and planner.formation.n == 4
+    for s in steps:
+        ids = list(s.refs_m)
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                assert np.linalg.norm(s.refs_m[ids[a]] - s.refs_m[ids[b]]) > 0.3
+
+
+def test_planner_refuses_a_duplicate_join():
+    planner = Planner(Plan(waypoints=((0, 0, 1),)), None, G, 0.1, (0, 0, 0), {"a": np.zeros(3)})
+    with pytest.raises(ValueError):
+        planner.join("a", (1, 1, 0))
