@@ -153,3 +153,14 @@ def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     assert report["ok"] and report["scenario"] == "paper-lift"
     out = capsys.readouterr().out
     assert "waypoints 5/5" in out and "report:" in out
+
+
+def test_the_readme_example_scenario_flies(tmp_path):
+    import re
+
+    block = re.search(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
+    path = tmp_path / "readme.toml"
+    path.write_text(block)
+    report = run_local(load_scenario(path))
+    assert report["ok"], report["failure"]
+    assert report["waypoints_reached"] == 2 and ("hooked", "c") in [(e["kind"], e.get("id")) for e in report["events"]]
