@@ -10,6 +10,7 @@ from cooplift.scenario import ScenarioError, load_scenario, summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+ROLES = ("sim", "planner", "agent", "bridge", "view")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,6 +40,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rrd", help="rerun recording path")
     run.add_argument("--out", help="run folder (default runs/<timestamp>)")
     run.add_argument("--quiet", action="store_true", help="no progress display")
+
+    for role in ROLES:
+        sub.add_parser(role, help=f"the {role} role alone (distributed runtime: not built yet)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
     bench.add_argument("name", choices=["sim", "mpc", "swarm"])
@@ -83,6 +87,10 @@ def _run(args: argparse.Namespace) -> int:
     return _fly(scenario, args.out, args.report, realtime=args.clock == "realtime", quiet=args.quiet)
 
 
+def _role(args: argparse.Namespace) -> int:
+    return _bad(f"{args.command}: the distributed runtime is not built yet; use cooplift run --local")
+
+
 def _bad(message: str) -> int:
     print(f"cooplift: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
@@ -103,8 +111,11 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench}[args.command]
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra and args.command not in ROLES:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench}.get(args.command, _role)
     try:
         return handler(args)
     except ScenarioError as exc:
