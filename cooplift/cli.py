@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from cooplift.scenario import ScenarioError, load_scenario, summary
+from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
@@ -51,8 +52,17 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _load(path) -> Scenario:
+    """Read and validate a scenario: the file, its fields and the formation every team size needs."""
+    from planner.formation import check_formations
+
+    scenario = load_scenario(path)
+    check_formations(scenario, str(path))
+    return scenario
+
+
 def _check(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
+    scenario = _load(args.scenario)
     print(summary(scenario))
     print("ok")
     return EXIT_OK
@@ -70,7 +80,7 @@ def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, qui
 
 
 def _demo(args: argparse.Namespace) -> int:
-    scenario = load_scenario(DEFAULT_SCENARIO)
+    scenario = _load(DEFAULT_SCENARIO)
     if args.viewer != "none":
         return _bad("--viewer: the rerun viewer is not built yet; use --viewer none")
     print(summary(scenario))
@@ -79,7 +89,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)  # validate before anything starts
+    scenario = _load(args.scenario)  # validate before anything starts
     if not args.local:
         return _bad("run: the distributed runtime is not built yet; use --local")
     if args.rrd:
@@ -124,6 +134,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cooplift: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug must still reach the user as one line (the traceback on request)
+        if os.environ.get("COOPLIFT_TRACEBACK"):
+            raise
+        print(f"cooplift: internal error: {type(exc).__name__}: {exc} (COOPLIFT_TRACEBACK=1 shows where)",
+              file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

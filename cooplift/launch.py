@@ -32,9 +32,10 @@ def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
         folder = root / f"{stamp}-{n}"
     folder.mkdir()
     latest = root / "latest"
-    if latest.is_symlink() or latest.exists():
+    if latest.is_symlink():
         latest.unlink()
-    latest.symlink_to(folder.name)
+    if not latest.exists():  # a real file or folder of the user's named latest is left alone
+        latest.symlink_to(folder.name)
     return folder
 
 

@@ -13,6 +13,7 @@ import numpy as np
 from agents.controller import Controller
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT, VEL, quat_to_euler
+from planner.formation import check_formations
 from planner.planner import Observation, Planner, PlanStep
 from simhost.world import TickResult, World
 
@@ -58,7 +59,8 @@ class Recorder:
     _last_refs: dict[str, np.ndarray] = field(default_factory=dict)
 
     def tick(self, t: float, world: World, plan: PlanStep, estimates: dict[str, np.ndarray],
-             result: TickResult, cruising: bool) -> None:
+             result: TickResult, cruising: bool, pos_at_ref: np.ndarray) -> None:
+        """One tick, after the world stepped; pos_at_ref (N, 3) are the positions at the time of the references."""
         ids = world.ids
         pos = world.states[:, POS]
         airborne = pos[:, 2] > AIRBORNE_Z_M
@@ -73,7 +75,7 @@ class Recorder:
         for k, i in enumerate(ids):
             log = self.drones[i]
             if airborne[k]:
-                log.sq_track += float(np.sum((pos[k] - plan.refs_m[i]) ** 2))
+                log.sq_track += float(np.sum((pos_at_ref[k] - plan.refs_m[i]) ** 2))
                 log.n_track += 1
                 tilt = np.rad2deg(np.abs(quat_to_euler(world.states[k, QUAT])[:2]).max())
                 log.max_tilt_deg = max(log.max_tilt_deg, float(tilt))
@@ -124,7 +126,8 @@ def _rms(sq: float, n: int) -> float | None:
 class LocalMission:
     """World, controllers and planner in one process; `run` flies the scenario and returns the report."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, source: str = "<scenario>") -> None:
+        check_formations(scenario, source)
         self.s = scenario
         self.world = World.from_scenario(scenario)
         g, dt = scenario.sim.gravity, scenario.sim.control_dt
@@ -143,9 +146,9 @@ class LocalMission:
         while self._pending_events and self._pending_events[0].at <= t + 1e-9:
             e = self._pending_events.pop(0).join
             vehicle = self.s.vehicle
+            self.planner.join(e.id, np.array(e.start))  # first: it refuses before anything changes
             self.world.add_drone(e.id, vehicle, e.start, hooked=False)
             self.controllers[e.id] = Controller(vehicle, self.s.sim.gravity, self.s.sim.control_dt, self.s.controller)
-            self.planner.join(e.id, np.array(e.start))
             self.rec.drones[e.id] = DroneLog(t, None)
             self.rec.events.append({"t": round(t, 6), "kind": "join", "id": e.id})
 
@@ -183,8 +186,9 @@ class LocalMission:
                 rec.step_ms.append(out.step_ms)
                 rec.fallbacks += out.fallback
                 rec.soft_limit_ticks += out.soft_violation > 1e-6
+            pos_at_ref = world.states[:, POS].copy()
             result = world.step(forces)
-            rec.tick(t, world, plan, estimates, result, cruising=plan.phase == "cruise")
+            rec.tick(t, world, plan, estimates, result, plan.phase == "cruise", pos_at_ref)
             failure = self._check(world)
             if failure:
                 break

@@ -26,14 +26,21 @@ class ScenarioError(ValueError):
     """A scenario that cannot be used; str() is the one-line message for the user."""
 
 
+def _floats(value):
+    """Every float in a value, however deeply nested in tuples."""
+    if isinstance(value, tuple):
+        for v in value:
+            yield from _floats(v)
+    elif isinstance(value, float):
+        yield value
+
+
 def _finite(obj: msgspec.Struct) -> None:
-    """Reject inf/nan in any float field (msgspec bounds already reject nan where a bound is set)."""
+    """Reject inf/nan in any float field, vectors and lists of vectors included."""
     for name in obj.__struct_fields__:
-        value = getattr(obj, name)
-        values = value if isinstance(value, tuple) else (value,)
-        for v in values:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError(f"{name}: must be a finite number (got {v})")
+        for v in _floats(getattr(obj, name)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name}: must be finite numbers (got {v})")
 
 
 class _Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):

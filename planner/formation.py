@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cooplift.scenario import Payload
+from cooplift.scenario import Payload, Scenario, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,18 @@ def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 
         if f.separation_m >= min_separation_m:
             return f
     raise ValueError(f"no formation of {n} drones keeps them {min_separation_m} m apart on these ropes")
+
+
+def check_formations(s: Scenario, source: str) -> None:
+    """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
+    raise ScenarioError naming the field otherwise (so nothing starts)."""
+    payload = s.payload or Payload()
+    sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
+    for n, field in sizes:
+        try:
+            formation(n, payload, s.sim.gravity)
+        except ValueError as exc:
+            raise ScenarioError(f"{source}: payload.rope_length: {exc} (team of {n}, {field})") from None
 
 
 def assign(current_m: np.ndarray, goals_m: np.ndarray) -> np.ndarray:

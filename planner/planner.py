@@ -55,7 +55,7 @@ class PlanStep:
     vels_m_s: dict[str, np.ndarray]  # the references' velocities [m/s; world ENU]
     phase: str
     waypoint: int  # index of the waypoint being approached; len(waypoints) once all are reached
-    events: list[dict] = field(default_factory=list)  # kinds: phase, liftoff, waypoint, hooked, box_landed, landed
+    events: list[dict] = field(default_factory=list)  # phase, liftoff, waypoint, hooked, parked, box_landed, landed
     done: bool = False
     steady: bool = True  # no formation change (join, load take-up or release) is in progress
 
@@ -71,6 +71,7 @@ class Planner:
         self.wp = 0
         self.ids: list[str] = list(drone_starts_m)
         self.pending: set[str] = set()  # joined but not hooked yet
+        self.parked: dict[str, np.ndarray] = {}  # joined too late to take part: held on the ground
         self.formation: Formation | None = None
         self._slot: dict[str, np.ndarray] = {}  # loaded slot offset of each drone (relative to the box reference)
         self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
@@ -82,13 +83,20 @@ class Planner:
         self._box_left_ground = payload is None
         self._released = False
         self._events: list[dict] = []
+        self._queued: list[dict] = []
         self._reform(loaded=set())
 
     # --- team changes ---------------------------------------------------------------------------------------
     def join(self, drone_id: str, pos_m) -> None:
-        """A drone joins (on the ground at pos_m): re-form around the box with one more slot."""
-        if drone_id in self.ids:
+        """A drone joins (on the ground at pos_m): re-form around the box with one more slot. Once the box is
+        being set down the team no longer changes: a late joiner stays parked where it is."""
+        if drone_id in self.ids or drone_id in self.parked:
             raise ValueError(f"drone {drone_id!r} is already in the team")
+        if self.phase in ("setdown", "landing", "done"):
+            self.parked[drone_id] = np.asarray(pos_m, dtype=float)
+            self._queued.append({"kind": "parked", "id": drone_id})  # reported with the next step
+            return
+        formation(len(self.ids) + 1, self.geometry_payload, self.gravity)  # raises before anything changes
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
@@ -144,7 +152,7 @@ class Planner:
     # --- one tick -------------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> PlanStep:
         self._t = obs.t_s
-        self._events = []
+        self._events, self._queued = self._queued, []
         holding = bool(self.pending) or self.moving
         self.box.step(self._box_target(holding), self.dt)
         box_obs, box_speed = self._observed_box(obs)
@@ -158,7 +166,10 @@ class Planner:
         settled = self._settled(obs, box_speed) and not holding and not hooked
         self._advance(obs, box_obs, settled)
         vels = {i: self.box.vel + self._offset_rate(i) for i in self.ids}
-        return PlanStep({i: r.copy() for i, r in self._refs.items()}, vels, self.phase, self.wp, self._events,
+        refs = {i: r.copy() for i, r in self._refs.items()}
+        for i, p in self.parked.items():
+            refs[i], vels[i] = p.copy(), np.zeros(3)
+        return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == "done", not (self.pending or self.moving))
 
     def _box_target(self, holding: bool) -> np.ndarray:

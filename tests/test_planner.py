@@ -97,7 +97,7 @@ def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart():
     plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5)), settle_s=0.5)
     starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
     planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
-    steps = _fly_ideally(planner, joins=[(30.0, "d", (2.0, -1.0, 0.0))])
+    steps = _fly_ideally(planner, joins=[(12.0, "d", (2.0, -1.0, 0.0))])
     events = [e for s in steps for e in s.events]
     assert [e["id"] for e in events if e["kind"] == "hooked"] == ["d"]
     assert steps[-1].done and planner.formation.n == 4
@@ -112,3 +112,31 @@ def test_planner_refuses_a_duplicate_join():
     planner = Planner(Plan(waypoints=((0, 0, 1),)), None, G, 0.1, (0, 0, 0), {"a": np.zeros(3)})
     with pytest.raises(ValueError):
         planner.join("a", (1, 1, 0))
+
+
+def test_a_join_after_setdown_began_is_parked_and_the_landing_completes():
+    plan = Plan(waypoints=((0, 0, 1.5),), settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    pos = {i: p.copy() for i, p in starts.items()}
+    box, events, joined = np.zeros(3), [], False
+    for k in range(4000):
+        if planner.phase == "setdown" and not joined:
+            planner.join("late", (2.0, 2.0, 0.0))
+            pos["late"], joined = np.array([2.0, 2.0, 0.0]), True
+        step = planner.step(Observation(k * 0.1, pos, {i: np.zeros(3) for i in pos}, box, np.zeros(3)))
+        events += step.events
+        pos = {i: r.copy() for i, r in step.refs_m.items()}
+        box = np.r_[planner.box.pos[:2], max(planner.box.pos[2], 0.0)] if planner.phase != "gather" else box
+        if step.done:
+            break
+    assert step.done and ("parked", "late") in [(e["kind"], e.get("id")) for e in events]
+    np.testing.assert_allclose(step.refs_m["late"], [2.0, 2.0, 0.0])
+
+
+def test_a_join_the_ropes_cannot_space_out_is_refused_before_anything_changes():
+    tight = Payload(rope_length=0.05, rope_stiffness=100.0)
+    planner = Planner(Plan(waypoints=((0, 0, 1),)), tight, G, 0.1, (0, 0, 0), {"a": np.zeros(3)})
+    with pytest.raises(ValueError, match="no formation"):
+        planner.join("b", (1, 1, 0))
+    assert planner.ids == ["a"] and not planner.pending

@@ -70,6 +70,9 @@ BAD = [
     ("bool for a number", lambda t: t.replace("duration = 30.0", "duration = true"), "sim.duration"),
     ("infinite number", lambda t: t.replace("mass = 0.032", "mass = inf"), "vehicle.mass"),
     ("nan", lambda t: t.replace("mass = 0.01", "mass = nan"), "payload.mass"),
+    ("nan in a waypoint", lambda t: t.replace("[[0.0, 0.0, 1.5]]", "[[nan, 0.0, 1.5]]"), "plan.waypoints"),
+    ("inf in a start", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [inf, 0.6, 0.0]"),
+     "drones[0].start"),
     ("zero mass", lambda t: t.replace("mass = 0.032", "mass = 0.0"), "vehicle.mass"),
     ("negative rope length", lambda t: t.replace("mass = 0.01", "mass = 0.01\nrope_length = -1.0"),
      "payload.rope_length"),
@@ -128,3 +131,13 @@ def test_bad_arguments_exit_2(capsys):
         main(["run"])
     assert exc.value.code == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_a_team_the_ropes_cannot_space_out_is_refused_up_front(write_toml, capsys, tmp_path, monkeypatch):
+    path = write_toml(BASE.replace("mass = 0.01", "mass = 0.01\nrope_length = 0.1\nrope_stiffness = 100.0"))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "payload.rope_length" in err and "no formation" in err and len(err.strip().splitlines()) == 1
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(path), "--local", "--quiet"]) == 2
+    assert not (tmp_path / "runs").exists()
