@@ -192,7 +192,7 @@ class DaqpBackend:
 class OsqpBackend:
     """Sparse QP in z = (X, U, s), solved by OSQP; matrices built once, q and the dynamics rows updated per tick."""
 
-    def __init__(self, problem: MPCProblem, eps: float = 1e-5, max_iter: int = 20000, slack_unit: float = 1e-3) -> None:
+    def __init__(self, problem: MPCProblem, eps: float = 1e-5, max_iter: int = 20000, slack_unit: float = 1e-2) -> None:
         import osqp  # noqa: PLC0415
 
         self.slack_unit = slack_unit
@@ -236,7 +236,7 @@ class OsqpBackend:
         self._setup_args = (P, np.zeros(nz), Acon, self.l, self.u)
         # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible
         self._setup_kw = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True, verbose=False,
-                              warm_starting=True, adaptive_rho_interval=25)
+                              warm_starting=True, adaptive_rho_interval=25, rho=1.0)
         self.solver.setup(*self._setup_args, **self._setup_kw)
         self._last_x: np.ndarray | None = None
 

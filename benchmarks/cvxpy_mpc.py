@@ -15,7 +15,8 @@ _LIMITED = (ROLL, PITCH, ROLL_RATE, PITCH_RATE)
 
 
 def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf, v_ref):
-    """Problem over X (N+1 states), U, s with data given as constants (rebuild) or Parameters (values set later).
+    """Problem over X (N+1 states), U, s with data given as constants (rebuild) or Parameters (values set later);
+    returns (problem, U, s, [(softened limit constraint, its slack index)]).
 
     The costs are written as quad_form(X, Q) - 2 (Q r) @ X: the form that stays DPP-compliant, so the
     parametrised problem compiles once (REFERENCE.md, the CVXPY recompilation trap). r_k = x_inf + (k dt v, v, 0, 0)."""
@@ -25,6 +26,7 @@ def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf, v_ref):
     s = cp.Variable(4)
     cons = [X[0] == x0, U >= 0, U <= problem.max_force_n, s >= 0]
     cost = SLACK_LINEAR * cp.sum(s) + SLACK_QUADRATIC * cp.sum_squares(s)
+    soft = []  # (softened limit, index of its slack)
     for k in range(N):
         cons.append(X[k + 1] == A @ X[k] + B @ U[k] + c)
         cost += cp.quad_form(U[k], problem.R) - 2 * (problem.R @ u_inf) @ U[k]
@@ -33,11 +35,12 @@ def _mpc(problem: MPCProblem, x0, c, x_inf, u_inf, v_ref):
         ramp = np.zeros((LIN_DIM, 3))
         ramp[0:3], ramp[3:6] = k * problem.model.dt * np.eye(3), np.eye(3)
         cost += cp.quad_form(X[k], W) - 2 * (W @ (x_inf + ramp @ v_ref)) @ X[k]
-        cons += [cp.abs(X[k, ROLL]) <= problem.max_tilt_rad + s[0], cp.abs(X[k, PITCH]) <= problem.max_tilt_rad + s[1]]
-        if k < N:
-            cons += [cp.abs(X[k, ROLL_RATE]) <= problem.max_rate_rad_s + s[2],
-                     cp.abs(X[k, PITCH_RATE]) <= problem.max_rate_rad_s + s[3]]
-    return cp.Problem(cp.Minimize(cost), cons), U, s
+        for j, state in enumerate(_LIMITED):
+            if j >= 2 and k == N:
+                continue  # rate limits on steps 1..N-1
+            limit = problem.max_tilt_rad if j < 2 else problem.max_rate_rad_s
+            soft.append((cp.abs(X[k, state]) <= limit + s[j], j))
+    return cp.Problem(cp.Minimize(cost), cons + [c for c, _ in soft]), U, s, soft
 
 
 class CvxpyMPC:
@@ -52,7 +55,7 @@ class CvxpyMPC:
             self.p_xinf = cp.Parameter(LIN_DIM)
             self.p_uinf = cp.Parameter(N_INPUTS)
             self.p_vref = cp.Parameter(3)
-            self.prob, self.U, self.s = _mpc(problem, self.p_x0, self.p_c, self.p_xinf, self.p_uinf, self.p_vref)
+            self.prob, self.U, self.s, _ = _mpc(problem, self.p_x0, self.p_c, self.p_xinf, self.p_uinf, self.p_vref)
 
     def solve(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
         """(U (N, 4), s (4,), status) for the per-tick data w of agents.mpc."""
@@ -60,7 +63,7 @@ class CvxpyMPC:
         x0, d, x_inf, u_inf, v_ref = w[W_X0], w[W_D], w[W_XINF], w[W_UINF], w[W_VREF]
         c = model.b + model.Bd @ d
         if self.rebuild:
-            prob, U, s = _mpc(self.problem, x0, c, x_inf, u_inf, v_ref)
+            prob, U, s, _ = _mpc(self.problem, x0, c, x_inf, u_inf, v_ref)
         else:
             self.p_x0.value, self.p_c.value, self.p_xinf.value, self.p_uinf.value = x0, c, x_inf, u_inf
             self.p_vref.value = v_ref

@@ -15,7 +15,8 @@ DT = 0.1
 
 
 def fly(target, seconds, start=(0.0, 0.0, 0.0), force_n=None, onset_s=0.0, cfg=None, record_w=False):
-    """Fly one drone with its controller; returns per-tick arrays: t, pos, tilt_deg, estimate, outputs, (ws)."""
+    """Fly one drone with its controller; returns per-tick arrays: t, pos, tilt_deg, estimate, outputs, (ws).
+    target is a fixed position or a function t -> (position, velocity) for a moving reference."""
     world = World(DT, 0.001, G)
     world.add_drone("a", V, start)
     ctl = Controller(V, G, DT, cfg or ControllerConfig())
@@ -23,7 +24,8 @@ def fly(target, seconds, start=(0.0, 0.0, 0.0), force_n=None, onset_s=0.0, cfg=N
     t, pos, tilt, est, outs, ws = [], [], [], [], [], []
     for k in range(round(seconds / DT)):
         now = k * DT
-        out = ctl.step(world.state("a"), target, now)
+        ref, ref_vel = target(now) if callable(target) else (target, None)
+        out = ctl.step(world.state("a"), ref, now, ref_vel_m_s=ref_vel)
         if record_w:
             ws.append(ctl.last_w.copy())
         world.step(out.rotor_forces_n[None, :], (ext if now >= onset_s else np.zeros(3))[None, :])

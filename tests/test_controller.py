@@ -92,12 +92,17 @@ def test_target_equals_cvxpy():
 
 @pytest.fixture(scope="module")
 def closed_loop_qps():
-    """200 QPs from a closed loop: a step from the ground to (1, 1, 1.5), then to (-1, 0, 1), under a sideways
-    force (constraints active on many ticks)."""
-    run = fly((1, 1, 1.5), seconds=10, force_n=(0, 0.2 * V.mass * G, 0), record_w=True)
-    run2 = fly((-1, 0, 1.0), seconds=10, start=(1, 1, 1.5), record_w=True)
-    ctl = run["ctl"]
-    return ctl.problem, run["ws"] + run2["ws"]
+    """380 QPs from closed loops on the nonlinear simulator: a step from the ground to (1, 1, 1.5) under a sideways
+    force and a step to (-1, 0, 1) (hard limits active on many ticks); a sudden push of half the weight (the
+    softened limits in use); a reference moving at 0.3 m/s (v_ref != 0)."""
+    runs = [
+        fly((1, 1, 1.5), seconds=10, force_n=(0, 0.2 * V.mass * G, 0), record_w=True),
+        fly((-1, 0, 1.0), seconds=10, start=(1, 1, 1.5), record_w=True),
+        fly((0, 0, 1.5), seconds=12, start=(0, 0, 1.5), force_n=(0.5 * V.mass * G, 0, -0.3 * V.mass * G), onset_s=2.0,
+            record_w=True),
+        fly(lambda t: ((0.3 * t, 0.0, 1.0), (0.3, 0.0, 0.0)), seconds=6, start=(0, 0, 1.0), record_w=True),
+    ]
+    return runs[0]["ctl"].problem, [w for r in runs for w in r["ws"]]
 
 
 @pytest.fixture(scope="module")
@@ -108,13 +113,20 @@ def reference_solutions(closed_loop_qps):
     return [ref.solve(w) for w in ws]
 
 
-@pytest.mark.parametrize("backend,tol", [(DaqpBackend, 1e-6), (OsqpBackend, 1e-4)], ids=["daqp", "osqp"])
-def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps, reference_solutions):
-    """Tolerance 1e-4 N on u0 (Clarabel at 1e-11 gaps is the truth); DAQP is exact to ~1e-8, OSQP (eps 1e-5 and
-    polishing) to ~1e-5. Every plan respects every constraint within the solver's tolerance tol (DAQP's primal
-    tolerance 1e-6; for OSQP 1e-4: eps 1e-5 bounds the residual eps_abs + eps_rel max(|A z|, |z|) of its scaled
-    problem, which unscaled reaches ~6e-5 rad here, 0.004 deg).
-    The states checked are the solver's own (OSQP's satisfy the dynamics only to that residual)."""
+def test_the_reference_qps_exercise_limits_slack_and_moving_references(closed_loop_qps, reference_solutions):
+    _, ws = closed_loop_qps
+    assert sum(s.max() > 1e-6 for _, s, _ in reference_solutions) >= 20  # softened limits in use
+    assert sum(np.abs(w[W_VREF]).max() > 0 for w in ws) >= 50
+
+
+@pytest.mark.parametrize("backend,tol_u,tol", [(DaqpBackend, 1e-6, 1e-6), (OsqpBackend, 1e-4, 5e-4)],
+                         ids=["daqp", "osqp"])
+def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, reference_solutions):
+    """Clarabel at 1e-11 gaps is the truth. DAQP: the whole plan within 1e-6 N (it is exact to ~1e-9). OSQP (eps
+    1e-5, polishing): u0 within 1e-4 N. Every plan respects every constraint within the solver's tolerance: DAQP's
+    primal tolerance 1e-6; for OSQP 5e-4 rad (0.03 deg): eps 1e-5 bounds the residual eps_abs + eps_rel
+    max(|A z|, |z|) of its scaled problem, where z includes the slack in units of 0.01 rad, so a row's residual grows
+    with the violation it softens (~2e-4 seen here). The states checked are the solver's own."""
     problem, ws = closed_loop_qps
     solver = backend(problem)
     idx, lim, slack_of = problem.constrained_rows()
@@ -122,7 +134,9 @@ def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps
         assert status == "optimal"
         sol: Solution = solver.solve(w)
         assert sol.ok, sol.status
-        np.testing.assert_allclose(sol.u_n[0], u_ref[0], atol=1e-4)
+        if backend is DaqpBackend:
+            np.testing.assert_allclose(sol.u_n, u_ref, atol=tol_u)
+        np.testing.assert_allclose(sol.u_n[0], u_ref[0], atol=tol_u)
         assert sol.u_n.min() >= -tol and sol.u_n.max() <= problem.max_force_n + tol
         x = sol.states.reshape(-1)
         excess = np.abs(x[idx]) - lim - sol.slack[slack_of]
@@ -131,24 +145,38 @@ def test_backend_first_input_equals_cvxpy_clarabel(backend, tol, closed_loop_qps
 
 
 def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps):
-    """The exact penalty: whenever the hard-constrained problem is feasible, the slack stays at zero."""
+    """The exact-penalty theorem, checked: where the hard-limited problem is feasible and the multipliers of each
+    quantity's limits sum to less than the L1 weight, the softened problem has zero slack and the hard solution.
+    (Close to infeasibility the multipliers grow without bound and no finite weight is exact; those QPs are counted,
+    and there the softened problem trades a small violation for a bounded cost.)"""
     import cvxpy as cp
+
+    from agents.mpc import SLACK_LINEAR
 
     problem, ws = closed_loop_qps
     solver = DaqpBackend(problem)
     model = problem.model
-    checked = 0
-    for w in ws[::4]:
-        sol = solver.solve(w)
-        if sol.slack.max() <= 1e-7:
-            continue
+    exact = near_boundary = 0
+    for w in ws[::5]:
         c = model.b + model.Bd @ w[W_D]
-        prob, _, s = cvxpy_mpc._mpc(problem, w[W_X0], c, w[W_XINF], w[W_UINF], w[W_VREF])
+        prob, U, s, soft = cvxpy_mpc._mpc(problem, w[W_X0], c, w[W_XINF], w[W_UINF], w[W_VREF])
         hard = cp.Problem(prob.objective, prob.constraints + [s == 0])
-        hard.solve(solver="CLARABEL")
-        assert hard.status == "infeasible", "slack used although the hard problem was feasible"
-        checked += 1
-    assert checked < len(ws[::4])
+        hard.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        if hard.status != "optimal":
+            continue
+        mu = np.zeros(4)
+        for con, j in soft:
+            mu[j] += float(np.sum(np.abs(con.dual_value)))
+        if mu.max() < 1e-6:
+            continue  # no limit active: nothing to learn here
+        if mu.max() >= 0.9 * SLACK_LINEAR:
+            near_boundary += 1
+            continue
+        sol = solver.solve(w)
+        assert sol.slack.max() <= 1e-7
+        np.testing.assert_allclose(sol.u_n, U.value, atol=1e-6)
+        exact += 1
+    assert exact >= 5, (exact, near_boundary)
 
 
 class _FailingBackend:
