@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -37,6 +38,16 @@ class ControlOutput:
     status: str
     fallback: bool  # the QP failed and the previous plan (or hover) was used
     soft_violation: float  # largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
+
+
+class DroneController(Protocol):
+    """What the mission needs of a drone's controller; implement it to fly your own (see README)."""
+
+    def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
+             ref_vel_m_s=None) -> ControlOutput:
+        """Measured state (13,), reference position (3,) [m; world ENU], time [s], reference velocity (3,)
+        [m/s; world ENU] or None -> ControlOutput."""
+        ...
 
 
 def _vector(name: str, value, size: int) -> np.ndarray:
@@ -140,6 +151,5 @@ class Controller:
         if self._plan is not None and self._plan_age < len(self._plan):
             shifted = np.vstack([self._plan[self._plan_age:], np.repeat(self._plan[-1:], self._plan_age, axis=0)])
             return shifted[0].copy(), shifted, True
-        hover = np.clip(np.nan_to_num(u_inf, nan=0.0), 0.0, fmax) if np.all(np.isfinite(u_inf)) else self._hover
-        hover = np.clip(hover, 0.0, fmax)
-        return hover.copy(), np.repeat(hover[None, :], self.cfg.horizon, axis=0), True
+        hover = np.clip(u_inf if np.all(np.isfinite(u_inf)) else self._hover, 0.0, fmax)
+        return hover, np.repeat(hover[None, :], self.cfg.horizon, axis=0), True

@@ -136,6 +136,18 @@ def free_response_map(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
     return Gamma, M
 
 
+def condensed_cost(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(H (4N, 4N), F (4N, W_DIM)): the cost in the inputs U alone is 0.5 U' H U + (F w)' U + const."""
+    N = problem.horizon
+    Gamma, M = free_response_map(problem)
+    Qbar = problem.stage_weights()
+    Rbar = np.kron(np.eye(N), problem.R)
+    H = Gamma.T @ Qbar @ Gamma + Rbar
+    F = Gamma.T @ Qbar @ (M - reference_map(problem))  # deviation of the free response from the reference
+    F[:, W_UINF] -= Rbar @ np.tile(np.eye(N_INPUTS), (N, 1))
+    return 0.5 * (H + H.T), F
+
+
 class DaqpBackend:
     """Condensed QP in z = (U, s), solved by DAQP; H and A built once, f and bounds updated per tick."""
 
@@ -143,19 +155,14 @@ class DaqpBackend:
         import daqp  # noqa: PLC0415  (optional at import time of this module)
 
         self.problem = problem
-        N, m = problem.horizon, N_INPUTS
-        nu = N * m
+        nu = problem.horizon * N_INPUTS
         Gamma, M = free_response_map(problem)
-        Qbar = problem.stage_weights()
-        Rbar = np.kron(np.eye(N), problem.R)
-        Mdev = M - reference_map(problem)  # deviation of the free response from the reference
-        H = np.zeros((nu + N_SLACK, nu + N_SLACK))
-        H[:nu, :nu] = Gamma.T @ Qbar @ Gamma + Rbar
-        H[nu:, nu:] = SLACK_QUADRATIC * np.eye(N_SLACK)
-        self.H = 0.5 * (H + H.T)
+        Hu, Fu = condensed_cost(problem)
+        self.H = np.zeros((nu + N_SLACK, nu + N_SLACK))
+        self.H[:nu, :nu] = Hu
+        self.H[nu:, nu:] = SLACK_QUADRATIC * np.eye(N_SLACK)
         self.F = np.zeros((nu + N_SLACK, W_DIM))  # f = F w
-        self.F[:nu] = Gamma.T @ Qbar @ Mdev
-        self.F[:nu, W_UINF] -= Rbar @ np.tile(np.eye(N_INPUTS), (N, 1))
+        self.F[:nu] = Fu
         self.F[nu:, -1] = 0.5 * SLACK_LINEAR
         idx, lim, slack = problem.constrained_rows()
         G = Gamma[idx]
@@ -266,12 +273,34 @@ class OsqpBackend:
                         f"osqp:{status}", int(res.info.iter), dt_ms)
 
 
+class LqrBackend:
+    """The same cost without the inequality constraints: U = -H^-1 F w, one mat-vec per tick, then clipped to the
+    rotor limits. With the Riccati terminal cost this is exactly the infinite-horizon LQR (plus the target and the
+    reference feed-forward): the baseline that shows what the tilt and rate limits cost and buy."""
+
+    def __init__(self, problem: MPCProblem) -> None:
+        self.problem = problem
+        H, F = condensed_cost(problem)
+        self.K = -np.linalg.solve(H, F)  # (4N, W_DIM)
+        self.Gamma, self.M = free_response_map(problem)
+
+    def solve(self, w: np.ndarray) -> Solution:
+        t0 = time.perf_counter()
+        u = np.clip(self.K @ w, 0.0, self.problem.max_force_n)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        states = (self.Gamma @ u + self.M @ w).reshape(-1, LIN_DIM)
+        ok = bool(np.all(np.isfinite(u)))
+        return Solution(u.reshape(-1, N_INPUTS), states, np.zeros(N_SLACK), ok, "lqr", 0, dt_ms)
+
+
+BACKENDS = {"daqp": DaqpBackend, "osqp": OsqpBackend, "lqr": LqrBackend}
+
+
 def make_backend(name: str, problem: MPCProblem) -> Backend:
-    if name == "daqp":
-        return DaqpBackend(problem)
-    if name == "osqp":
-        return OsqpBackend(problem)
-    raise ValueError(f"unknown MPC backend {name!r} (daqp or osqp)")
+    try:
+        return BACKENDS[name](problem)
+    except KeyError:
+        raise ValueError(f"unknown MPC backend {name!r} ({', '.join(BACKENDS)})") from None
 
 
 def pack_w(x0: np.ndarray, d: np.ndarray, x_inf: np.ndarray, u_inf: np.ndarray,

@@ -44,7 +44,7 @@ class CvxpyBackend:
 def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
     """Fly one drone from the ground to (1, 1, 1.5), then at half time to (-1, 0, 1), timing every step."""
     vehicle = Vehicle()
-    backend = {"cooplift": "daqp", "cooplift_osqp": "osqp"}.get(variant, "daqp")
+    backend = {"cooplift": "daqp", "cooplift_osqp": "osqp", "cooplift_lqr": "lqr"}.get(variant, "daqp")
     ctl = Controller(vehicle, G, DT, ControllerConfig(horizon=horizon, backend=backend))
     if variant.startswith("cvxpy"):
         ctl.backend = CvxpyBackend(ctl.problem, rebuild=variant == "cvxpy_rebuild")
@@ -82,7 +82,7 @@ def controller_rss_mb(horizon: int) -> float:
 
 
 def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=(10, 20)) -> dict:
-    variants = variants or ("cooplift", "cooplift_osqp", "cvxpy_param", "cvxpy_rebuild")
+    variants = variants or ("cooplift", "cooplift_osqp", "cooplift_lqr", "cvxpy_param", "cvxpy_rebuild")
     rows = []
     for horizon in horizons:
         group = [closed_loop(v, horizon, ticks) for v in variants]

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.controller import Controller
+from agents.controller import Controller, DroneController
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT, VEL, quat_to_euler
 from planner.formation import check_formations
@@ -126,12 +126,15 @@ def _rms(sq: float, n: int) -> float | None:
 class LocalMission:
     """World, controllers and planner in one process; `run` flies the scenario and returns the report."""
 
-    def __init__(self, scenario: Scenario, source: str = "<scenario>") -> None:
+    def __init__(self, scenario: Scenario, source: str = "<scenario>",
+                 controller_factory: Callable[..., DroneController] = Controller) -> None:
+        """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller."""
         check_formations(scenario, source)
         self.s = scenario
+        self.make_controller = controller_factory
         self.world = World.from_scenario(scenario)
         g, dt = scenario.sim.gravity, scenario.sim.control_dt
-        self.controllers = {d.id: Controller(d.vehicle(scenario.vehicle), g, dt, scenario.controller)
+        self.controllers = {d.id: controller_factory(d.vehicle(scenario.vehicle), g, dt, scenario.controller)
                             for d in scenario.drones}
         box_start = scenario.payload.start if scenario.payload else _centre(scenario)
         self.planner = Planner(scenario.plan, scenario.payload, g, dt, box_start,
@@ -148,7 +151,8 @@ class LocalMission:
             vehicle = self.s.vehicle
             self.planner.join(e.id, np.array(e.start))  # first: it refuses before anything changes
             self.world.add_drone(e.id, vehicle, e.start, hooked=False)
-            self.controllers[e.id] = Controller(vehicle, self.s.sim.gravity, self.s.sim.control_dt, self.s.controller)
+            self.controllers[e.id] = self.make_controller(vehicle, self.s.sim.gravity, self.s.sim.control_dt,
+                                                          self.s.controller)
             self.rec.drones[e.id] = DroneLog(t, None)
             self.rec.events.append({"t": round(t, 6), "kind": "join", "id": e.id})
 
@@ -178,6 +182,7 @@ class LocalMission:
                 failure = None if ok else "the plan ended before every waypoint was reached"
                 break
             forces, estimates = np.empty((len(world.ids), 4)), {}
+            pos_at_ref = world.states[:, POS].copy()  # where the drones were when given these references
             for k, i in enumerate(world.ids):
                 out = self.controllers[i].step(world.states[k], plan.refs_m[i], t, ref_vel_m_s=plan.vels_m_s[i])
                 forces[k] = out.rotor_forces_n
@@ -186,7 +191,6 @@ class LocalMission:
                 rec.step_ms.append(out.step_ms)
                 rec.fallbacks += out.fallback
                 rec.soft_limit_ticks += out.soft_violation > 1e-6
-            pos_at_ref = world.states[:, POS].copy()
             result = world.step(forces)
             rec.tick(t, world, plan, estimates, result, plan.phase == "cruise", pos_at_ref)
             failure = self._check(world)
@@ -262,5 +266,6 @@ def _centre(s: Scenario) -> tuple[float, float, float]:
     return float(c[0]), float(c[1]), 0.0
 
 
-def run_local(scenario: Scenario, on_tick=None) -> dict:
-    return LocalMission(scenario).run(on_tick)
+def run_local(scenario: Scenario, on_tick=None,
+              controller_factory: Callable[..., DroneController] = Controller) -> dict:
+    return LocalMission(scenario, controller_factory=controller_factory).run(on_tick)

@@ -91,7 +91,7 @@ class Payload(_Config):
 
 class ControllerConfig(_Config):
     horizon: Annotated[int, msgspec.Meta(ge=2, le=200)] = 25  # steps of control_dt
-    backend: Annotated[str, msgspec.Meta(pattern=r"^(daqp|osqp)$")] = "daqp"
+    backend: Annotated[str, msgspec.Meta(pattern=r"^(daqp|osqp|lqr)$")] = "daqp"  # lqr: limits ignored (baseline)
     discretization: Annotated[str, msgspec.Meta(pattern=r"^(zoh|euler)$")] = "zoh"
     max_tilt_deg: Positive = 15.0  # |roll|, |pitch| limit
     max_rate_deg_s: Positive = 10.0  # |roll rate|, |pitch rate| limit (paper's 10 deg/s)

@@ -35,3 +35,17 @@ def test_constant_sideways_force_leaves_no_steady_offset():
     assert err[run["t"] >= 10.0].max() <= 0.01
     np.testing.assert_allclose(run["est"][-1], force, atol=1e-3 * np.linalg.norm(force))
     assert run["ctl"].fallbacks == 0
+
+
+def test_the_limits_are_real_the_unconstrained_baseline_breaks_them():
+    """The same step with the lqr backend (same cost, no limits) tilts past 15 deg and spins far past 10 deg/s;
+    the MPC stays within both (to the soft-limit tolerance)."""
+    rates = {}
+    for backend in ("daqp", "lqr"):
+        run = fly(TARGET, seconds=6, cfg=ControllerConfig(backend=backend))
+        rates[backend] = max(np.rad2deg(np.abs(o.predicted_states[0][9:11]).max()) for o in run["outs"])
+        if backend == "lqr":
+            assert run["tilt_deg"].max() > 16.0
+        else:
+            assert run["tilt_deg"].max() <= 15.0 + 1.0
+    assert rates["daqp"] <= 10.0 + 0.5 and rates["lqr"] > 50.0

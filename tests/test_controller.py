@@ -226,7 +226,7 @@ def test_time_must_not_go_backwards():
         ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 0.5)
 
 
-@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+@pytest.mark.parametrize("backend", ["daqp", "osqp", "lqr"])
 def test_controller_output_is_complete_for_every_backend(backend):
     """Conformance of every backend through the Controller: shapes, finiteness, diagnostics."""
     ctl = Controller(V, G, DT, ControllerConfig(backend=backend, horizon=12))
@@ -242,3 +242,23 @@ def test_predicted_plan_respects_the_limits_in_a_step():
     lim_t, lim_r = np.deg2rad(15), np.deg2rad(10)
     assert np.abs(out.predicted_states[1:, [ROLL, PITCH]]).max() <= lim_t + 1e-6
     assert np.abs(out.predicted_states[1:-1, [ROLL_RATE, PITCH_RATE]]).max() <= lim_r + 1e-6
+
+
+def test_lqr_backend_is_the_infinite_horizon_lqr_law():
+    """Unconstrained, with the Riccati terminal cost, the condensed problem's first input is u_inf - K (x0 - x_inf)
+    with K the infinite-horizon LQR gain: an independent check of the condensed cost."""
+    from scipy.linalg import solve_discrete_are
+
+    from agents.mpc import LqrBackend, pack_w
+
+    ctl = Controller(V, G, DT)
+    A, B, Q, R = ctl.model.A, ctl.model.B, ctl.problem.Q, ctl.problem.R
+    P = solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    lqr = LqrBackend(ctl.problem)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x0 = np.r_[rng.normal(0, 0.05, 3) + (0, 0, 1), rng.normal(0, 0.02, 9)]
+        x_inf, u_inf = ctl.target.solve(np.array([0, 0, 1.0]), 0.0, np.zeros(3))
+        sol = lqr.solve(pack_w(x0, np.zeros(3), x_inf, u_inf))
+        np.testing.assert_allclose(sol.u_n[0], u_inf - K @ (x0 - x_inf), atol=1e-9)

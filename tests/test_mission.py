@@ -166,3 +166,23 @@ def test_the_readme_example_scenario_flies(tmp_path):
     report = run_local(load_scenario(path))
     assert report["ok"], report["failure"]
     assert report["waypoints_reached"] == 2 and ("hooked", "c") in [(e["kind"], e.get("id")) for e in report["events"]]
+
+
+def test_a_controller_of_your_own_flies_the_mission():
+    """Any DroneController plugs in through controller_factory; here a wrapper that counts its steps."""
+    from agents.controller import Controller
+
+    steps = {}
+
+    class Counting:
+        def __init__(self, vehicle, gravity, dt, cfg):
+            self.inner, self.n = Controller(vehicle, gravity, dt, cfg), 0
+            steps[id(self)] = self
+
+        def step(self, state, ref_pos_m, t_s, ref_yaw_rad=0.0, ref_vel_m_s=None):
+            self.n += 1
+            return self.inner.step(state, ref_pos_m, t_s, ref_yaw_rad, ref_vel_m_s)
+
+    report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Counting)
+    assert report["ok"] and len(steps) == 3
+    assert all(c.n == round(report["sim_time_s"] / 0.1) for c in steps.values())
