@@ -9,7 +9,7 @@ from pathlib import Path
 
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 ROLES = ("sim", "planner", "agent", "bridge", "view")
 
@@ -76,6 +76,8 @@ def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, qui
     report = fly_local(scenario, realtime=realtime, quiet=quiet)
     write_report(report, path)
     print_summary(report, path)
+    if str(report["failure"]).startswith("interrupted"):
+        return EXIT_INTERRUPTED
     return EXIT_OK if report["ok"] else EXIT_FAILED
 
 
@@ -133,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("cooplift: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except Exception as exc:  # a bug must still reach the user as one line (the traceback on request)
         if os.environ.get("COOPLIFT_TRACEBACK"):
             raise

@@ -167,10 +167,19 @@ class LocalMission:
             self.rec.events.append({"t": round(t, 6), **ev})
 
     def run(self, on_tick: Callable[[LocalMission, float], None] | None = None) -> dict:
-        s, world, rec = self.s, self.world, self.rec
+        """Fly until done, failed, timed out or interrupted; returns the report."""
+        world = self.world
         wall0 = time.perf_counter()
+        n_ticks = round(self.s.sim.duration / self.s.sim.control_dt)
+        try:
+            ok, failure = self._fly(n_ticks, on_tick)
+        except KeyboardInterrupt:  # Ctrl-C: stop, and still report what was measured
+            ok, failure = False, f"interrupted at t = {world.t_s:.1f} s"
+        return self._report(ok, failure, time.perf_counter() - wall0)
+
+    def _fly(self, n_ticks: int, on_tick) -> tuple[bool, str | None]:
+        s, world, rec = self.s, self.world, self.rec
         failure, ok = None, False
-        n_ticks = round(s.sim.duration / s.sim.control_dt)
         for _ in range(n_ticks):
             t = world.t_s
             self._apply_events(t)
@@ -204,7 +213,7 @@ class LocalMission:
                        f"(phase {self.phase})" if self.waypoint < len(s.plan.waypoints)
                        else f"timeout: the mission did not finish {self.phase} within sim.duration = "
                             f"{s.sim.duration:g} s")
-        return self._report(ok and failure is None, failure, time.perf_counter() - wall0)
+        return ok and failure is None, failure
 
     def _check(self, world: World) -> str | None:
         if not np.all(np.isfinite(world.states)) or not np.all(np.isfinite(world.box)):

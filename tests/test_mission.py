@@ -186,3 +186,13 @@ def test_a_controller_of_your_own_flies_the_mission():
     report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Counting)
     assert report["ok"] and len(steps) == 3
     assert all(c.n == round(report["sim_time_s"] / 0.1) for c in steps.values())
+
+
+def test_ctrl_c_stops_the_run_and_still_reports():
+    def interrupt(mission, t):
+        if t >= 5.0:
+            raise KeyboardInterrupt
+
+    report = run_local(load_scenario(SCENARIOS / "paper-three.toml"), on_tick=interrupt)
+    assert report["ok"] is False and report["failure"] == "interrupted at t = 5.0 s"
+    assert report["sim_time_s"] == pytest.approx(5.0) and _no_nan(report)
