@@ -69,12 +69,17 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool) -> int:
-    from cooplift.launch import fly_local, print_summary, run_folder, write_report
+    from cooplift.launch import fly_local, output_problem, point_latest, print_summary, run_folder, write_report
 
+    for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
+        problem = path and output_problem(Path(path), kind)
+        if problem:
+            return _bad(f"{flag}: {problem}")
     folder = run_folder(out)
     path = Path(report_path) if report_path else folder / "report.json"
     report = fly_local(scenario, realtime=realtime, quiet=quiet)
     write_report(report, path)
+    point_latest(folder)
     print_summary(report, path)
     if str(report["failure"]).startswith("interrupted"):
         return EXIT_INTERRUPTED
@@ -109,6 +114,11 @@ def _bad(message: str) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from cooplift.launch import output_problem
+
+    problem = args.json_path and output_problem(Path(args.json_path), "file")
+    if problem:
+        return _bad(f"--json: {problem}")
     if args.name == "sim":
         from benchmarks.sim import run
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from datetime import datetime
@@ -17,8 +18,24 @@ from cooplift.mission import LocalMission
 from cooplift.scenario import Scenario
 
 
+def output_problem(path: Path, kind: str) -> str | None:
+    """Why a run could not write `path` (a 'dir' or a 'file'), checked before anything starts; None if it can."""
+    if kind == "dir" and path.exists() and not path.is_dir():
+        return f"{path} exists and is not a folder"
+    if kind == "file" and path.is_dir():
+        return f"{path} is a folder"
+    folder = path if kind == "dir" else path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)  # the place for the output, made now or refused now
+    except OSError as exc:
+        return f"cannot create {folder}: {exc.strerror or exc}"
+    if not os.access(folder, os.W_OK):
+        return f"cannot write in {folder}"
+    return None
+
+
 def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
-    """The folder a run writes into: --out, or runs/<timestamp> with runs/latest pointing at it."""
+    """The folder a run writes into: --out, or a new runs/<timestamp>."""
     if out:
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
@@ -31,12 +48,18 @@ def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
         n += 1
         folder = root / f"{stamp}-{n}"
     folder.mkdir()
+    return folder
+
+
+def point_latest(folder: Path, root: Path = Path("runs")) -> None:
+    """runs/latest -> folder, once the run's report is written (a file or folder the user named latest stays)."""
+    if folder.parent.resolve() != root.resolve():
+        return
     latest = root / "latest"
     if latest.is_symlink():
         latest.unlink()
-    if not latest.exists():  # a real file or folder of the user's named latest is left alone
+    if not latest.exists():
         latest.symlink_to(folder.name)
-    return folder
 
 
 def _finite_json(value):
@@ -51,8 +74,11 @@ def _finite_json(value):
 
 
 def write_report(report: dict, path: Path) -> None:
+    """Write the report whole or not at all (a temporary file renamed into place)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_finite_json(report), indent=2, allow_nan=False) + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_finite_json(report), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
 
 
 def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False) -> dict:

@@ -79,8 +79,11 @@ class Recorder:
                 log.n_track += 1
                 tilt = np.rad2deg(np.abs(quat_to_euler(world.states[k, QUAT])[:2]).max())
                 log.max_tilt_deg = max(log.max_tilt_deg, float(tilt))
-                start = (log.hooked_at_s if log.hooked_at_s is not None else log.joined_at_s or 0.0) + 2.0
-                if t >= start:
+                if world.payload is not None:  # judged from 2 s after hooking (CONTRACT.md)
+                    start = None if log.hooked_at_s is None else log.hooked_at_s + 2.0
+                else:  # no rope: the estimate should read zero from 2 s after the drone starts
+                    start = (log.joined_at_s or 0.0) + 2.0
+                if start is not None and t >= start:
                     log.sq_dist += float(np.sum((estimates[i] - result.rope_force_mean_n[k]) ** 2))
                     log.n_dist += 1
                     log.tension_sum_n += float(tension[k])

@@ -180,24 +180,30 @@ class Scenario(_Config):
         seen: set[str] = set()
         for i, d in enumerate(self.drones):
             if d.id in seen:
-                raise ValueError(f"drones: duplicate id {d.id!r} (entry {i})")
+                raise ValueError(f"drones[{i}].id: duplicate id {d.id!r}")
             seen.add(d.id)
         last = 0.0
         for i, e in enumerate(self.events):
             if e.join.id in seen:
-                raise ValueError(f"events: event {i} joins {e.join.id!r}, an id already in the team")
+                raise ValueError(f"events[{i}].join.id: {e.join.id!r} is already in the team")
             seen.add(e.join.id)
             if e.at < last:
-                raise ValueError(f"events: event {i} at {e.at} s is earlier than the one before (keep time order)")
+                raise ValueError(f"events[{i}].at: {e.at} s is earlier than the event before (keep time order)")
             if e.at >= self.sim.duration:
-                raise ValueError(f"events: event {i} at {e.at} s is not before sim.duration = {self.sim.duration} s")
+                raise ValueError(f"events[{i}].at: {e.at} s is not before sim.duration = {self.sim.duration} s")
             last = e.at
         margin = self.thrust_margin
         if margin < LIFT_MARGIN:
             raise ValueError(
-                f"drones: the team's total thrust is {margin:.2f}x the weight of drones plus payload; "
+                f"drones: the team's total thrust is {margin:.3f}x the weight of drones plus payload; "
                 f"needs >= {LIFT_MARGIN}x"
             )
+        if self.payload is not None:
+            for i, d in enumerate(self.drones):
+                gap = math.dist(d.start, self.payload.start)
+                if gap > self.payload.rope_length:
+                    raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from the payload, beyond "
+                                     f"rope_length = {self.payload.rope_length:g} m (its rope would be taut at t = 0)")
 
     def vehicles(self) -> dict[str, Vehicle]:
         """Each initial drone's resolved vehicle, by id."""
@@ -215,7 +221,7 @@ class Scenario(_Config):
 _AT = re.compile(r"^(?P<reason>.*) - at `\$(?P<path>[^`]*)`$", re.DOTALL)
 _UNKNOWN = re.compile(r"^Object contains unknown field `(?P<key>[^`]*)`$")
 _MISSING = re.compile(r"^Object missing required field `(?P<key>[^`]*)`$")
-_FIELD_REASON = re.compile(r"^(?P<key>[A-Za-z_]\w*): (?P<reason>.*)$", re.DOTALL)
+_FIELD_REASON = re.compile(r"^(?P<key>[A-Za-z_][\w\[\].]*): (?P<reason>.*)$", re.DOTALL)
 
 
 def _one_line(message: str) -> tuple[str, str]:

@@ -50,6 +50,19 @@ def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 
     raise ValueError(f"no formation of {n} drones keeps them {min_separation_m} m apart on these ropes")
 
 
+SLACK_M = 0.05  # a slack slot leaves the rope this much shorter than its unstretched length
+
+
+def slack_offset(offset: np.ndarray, rope_length_m: float, slack_m: float = SLACK_M) -> np.ndarray:
+    """The slot with the rope just slack (slack_m short of its unstretched length): same radius, lower, so the
+    slack ring keeps the loaded ring's spacing; straight in along the rope if the ring is wider than the rope."""
+    reach = rope_length_m - slack_m
+    r = float(np.linalg.norm(offset[:2]))
+    if r < reach:
+        return np.array([offset[0], offset[1], np.sqrt(reach**2 - r**2)])
+    return offset / np.linalg.norm(offset) * reach
+
+
 def check_formations(s: Scenario, source: str) -> None:
     """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
     raise ScenarioError naming the field otherwise (so nothing starts)."""
@@ -57,9 +70,12 @@ def check_formations(s: Scenario, source: str) -> None:
     sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
     for n, field in sizes:
         try:
-            formation(n, payload, s.sim.gravity)
+            f = formation(n, payload, s.sim.gravity)
         except ValueError as exc:
             raise ScenarioError(f"{source}: payload.rope_length: {exc} (team of {n}, {field})") from None
+        if n > 1 and f.radius_m >= payload.rope_length - SLACK_M:
+            raise ScenarioError(f"{source}: payload.rope_length: ropes of {payload.rope_length:g} m cannot hang slack "
+                                f"below a ring of {n} drones {f.separation_m:.2f} m apart (team of {n}, {field})")
 
 
 def assign(current_m: np.ndarray, goals_m: np.ndarray) -> np.ndarray:
@@ -97,12 +113,17 @@ class Shaper:
         dv_norm = np.linalg.norm(dv)
         if dv_norm > self.accel * dt:
             dv *= self.accel * dt / dv_norm
-        self.vel = self.vel + dv
-        step = self.vel * dt
+        step = (self.vel + dv) * dt
         if np.linalg.norm(step) > dist:  # never overshoot the target
             step = to
+        self.vel = step / dt  # the velocity is the motion: the feed-forward never disagrees with the position
         self.pos = self.pos + step
         return self.pos.copy()
+
+    def stopping_point(self) -> np.ndarray:
+        """Where the point comes to rest braking at the acceleration limit from now."""
+        speed = float(np.linalg.norm(self.vel))
+        return self.pos + self.vel * speed / (2 * self.accel)
 
     @property
     def at_rest(self) -> bool:

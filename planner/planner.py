@@ -11,9 +11,11 @@ A waypoint is reached when the box reference is there, the box is within toleran
 for settle_s. Loads change slowly on purpose: each drone's observer sees its rope only as an unknown force, and a
 force that ramps over seconds is one it can follow.
 
-A join re-forms the team: N+1 slots, minimum-squared-travel assignment, synchronised straight-line moves (the
-others to their new loaded slots, the joiner to a slack slot), the box held still; the joiner hooks at its slot,
-then takes its share over LOAD_S, and the cruise resumes once the team has settled.
+A join re-forms the team in two steps while the box reference is brought to rest: N+1 slots are assigned by
+minimum squared travel; the carrying drones hold where they are while the joiner flies to the slack version of its
+slot and hooks there (rope slack, so nothing jerks); then every drone moves to its N+1 loaded slot in one
+synchronised straight-line move over LOAD_S, the joiner taking up its share as the others give theirs, and the
+cruise resumes once the team has settled.
 """
 
 from __future__ import annotations
@@ -23,11 +25,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cooplift.scenario import Payload, Plan
-from planner.formation import Formation, Shaper, assign, formation, smoothstep
+from planner.formation import SLACK_M, Formation, Shaper, assign, formation, slack_offset, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
-SLACK_M = 0.05  # a slack slot leaves the rope this much shorter than its unstretched length
 SETTLE_RADIUS_M = 0.03  # every drone this close to its reference ...
 SETTLE_BOX_SPEED_M_S = 0.03  # ... and the box this slow: the team is settled
 HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot
@@ -82,6 +83,8 @@ class Planner:
         self._z_corr = 0.0
         self._box_left_ground = payload is None
         self._released = False
+        self._await_settle = False  # after a team change: hold the box until the team has settled
+        self._hold_at: np.ndarray | None = None  # where the box reference is brought to rest while holding
         self._events: list[dict] = []
         self._queued: list[dict] = []
         self._reform(loaded=set())
@@ -100,8 +103,9 @@ class Planner:
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
-        loaded = set(self.ids) - self.pending if self.phase not in ("gather", "landing", "done") else set()
-        self._reform(loaded)
+        self._assign_slots()
+        now = self._current_offsets()
+        self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
 
     def leave(self, drone_id: str) -> None:
         """A drone leaves: re-form around the box with the others."""
@@ -111,18 +115,21 @@ class Planner:
         if self.ids:
             self._reform(set(self.ids) - self.pending if self.phase not in ("gather", "landing", "done") else set())
 
-    def _reform(self, loaded: set[str]) -> None:
-        """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
+    def _assign_slots(self) -> None:
+        """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
         self.formation = formation(len(self.ids), self.geometry_payload, self.gravity)
         goals = self.formation.offsets()
         now = self._current_offsets()
         slot = assign(np.array([now[i] for i in self.ids]), goals)
         self._slot = {i: goals[slot[k]] for k, i in enumerate(self.ids)}
+
+    def _reform(self, loaded: set[str]) -> None:
+        """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
+        self._assign_slots()
         self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids})
 
     def _slack(self, offset: np.ndarray) -> np.ndarray:
-        """The slot in the same direction with the rope just slack."""
-        return offset / np.linalg.norm(offset) * (self.geometry_payload.rope_length - SLACK_M)
+        return slack_offset(offset, self.geometry_payload.rope_length, SLACK_M)
 
     def _current_offsets(self) -> dict[str, np.ndarray]:
         lift = np.array([0.0, 0.0, self._z_corr])
@@ -153,8 +160,12 @@ class Planner:
     def step(self, obs: Observation) -> PlanStep:
         self._t = obs.t_s
         self._events, self._queued = self._queued, []
-        holding = bool(self.pending) or self.moving
-        self.box.step(self._box_target(holding), self.dt)
+        holding = bool(self.pending) or self.moving or self._await_settle
+        if holding and self._hold_at is None:
+            self._hold_at = self.box.stopping_point()  # brake smoothly, along the way it was going
+        elif not holding:
+            self._hold_at = None
+        self.box.step(self._box_target(), self.dt)
         box_obs, box_speed = self._observed_box(obs)
         if self.phase == "cruise" and not holding and self.box.at_rest and self.payload is not None:
             err = self.box.pos[2] - box_obs[2]
@@ -162,9 +173,11 @@ class Planner:
                                          HEIGHT_LIMIT_M))
         lift = np.array([0.0, 0.0, self._z_corr])
         self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
-        hooked = self._hook(obs)
-        settled = self._settled(obs, box_speed) and not holding and not hooked
-        self._advance(obs, box_obs, settled)
+        hooked = self._hook(obs, box_obs)
+        settled = self._settled(obs, box_speed)
+        if self._await_settle and settled and not self.moving:
+            self._await_settle = False
+        self._advance(obs, box_obs, settled and not holding and not hooked)
         vels = {i: self.box.vel + self._offset_rate(i) for i in self.ids}
         refs = {i: r.copy() for i, r in self._refs.items()}
         for i, p in self.parked.items():
@@ -172,9 +185,11 @@ class Planner:
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == "done", not (self.pending or self.moving))
 
-    def _box_target(self, holding: bool) -> np.ndarray:
-        if holding or self.phase in ("gather", "landing", "done") or self._released:
-            return self.box.pos  # hold still (the shaper brakes smoothly if it was moving)
+    def _box_target(self) -> np.ndarray:
+        if self._hold_at is not None:
+            return self._hold_at
+        if self.phase in ("gather", "landing", "done") or self._released:
+            return self.box.pos
         if self.phase in ("liftoff", "cruise"):
             return self.waypoints[self.wp]
         last = self.waypoints[-1]
@@ -188,16 +203,23 @@ class Planner:
         speed = float(np.mean([np.linalg.norm(obs.drone_vel_m_s[i]) for i in self.ids]))
         return centre, speed
 
-    def _hook(self, obs: Observation) -> bool:
-        """Hook pending joiners that have reached their slot, then let them take their share slowly."""
+    def _hook(self, obs: Observation, box_obs: np.ndarray) -> bool:
+        """Hook pending joiners that wait at their slack slot with the rope slack; then the whole team moves to
+        its loaded slots over LOAD_S (to slack ones while gathering), and the box waits until it has settled."""
         if self.moving:
             return False
-        ready = [i for i in sorted(self.pending) if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < HOOK_RADIUS_M]
+        reach = self.geometry_payload.rope_length
+        ready = [i for i in sorted(self.pending)
+                 if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < HOOK_RADIUS_M
+                 and (self.payload is None or np.linalg.norm(obs.drone_pos_m[i] - box_obs) <= reach)]
         for i in ready:
             self.pending.discard(i)
             self._events.append({"kind": "hooked", "id": i})
-        if ready and self.phase not in ("gather", "landing", "done"):
-            self._move_to({i: self._slot[i] for i in ready}, min_s=LOAD_S)
+        if ready and not self.pending:
+            gathering = self.phase == "gather"
+            self._move_to({i: self._slack(self._slot[i]) if gathering else self._slot[i] for i in self.ids},
+                          min_s=LOAD_S)
+            self._await_settle = True
         return bool(ready)
 
     def _settled(self, obs: Observation, box_speed: float) -> bool:

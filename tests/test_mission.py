@@ -196,3 +196,14 @@ def test_ctrl_c_stops_the_run_and_still_reports():
     report = run_local(load_scenario(SCENARIOS / "paper-three.toml"), on_tick=interrupt)
     assert report["ok"] is False and report["failure"] == "interrupted at t = 5.0 s"
     assert report["sim_time_s"] == pytest.approx(5.0) and _no_nan(report)
+
+
+@pytest.mark.parametrize("flag,target", [("--out", "afile"), ("--report", "adir")])
+def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    assert main(["run", str(SCENARIOS / "paper.toml"), "--local", "--quiet", flag, str(tmp_path / target)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0]
+    assert not (tmp_path / "runs").exists()

@@ -79,7 +79,9 @@ BAD = [
     ("zero time step", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.0"), "sim.physics_dt"),
     ("control_dt not a multiple", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.003"), "sim.control_dt"),
     ("malformed id", lambda t: t.replace('id = "d1"', 'id = "D 1!"'), "drones[0].id"),
-    ("duplicate id", lambda t: t.replace('id = "d2"', 'id = "d1"'), "drones"),
+    ("duplicate id", lambda t: t.replace('id = "d2"', 'id = "d1"'), "drones[1].id"),
+    ("drone out of rope's reach", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [3.0, 0.6, 0.0]"),
+     "drones[0].start"),
     ("short vector", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [0.0, 0.6]"), "drones[0].start"),
     ("underground start", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [0.0, 0.6, -1.0]"),
      "drones[0].start"),
@@ -87,9 +89,9 @@ BAD = [
     ("no plan", lambda t: t.replace("[plan]\nwaypoints = [[0.0, 0.0, 1.5]]", ""), "plan"),
     ("empty waypoints", lambda t: t.replace("waypoints = [[0.0, 0.0, 1.5]]", "waypoints = []"), "plan.waypoints"),
     ("join id taken", lambda t: t + '[[events]]\nat = 5.0\njoin = { id = "d2", start = [1.0, 1.0, 0.0] }\n',
-     "events"),
+     "events[0].join.id"),
     ("event after the end", lambda t: t + '[[events]]\nat = 50.0\njoin = { id = "d9", start = [1.0, 1.0, 0.0] }\n',
-     "events"),
+     "events[0].at"),
     ("bad controller backend", lambda t: t + '[controller]\nbackend = "magic"\n', "controller.backend"),
     ("invalid TOML", lambda t: t + "\n[sim\n", "invalid TOML"),
 ]
@@ -134,7 +136,9 @@ def test_bad_arguments_exit_2(capsys):
 
 
 def test_a_team_the_ropes_cannot_space_out_is_refused_up_front(write_toml, capsys, tmp_path, monkeypatch):
-    path = write_toml(BASE.replace("mass = 0.01", "mass = 0.01\nrope_length = 0.1\nrope_stiffness = 100.0"))
+    text = BASE.replace("mass = 0.01", "mass = 0.01\nrope_length = 0.2\nrope_stiffness = 100.0")
+    text = text.replace("[0.0, 0.6, 0.0]", "[0.17, 0.0, 0.0]").replace("[-0.35, 0.0, 0.0]", "[-0.17, 0.0, 0.0]")
+    path = write_toml(text)
     assert main(["check", str(path)]) == 2
     err = capsys.readouterr().err
     assert "payload.rope_length" in err and "no formation" in err and len(err.strip().splitlines()) == 1
