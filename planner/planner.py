@@ -103,6 +103,9 @@ class Planner:
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
+        if self.phase == "gather" or (self.phase == "liftoff" and not self._box_left_ground):
+            self._reform(loaded=set())  # the box is on the ground: all re-form at slack slots, synchronised
+            return
         self._assign_slots()
         now = self._current_offsets()
         self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
@@ -215,10 +218,8 @@ class Planner:
         for i in ready:
             self.pending.discard(i)
             self._events.append({"kind": "hooked", "id": i})
-        if ready and not self.pending:
-            gathering = self.phase == "gather"
-            self._move_to({i: self._slack(self._slot[i]) if gathering else self._slot[i] for i in self.ids},
-                          min_s=LOAD_S)
+        if ready and not self.pending and self.phase != "gather":  # while gathering all are at slack slots already
+            self._move_to({i: self._slot[i] for i in self.ids}, min_s=LOAD_S)
             self._await_settle = True
         return bool(ready)
 

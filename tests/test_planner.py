@@ -93,11 +93,12 @@ def test_phases_run_in_order_and_references_never_jump():
         assert np.linalg.norm(r[:2] - [1, 0]) >= 0.6 - 1e-9  # ... clear of the box
 
 
-def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart():
+@pytest.mark.parametrize("join_s", [0.0, 3.0, 6.0, 12.0, 20.0, 26.0])  # gather, liftoff (ground, rising), cruise
+def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart(join_s):
     plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5)), settle_s=0.5)
     starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
     planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
-    steps = _fly_ideally(planner, joins=[(12.0, "d", (2.0, -1.0, 0.0))])
+    steps = _fly_ideally(planner, joins=[(join_s, "d", (2.0, -1.0, 0.0))])
     events = [e for s in steps for e in s.events]
     assert [e["id"] for e in events if e["kind"] == "hooked"] == ["d"]
     assert steps[-1].done and planner.formation.n == 4
