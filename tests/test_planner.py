@@ -141,3 +141,24 @@ def test_a_join_the_ropes_cannot_space_out_is_refused_before_anything_changes():
     with pytest.raises(ValueError, match="no formation"):
         planner.join("b", (1, 1, 0))
     assert planner.ids == ["a"] and not planner.pending
+
+
+def test_a_drone_leaving_mid_cruise_re_forms_the_rest_smoothly():
+    plan = Plan(waypoints=((0, 0, 1.5), (3, 0, 1.5)), settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0]),
+              "d": np.array([0, -0.4, 0])}
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    pos, box, prev = {i: p.copy() for i, p in starts.items()}, np.zeros(3), None
+    for k in range(3000):
+        if planner.phase == "cruise" and "d" in planner.ids:
+            planner.leave("d")
+            pos.pop("d")
+        step = planner.step(Observation(k * 0.1, pos, {i: np.zeros(3) for i in pos}, box, np.zeros(3)))
+        if prev is not None:
+            for i in step.refs_m:
+                assert np.linalg.norm(step.refs_m[i] - prev[i]) <= plan.speed * 0.1 + 1e-9
+        prev, pos = step.refs_m, {i: r.copy() for i, r in step.refs_m.items()}
+        box = np.r_[planner.box.pos[:2], max(planner.box.pos[2], 0.0)] if planner.phase != "gather" else box
+        if step.done:
+            break
+    assert step.done and planner.formation.n == 3 and set(step.refs_m) == {"a", "b", "c"}
