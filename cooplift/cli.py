@@ -116,6 +116,8 @@ def _bad(message: str) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from cooplift.launch import output_problem
 
+    if args.name == "swarm":
+        return _bad("benchmark 'swarm' is not built yet (it needs the distributed runtime)")
     problem = args.json_path and output_problem(Path(args.json_path), "file")
     if problem:
         return _bad(f"--json: {problem}")
@@ -124,12 +126,10 @@ def _bench(args: argparse.Namespace) -> int:
 
         run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
         return EXIT_OK
-    if args.name == "mpc":
-        from benchmarks.mpc import run
+    from benchmarks.mpc import run
 
-        run(args.json_path, ticks=30 if args.quick else 300)
-        return EXIT_OK
-    return _bad(f"benchmark {args.name!r} is not built yet (it needs the distributed runtime)")
+    run(args.json_path, ticks=30 if args.quick else 300)
+    return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -207,3 +207,13 @@ def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag in err[0]
     assert not (tmp_path / "runs").exists()
+
+
+def test_run_flies_the_mission_once(tmp_path, monkeypatch):
+    from cooplift import mission
+
+    calls = []
+    real = mission.LocalMission.run
+    monkeypatch.setattr(mission.LocalMission, "run", lambda self, cb=None: calls.append(1) or real(self, cb))
+    assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", str(tmp_path)]) == 0
+    assert calls == [1]
