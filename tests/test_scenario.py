@@ -6,6 +6,8 @@ import subprocess
 import sys
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cooplift.cli import main
 from cooplift.scenario import ScenarioError, load_scenario, parse_scenario
@@ -145,3 +147,58 @@ def test_a_team_the_ropes_cannot_space_out_is_refused_up_front(write_toml, capsy
     monkeypatch.chdir(tmp_path)
     assert main(["run", str(path), "--local", "--quiet"]) == 2
     assert not (tmp_path / "runs").exists()
+
+
+_KEYS = {
+    "sim": ["control_dt", "physics_dt", "duration", "seed", "gravity"],
+    "vehicle": ["mass", "inertia", "arm", "kappa", "max_rotor_force"],
+    "payload": ["mass", "start", "rope_length", "rope_stiffness", "rope_damping"],
+    "controller": ["horizon", "backend", "discretization", "max_tilt_deg", "q_pos", "r_force", "observer_poles"],
+    "plan": ["waypoints", "tolerance", "land", "speed", "settle_s"],
+}
+_VALUES = st.one_of(
+    st.integers(-3, 300), st.floats(allow_nan=True, allow_infinity=True), st.booleans(),
+    st.text(max_size=5), st.lists(st.floats(-3, 3), max_size=4),
+    st.lists(st.lists(st.floats(-3, 3), min_size=3, max_size=3), max_size=3),
+)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return {"nan": "nan", "inf": "inf", "-inf": "-inf"}.get(repr(v), repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\\\", "").replace('"', "").replace("\\n", "") + '"'
+    return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(sorted(_KEYS)), st.data(), _VALUES)
+def test_any_single_bad_value_gives_one_clean_error_or_a_valid_scenario(table, data, value):
+    """Fuzzing one field at a time: the loader either accepts the file or raises ScenarioError with one line
+    naming the table; it never lets another exception through."""
+    key = data.draw(st.sampled_from(_KEYS[table]))
+    text = BASE + ("\n[controller]\n" if table == "controller" else "")
+    header = f"[{table}]\n"
+    line = f"{key} = {_toml_value(value)}\n"
+    lines = [ln for ln in text.split("\n") if not (ln.startswith(f"{key} =") and _in_table(text, ln, table))]
+    text = "\n".join(lines).replace(header, header + line, 1)
+    try:
+        parse_scenario(text, "fuzz.toml")
+    except ScenarioError as exc:
+        message = str(exc)
+        assert "\n" not in message and message.startswith("fuzz.toml: ")
+
+
+def _in_table(text: str, line: str, table: str) -> bool:
+    """Whether this key line sits in [table] (the base has one line per key per table)."""
+    current = None
+    for ln in text.split("\n"):
+        if ln.startswith("["):
+            current = ln.strip("[]")
+        if ln == line:
+            return current == table
+    return False
