@@ -41,6 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rrd", help="rerun recording path")
     run.add_argument("--out", help="run folder (default runs/<timestamp>)")
     run.add_argument("--quiet", action="store_true", help="no progress display")
+    run.add_argument("--trace", action="store_true", help="also save per-tick time series to OUT/trace.npz")
 
     for role in ROLES:
         sub.add_parser(role, help=f"the {role} role alone (distributed runtime: not built yet)")
@@ -68,7 +69,8 @@ def _check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool) -> int:
+def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool,
+         trace: bool = False) -> int:
     from cooplift.launch import fly_local, output_problem, point_latest, print_summary, run_folder, write_report
 
     for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
@@ -77,7 +79,7 @@ def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, qui
             return _bad(f"{flag}: {problem}")
     folder = run_folder(out)
     path = Path(report_path) if report_path else folder / "report.json"
-    report = fly_local(scenario, realtime=realtime, quiet=quiet)
+    report = fly_local(scenario, realtime=realtime, quiet=quiet, trace_path=folder / "trace.npz" if trace else None)
     write_report(report, path)
     point_latest(folder)
     print_summary(report, path)
@@ -101,7 +103,8 @@ def _run(args: argparse.Namespace) -> int:
         return _bad("run: the distributed runtime is not built yet; use --local")
     if args.rrd:
         return _bad("--rrd: rerun recordings are not built yet")
-    return _fly(scenario, args.out, args.report, realtime=args.clock == "realtime", quiet=args.quiet)
+    return _fly(scenario, args.out, args.report, realtime=args.clock == "realtime", quiet=args.quiet,
+                trace=args.trace)
 
 
 def _role(args: argparse.Namespace) -> int:

@@ -81,9 +81,11 @@ def write_report(report: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False) -> dict:
-    """Fly the scenario in one process with a progress display; returns the report."""
-    mission = LocalMission(scenario)
+def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
+              trace_path: Path | None = None) -> dict:
+    """Fly the scenario in one process with a progress display; returns the report (and saves the per-tick
+    trace to trace_path if given)."""
+    mission = LocalMission(scenario, trace=trace_path is not None)
     n_wp = len(scenario.plan.waypoints)
     console = Console(file=sys.stderr)
     wall0 = time.perf_counter()
@@ -103,6 +105,8 @@ def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False) -
 
         report = mission.run(on_tick)
         progress.update(task, completed=report["sim_time_s"], status="done" if report["ok"] else "failed")
+    if trace_path is not None:
+        mission.trace.save(trace_path)
     report["clock"] = "realtime" if realtime else "lockstep"
     return report
 

@@ -126,12 +126,40 @@ def _rms(sq: float, n: int) -> float | None:
     return float(np.sqrt(sq / n)) if n else None
 
 
+class Trace:
+    """Per-tick time series of a run (opt-in), saved as one .npz: for each body its times and states, and for each
+    drone its reference, rotor forces, rope force (mean over the tick) and force estimate."""
+
+    def __init__(self) -> None:
+        self.series: dict[str, list] = {}
+
+    def add(self, key: str, value) -> None:
+        self.series.setdefault(key, []).append(np.array(value, dtype=float))
+
+    def tick(self, t_after: float, world: World, plan: PlanStep, outputs: dict, result: TickResult) -> None:
+        if world.payload is not None:
+            self.add("box/t_s", t_after)
+            self.add("box/state", world.box)
+        for k, i in enumerate(world.ids):
+            self.add(f"{i}/t_s", t_after)
+            self.add(f"{i}/state", world.states[k])
+            self.add(f"{i}/ref_m", plan.refs_m[i])
+            self.add(f"{i}/rotor_forces_n", outputs[i].rotor_forces_n)
+            self.add(f"{i}/rope_force_n", result.rope_force_mean_n[k])
+            self.add(f"{i}/force_estimate_n", outputs[i].force_estimate_n)
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **{k: np.stack(v) for k, v in self.series.items()})
+
+
 class LocalMission:
     """World, controllers and planner in one process; `run` flies the scenario and returns the report."""
 
     def __init__(self, scenario: Scenario, source: str = "<scenario>",
-                 controller_factory: Callable[..., DroneController] = Controller) -> None:
-        """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller."""
+                 controller_factory: Callable[..., DroneController] = Controller, trace: bool = False) -> None:
+        """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller;
+        trace keeps per-tick time series in self.trace (see Trace)."""
+        self.trace = Trace() if trace else None
         check_formations(scenario, source)
         self.s = scenario
         self.make_controller = controller_factory
@@ -193,18 +221,21 @@ class LocalMission:
                 ok = len(rec.waypoint_errors) == len(s.plan.waypoints)
                 failure = None if ok else "the plan ended before every waypoint was reached"
                 break
-            forces, estimates = np.empty((len(world.ids), 4)), {}
+            forces, estimates, outputs = np.empty((len(world.ids), 4)), {}, {}
             pos_at_ref = world.states[:, POS].copy()  # where the drones were when given these references
             for k, i in enumerate(world.ids):
                 out = self.controllers[i].step(world.states[k], plan.refs_m[i], t, ref_vel_m_s=plan.vels_m_s[i])
                 forces[k] = out.rotor_forces_n
                 estimates[i] = out.force_estimate_n
+                outputs[i] = out
                 rec.solve_ms.append(out.solve_ms)
                 rec.step_ms.append(out.step_ms)
                 rec.fallbacks += out.fallback
                 rec.soft_limit_ticks += out.soft_violation > 1e-6
             result = world.step(forces)
             rec.tick(t, world, plan, estimates, result, plan.phase == "cruise", pos_at_ref)
+            if self.trace is not None:
+                self.trace.tick(world.t_s, world, plan, outputs, result)
             failure = self._check(world)
             if failure:
                 break

@@ -217,3 +217,15 @@ def test_run_flies_the_mission_once(tmp_path, monkeypatch):
     monkeypatch.setattr(mission.LocalMission, "run", lambda self, cb=None: calls.append(1) or real(self, cb))
     assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", str(tmp_path)]) == 0
     assert calls == [1]
+
+
+def test_trace_holds_the_time_series_the_report_summarises(tmp_path):
+    assert main(["run", str(SCENARIOS / "paper.toml"), "--local", "--quiet", "--trace", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    trace = np.load(tmp_path / "trace.npz")
+    assert trace["d1/state"].shape == (round(report["sim_time_s"] / 0.1), 13)
+    assert trace["d4/t_s"][0] == pytest.approx(25.1)  # the joiner's series starts when it joined
+    for body in ("box", "d1", "d4"):
+        np.testing.assert_array_equal(trace[f"{body}/state"][-1], report["final_state"][body])
+    tension = np.linalg.norm(trace["d1/rope_force_n"], axis=1)
+    assert tension.max() > 0.02 and np.all(np.isfinite(trace["d1/force_estimate_n"]))
