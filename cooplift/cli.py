@@ -41,7 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rrd", help="rerun recording path")
     run.add_argument("--out", help="run folder (default runs/<timestamp>)")
     run.add_argument("--quiet", action="store_true", help="no progress display")
-    run.add_argument("--trace", action="store_true", help="also save per-tick time series to OUT/trace.npz")
+    run.add_argument("--trace", action="store_true",
+                     help="also save per-tick time series to OUT/trace.npz and a plot to OUT/summary.png")
 
     for role in ROLES:
         sub.add_parser(role, help=f"the {role} role alone (distributed runtime: not built yet)")
@@ -94,7 +95,7 @@ def _demo(args: argparse.Namespace) -> int:
         return _bad("--viewer: the rerun viewer is not built yet; use --viewer none")
     print(summary(scenario))
     print("Flying in one process (the distributed runtime over Zenoh is not built yet).")
-    return _fly(scenario, args.out, None, realtime=False, quiet=False)
+    return _fly(scenario, args.out, None, realtime=False, quiet=False, trace=True)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -10,6 +10,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -83,8 +84,8 @@ def write_report(report: dict, path: Path) -> None:
 
 def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
               trace_path: Path | None = None) -> dict:
-    """Fly the scenario in one process with a progress display; returns the report (and saves the per-tick
-    trace to trace_path if given)."""
+    """Fly the scenario in one process with a progress display; returns the report. With trace_path, also saves
+    the per-tick trace there and summary.png beside it."""
     mission = LocalMission(scenario, trace=trace_path is not None)
     n_wp = len(scenario.plan.waypoints)
     console = Console(file=sys.stderr)
@@ -106,7 +107,11 @@ def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
         report = mission.run(on_tick)
         progress.update(task, completed=report["sim_time_s"], status="done" if report["ok"] else "failed")
     if trace_path is not None:
-        mission.trace.save(trace_path)
+        from cooplift.summary import plot_summary
+
+        arrays = mission.trace.arrays()
+        np.savez_compressed(trace_path, **arrays)
+        plot_summary(arrays, report, trace_path.with_name("summary.png"), scenario.plan.waypoints)
     report["clock"] = "realtime" if realtime else "lockstep"
     return report
 

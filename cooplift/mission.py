@@ -148,8 +148,8 @@ class Trace:
             self.add(f"{i}/rope_force_n", result.rope_force_mean_n[k])
             self.add(f"{i}/force_estimate_n", outputs[i].force_estimate_n)
 
-    def save(self, path) -> None:
-        np.savez_compressed(path, **{k: np.stack(v) for k, v in self.series.items()})
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.stack(v) for k, v in self.series.items()}
 
 
 class LocalMission:

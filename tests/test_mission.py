@@ -151,6 +151,7 @@ def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     assert main(["demo"]) == 0
     latest = tmp_path / "runs" / "latest"
     assert latest.is_symlink() and (latest / "report.json").is_file()
+    assert (latest / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (latest / "trace.npz").is_file()
     report = json.loads((latest / "report.json").read_text())
     assert report["ok"] and report["scenario"] == "paper-lift"
     out = capsys.readouterr().out
