@@ -84,6 +84,8 @@ def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, qui
     write_report(report, path)
     point_latest(folder)
     print_summary(report, path)
+    if trace:
+        print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
     if str(report["failure"]).startswith("interrupted"):
         return EXIT_INTERRUPTED
     return EXIT_OK if report["ok"] else EXIT_FAILED
