@@ -72,20 +72,42 @@ def _check(args: argparse.Namespace) -> int:
 
 def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool,
          trace: bool = False) -> int:
-    from cooplift.launch import fly_local, output_problem, point_latest, print_summary, run_folder, write_report
+    from cooplift.launch import (
+        fly_local,
+        make_folder,
+        new_run_folder,
+        output_problem,
+        point_latest,
+        print_summary,
+        save_trace,
+        write_report,
+    )
 
     for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
         problem = path and output_problem(Path(path), kind)
         if problem:
             return _bad(f"{flag}: {problem}")
-    folder = run_folder(out)
+    needs_folder = trace or not report_path  # a lone --report needs no run folder
+    folders = [Path(report_path).parent] if report_path else []
+    if out and needs_folder:
+        folders.append(Path(out))
+    for f in folders:
+        problem = make_folder(f)
+        if problem:
+            return _bad(problem)
+    folder = (Path(out) if out else new_run_folder()) if needs_folder else None
     path = Path(report_path) if report_path else folder / "report.json"
-    report = fly_local(scenario, realtime=realtime, quiet=quiet, trace_path=folder / "trace.npz" if trace else None)
-    write_report(report, path)
-    point_latest(folder)
+    report, mission = fly_local(scenario, realtime=realtime, quiet=quiet, trace=trace)
+    write_report(report, path)  # first: whatever follows, the measured report is kept
+    if folder is not None and not out:
+        point_latest(folder)
     print_summary(report, path)
     if trace:
-        print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
+        try:
+            save_trace(mission, report, folder)
+            print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
+        except (OSError, ValueError, KeyboardInterrupt) as exc:
+            print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
     if str(report["failure"]).startswith("interrupted"):
         return EXIT_INTERRUPTED
     return EXIT_OK if report["ok"] else EXIT_FAILED
@@ -120,11 +142,12 @@ def _bad(message: str) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from cooplift.launch import output_problem
+    from cooplift.launch import make_folder, output_problem
 
     if args.name == "swarm":
         return _bad("benchmark 'swarm' is not built yet (it needs the distributed runtime)")
-    problem = args.json_path and output_problem(Path(args.json_path), "file")
+    problem = args.json_path and (output_problem(Path(args.json_path), "file")
+                                  or make_folder(Path(args.json_path).parent))
     if problem:
         return _bad(f"--json: {problem}")
     if args.name == "sim":

@@ -20,27 +20,32 @@ from cooplift.scenario import Scenario
 
 
 def output_problem(path: Path, kind: str) -> str | None:
-    """Why a run could not write `path` (a 'dir' or a 'file'), checked before anything starts; None if it can."""
+    """Why a run could not write `path` (a 'dir' or a 'file'); None if it can. Creates nothing."""
+    if kind == "dir" and path.is_symlink():
+        return f"{path} is a symbolic link (name a real folder)"
     if kind == "dir" and path.exists() and not path.is_dir():
         return f"{path} exists and is not a folder"
     if kind == "file" and path.is_dir():
         return f"{path} is a folder"
-    folder = path if kind == "dir" else path.parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)  # the place for the output, made now or refused now
-    except OSError as exc:
-        return f"cannot create {folder}: {exc.strerror or exc}"
-    if not os.access(folder, os.W_OK):
-        return f"cannot write in {folder}"
+    probe = path if kind == "dir" else path.parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK):
+        return f"cannot write under {probe}"
     return None
 
 
-def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
-    """The folder a run writes into: --out, or a new runs/<timestamp>."""
-    if out:
-        folder = Path(out)
-        folder.mkdir(parents=True, exist_ok=True)
-        return folder
+def make_folder(path: Path) -> str | None:
+    """Create an output folder now (before the run); the reason if that fails."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create {path}: {exc.strerror or exc}"
+    return None
+
+
+def new_run_folder(root: Path = Path("runs")) -> Path:
+    """A new runs/<timestamp> folder."""
     root.mkdir(parents=True, exist_ok=True)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     folder = root / stamp
@@ -54,8 +59,6 @@ def run_folder(out: str | None, root: Path = Path("runs")) -> Path:
 
 def point_latest(folder: Path, root: Path = Path("runs")) -> None:
     """runs/latest -> folder, once the run's report is written (a file or folder the user named latest stays)."""
-    if folder.parent.resolve() != root.resolve():
-        return
     latest = root / "latest"
     if latest.is_symlink():
         latest.unlink()
@@ -82,11 +85,20 @@ def write_report(report: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def save_trace(mission: LocalMission, report: dict, folder: Path) -> None:
+    """trace.npz and summary.png of a traced run, into folder."""
+    from cooplift.summary import plot_summary
+
+    arrays = mission.trace.arrays()
+    np.savez_compressed(folder / "trace.npz", **arrays)
+    plot_summary(arrays, report, folder / "summary.png", mission.s.plan.waypoints)
+
+
 def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
-              trace_path: Path | None = None) -> dict:
-    """Fly the scenario in one process with a progress display; returns the report. With trace_path, also saves
-    the per-tick trace there and summary.png beside it."""
-    mission = LocalMission(scenario, trace=trace_path is not None)
+              trace: bool = False) -> tuple[dict, LocalMission]:
+    """Fly the scenario in one process with a progress display; returns the report and the mission (whose
+    trace is kept when asked)."""
+    mission = LocalMission(scenario, trace=trace)
     n_wp = len(scenario.plan.waypoints)
     console = Console(file=sys.stderr)
     wall0 = time.perf_counter()
@@ -106,14 +118,8 @@ def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
 
         report = mission.run(on_tick)
         progress.update(task, completed=report["sim_time_s"], status="done" if report["ok"] else "failed")
-    if trace_path is not None:
-        from cooplift.summary import plot_summary
-
-        arrays = mission.trace.arrays()
-        np.savez_compressed(trace_path, **arrays)
-        plot_summary(arrays, report, trace_path.with_name("summary.png"), scenario.plan.waypoints)
     report["clock"] = "realtime" if realtime else "lockstep"
-    return report
+    return report, mission
 
 
 def _num(v, fmt: str = ".3f") -> str:

@@ -112,6 +112,14 @@ class ControllerConfig(_Config):
             raise ValueError("observer_poles: poles must be distinct")
 
 
+RESERVED_IDS = ("box",)  # names the report and the trace use for other bodies
+
+
+def _check_id(drone_id: str) -> None:
+    if drone_id in RESERVED_IDS:
+        raise ValueError(f"id: {drone_id!r} is reserved (the payload's name in reports and traces)")
+
+
 class DroneSpec(_Config):
     id: DroneId
     start: Vec3  # m, world ENU; z = 0 on the ground
@@ -124,6 +132,7 @@ class DroneSpec(_Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _check_id(self.id)
         if self.start[2] < 0:
             raise ValueError("start: z must be >= 0 (the ground is z = 0)")
 
@@ -155,6 +164,7 @@ class JoinEvent(_Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _check_id(self.id)
         if self.start[2] < 0:
             raise ValueError("start: z must be >= 0 (the ground is z = 0)")
 

@@ -108,7 +108,7 @@ class Shaper:
         if dist < 1e-4 and np.linalg.norm(self.vel) < self.accel * dt:
             self.pos, self.vel = np.asarray(target_m, dtype=float).copy(), np.zeros(3)
             return self.pos.copy()
-        v_des = to / max(dist, 1e-12) * min(self.speed, np.sqrt(2 * self.accel * max(dist - 1e-4, 0.0)))
+        v_des = to / max(dist, 1e-12) * min(self.speed, self._braking_speed(dist, dt))
         dv = v_des - self.vel
         dv_norm = np.linalg.norm(dv)
         if dv_norm > self.accel * dt:
@@ -120,10 +120,21 @@ class Shaper:
         self.pos = self.pos + step
         return self.pos.copy()
 
-    def stopping_point(self) -> np.ndarray:
-        """Where the point comes to rest braking at the acceleration limit from now."""
+    def _braking_speed(self, dist: float, dt: float) -> float:
+        """The fastest speed for this step from which braking by accel*dt per step still stops within dist
+        (discrete: n steps of speeds n, n-1, ..., 1 times accel*dt cover accel*dt^2 n (n+1) / 2)."""
+        a_dt = self.accel * dt
+        return a_dt * (np.sqrt(0.25 + 2.0 * dist / (a_dt * dt)) - 0.5)
+
+    def stopping_point(self, dt: float) -> np.ndarray:
+        """Where the point comes to rest if it brakes by accel*dt per step of dt from now."""
         speed = float(np.linalg.norm(self.vel))
-        return self.pos + self.vel * speed / (2 * self.accel)
+        if speed == 0.0:
+            return self.pos.copy()
+        a_dt = self.accel * dt
+        m = np.floor(speed / a_dt)
+        travel = m * speed * dt - a_dt * dt * m * (m + 1) / 2  # speeds speed - a_dt, speed - 2 a_dt, ... > 0
+        return self.pos + self.vel / speed * travel
 
     @property
     def at_rest(self) -> bool:

@@ -111,12 +111,15 @@ class Planner:
         self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
 
     def leave(self, drone_id: str) -> None:
-        """A drone leaves: re-form around the box with the others."""
+        """A drone leaves: the others re-form around the box, taking up its share over LOAD_S while the box is
+        held, and the plan resumes once they have settled."""
         self.ids.remove(drone_id)
         self.pending.discard(drone_id)
         self._refs.pop(drone_id, None)
         if self.ids:
-            self._reform(set(self.ids) - self.pending if self.phase not in ("gather", "landing", "done") else set())
+            carrying = self.phase not in ("gather", "landing", "done") and self._box_left_ground
+            self._reform(set(self.ids) - self.pending if carrying else set(), min_s=LOAD_S)
+            self._await_settle = True
 
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
@@ -126,10 +129,10 @@ class Planner:
         slot = assign(np.array([now[i] for i in self.ids]), goals)
         self._slot = {i: goals[slot[k]] for k, i in enumerate(self.ids)}
 
-    def _reform(self, loaded: set[str]) -> None:
+    def _reform(self, loaded: set[str], min_s: float = 1.0) -> None:
         """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
         self._assign_slots()
-        self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids})
+        self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids}, min_s)
 
     def _slack(self, offset: np.ndarray) -> np.ndarray:
         return slack_offset(offset, self.geometry_payload.rope_length, SLACK_M)
@@ -165,7 +168,7 @@ class Planner:
         self._events, self._queued = self._queued, []
         holding = bool(self.pending) or self.moving or self._await_settle
         if holding and self._hold_at is None:
-            self._hold_at = self.box.stopping_point()  # brake smoothly, along the way it was going
+            self._hold_at = self.box.stopping_point(self.dt)  # brake smoothly, along the way it was going
         elif not holding:
             self._hold_at = None
         self.box.step(self._box_target(), self.dt)
@@ -219,6 +222,7 @@ class Planner:
             self.pending.discard(i)
             self._events.append({"kind": "hooked", "id": i})
         if ready and not self.pending and self.phase != "gather":  # while gathering all are at slack slots already
+            self._assign_slots()  # from where the drones are now, so the synchronised paths do not cross
             self._move_to({i: self._slot[i] for i in self.ids}, min_s=LOAD_S)
             self._await_settle = True
         return bool(ready)

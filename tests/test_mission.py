@@ -230,3 +230,17 @@ def test_trace_holds_the_time_series_the_report_summarises(tmp_path):
         np.testing.assert_array_equal(trace[f"{body}/state"][-1], report["final_state"][body])
     tension = np.linalg.norm(trace["d1/rope_force_n"], axis=1)
     assert tension.max() > 0.02 and np.all(np.isfinite(trace["d1/force_estimate_n"]))
+
+
+def test_a_lone_report_path_makes_no_run_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--report", "r/report.json"]) == 0
+    assert (tmp_path / "r" / "report.json").is_file() and not (tmp_path / "runs").exists()
+
+
+def test_out_must_not_be_a_symlink(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to("real")
+    assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", "link"]) == 2
+    assert "symbolic link" in capsys.readouterr().err and not any((tmp_path / "real").iterdir())

@@ -81,6 +81,7 @@ BAD = [
     ("zero time step", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.0"), "sim.physics_dt"),
     ("control_dt not a multiple", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.003"), "sim.control_dt"),
     ("malformed id", lambda t: t.replace('id = "d1"', 'id = "D 1!"'), "drones[0].id"),
+    ("reserved id", lambda t: t.replace('id = "d1"', 'id = "box"'), "drones[0].id"),
     ("duplicate id", lambda t: t.replace('id = "d2"', 'id = "d1"'), "drones[1].id"),
     ("drone out of rope's reach", lambda t: t.replace("start = [0.0, 0.6, 0.0]", "start = [3.0, 0.6, 0.0]"),
      "drones[0].start"),
@@ -179,7 +180,7 @@ def _toml_value(v) -> str:
 @given(st.sampled_from(sorted(_KEYS)), st.data(), _VALUES)
 def test_any_single_bad_value_gives_one_clean_error_or_a_valid_scenario(table, data, value):
     """Fuzzing one field at a time: the loader either accepts the file or raises ScenarioError with one line
-    naming the table; it never lets another exception through."""
+    naming the file; it never lets another exception through."""
     key = data.draw(st.sampled_from(_KEYS[table]))
     text = BASE + ("\n[controller]\n" if table == "controller" else "")
     header = f"[{table}]\n"
