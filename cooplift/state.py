@@ -28,20 +28,6 @@ N_INPUTS = 4  # rotor forces F1..F4 [N], rotors at body (l,l), (l,-l), (-l,-l), 
 N_DIST = 3  # disturbance force [N; world ENU]
 
 
-class DroneState:
-    """Thin named view over a (13,) drone state array (no copy)."""
-
-    __slots__ = ("x",)
-
-    def __init__(self, x: np.ndarray) -> None:
-        self.x = x
-
-    pos_m = property(lambda self: self.x[POS])
-    vel_m_s = property(lambda self: self.x[VEL])
-    quat = property(lambda self: self.x[QUAT])
-    rate_rad_s = property(lambda self: self.x[RATE])
-
-
 def drone_at_rest(pos_m) -> np.ndarray:
     """(13,) state of a level drone at rest at pos_m [m; world ENU]."""
     x = np.zeros(DRONE_DIM)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cooplift.scenario import Payload, Scenario, Vehicle
-from cooplift.state import BOX_DIM, DRONE_DIM, POS, drone_at_rest
+from cooplift.state import BOX_DIM, DRONE_DIM, drone_at_rest
 from simhost.physics import step_system
 
 
@@ -132,10 +132,6 @@ class World:
     def state(self, drone_id: str) -> np.ndarray:
         """(13,) copy of a drone's state."""
         return self.states[self.index(drone_id)].copy()
-
-    def positions_m(self) -> np.ndarray:
-        """(N, 3) drone positions [m; world ENU]."""
-        return self.states[:, POS].copy()
 
     def hover_forces_n(self) -> np.ndarray:
         """(N, 4) rotor forces that balance each drone's own weight."""
