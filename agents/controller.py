@@ -88,13 +88,8 @@ class Controller:
         self._t_s = -np.inf
         self.last_w: np.ndarray | None = None
         self.ticks = 0
-        self.fallbacks = 0
-        self.soft_active_ticks = 0
-
-    def reset(self) -> None:
-        """Forget the estimate and plans (e.g. after the drone was re-spawned)."""
-        self.observer.z = None
-        self._last, self._plan, self._plan_age, self._t_s = None, None, 0, -np.inf
+        self.fallbacks = 0  # ticks on which the QP failed
+        self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
 
     def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
              ref_vel_m_s=None) -> ControlOutput:

@@ -34,7 +34,6 @@ class SteadyStateTarget:
         kkt = np.block([[H, E.T], [E, np.zeros((E.shape[0], E.shape[0]))]])
         rhs = np.vstack([np.zeros((nz, N_TARGET_IN)), S])
         self.map = np.linalg.solve(kkt, rhs)[:nz]  # (16, 8): w -> (x_inf, u_inf)
-        self.E, self.S = E, S
 
     def solve(self, p_ref_m: np.ndarray, yaw_ref_rad: float, force_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x_inf (12,), u_inf (4,)) holding the drone at p_ref [m; ENU] under the force estimate [N; ENU]."""

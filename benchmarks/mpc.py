@@ -62,7 +62,8 @@ def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
     s = np.array(step_ms[1:])  # the first tick sets the solver up
     return {"variant": variant, "horizon": horizon, "ticks": ticks, "p50_ms": float(np.median(s)),
             "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max()),
-            "solver_p50_ms": float(np.median(solve_ms[1:])), "fallbacks": ctl.fallbacks}
+            "solver_p50_ms": float(np.median(solve_ms[1:])), "fallbacks": ctl.fallbacks,
+            "soft_limit_ticks": ctl.soft_active_ticks}
 
 
 _RSS_PROBE = """

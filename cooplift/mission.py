@@ -173,8 +173,15 @@ class LocalMission:
         self.rec = Recorder(drones={d.id: DroneLog(None, 0.0 if scenario.payload else None)
                                     for d in scenario.drones})
         self._pending_events = list(scenario.events)
-        self.phase = self.planner.phase
-        self.waypoint = 0
+
+    @property
+    def phase(self) -> str:
+        return self.planner.phase
+
+    @property
+    def waypoint(self) -> int:
+        """Index of the waypoint being approached."""
+        return self.planner.wp
 
     def _apply_events(self, t: float) -> None:
         while self._pending_events and self._pending_events[0].at <= t + 1e-9:
@@ -216,7 +223,6 @@ class LocalMission:
             self._apply_events(t)
             plan = self.planner.step(_observe(world))
             self._plan_events(t, plan)
-            self.phase, self.waypoint = plan.phase, plan.waypoint
             if plan.done:
                 ok = len(rec.waypoint_errors) == len(s.plan.waypoints)
                 failure = None if ok else "the plan ended before every waypoint was reached"
@@ -273,7 +279,6 @@ class LocalMission:
                 "hooked_at_s": log.hooked_at_s,
             }
         final = {i: world.states[k].tolist() for k, i in enumerate(world.ids)}
-        box = None
         if world.payload is not None:
             final = {"box": world.box.tolist(), **final}
             box = {"max_height_m": rec.box_max_z, "final_position_m": world.box[:3].tolist(),
