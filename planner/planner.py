@@ -210,8 +210,9 @@ class Planner:
         return centre, speed
 
     def _hook(self, obs: Observation, box_obs: np.ndarray) -> bool:
-        """Hook pending joiners that wait at their slack slot with the rope slack; then the whole team moves to
-        its loaded slots over LOAD_S (to slack ones while gathering), and the box waits until it has settled."""
+        """Hook pending joiners that wait at their slack slot with the rope slack; then (unless still gathering,
+        when all wait at slack slots anyway) the whole team moves to its loaded slots over LOAD_S, and the box
+        waits until it has settled."""
         if self.moving:
             return False
         reach = self.geometry_payload.rope_length
