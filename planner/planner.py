@@ -22,10 +22,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
+from cooplift.geometry import SLACK_M, Formation, formation, slack_offset
 from cooplift.scenario import Payload, Plan
-from planner.formation import SLACK_M, Formation, Shaper, assign, formation, slack_offset, smoothstep
+from cooplift.wire import Event, EventKind, Phase
+from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
@@ -54,9 +57,9 @@ class Observation:
 class PlanStep:
     refs_m: dict[str, np.ndarray]  # reference position per drone [m; world ENU]
     vels_m_s: dict[str, np.ndarray]  # the references' velocities [m/s; world ENU]
-    phase: str
+    phase: Phase
     waypoint: int  # index of the waypoint being approached; len(waypoints) once all are reached
-    events: list[dict] = field(default_factory=list)  # phase, liftoff, waypoint, hooked, parked, box_landed, landed
+    events: list[Event] = field(default_factory=list)  # phase, liftoff, waypoint, hooked, parked, box_landed, landed
     done: bool = False
     steady: bool = True  # no formation change (join, load take-up or release) is in progress
 
@@ -68,7 +71,7 @@ class Planner:
         self.geometry_payload = payload or Payload()  # drones-only flies the same formation
         self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
         self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
-        self.phase = "gather"
+        self.phase = Phase.GATHER
         self.wp = 0
         self.ids: list[str] = list(drone_starts_m)
         self.pending: set[str] = set()  # joined but not hooked yet
@@ -85,8 +88,8 @@ class Planner:
         self._released = False
         self._await_settle = False  # after a team change: hold the box until the team has settled
         self._hold_at: np.ndarray | None = None  # where the box reference is brought to rest while holding
-        self._events: list[dict] = []
-        self._queued: list[dict] = []
+        self._events: list[Event] = []
+        self._queued: list[Event] = []  # reported with the next step
         self._reform(loaded=set())
 
     # --- team changes ---------------------------------------------------------------------------------------
@@ -95,20 +98,34 @@ class Planner:
         being set down the team no longer changes: a late joiner stays parked where it is."""
         if drone_id in self.ids or drone_id in self.parked:
             raise ValueError(f"drone {drone_id!r} is already in the team")
-        if self.phase in ("setdown", "landing", "done"):
+        if self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE):
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
-            self._queued.append({"kind": "parked", "id": drone_id})  # reported with the next step
+            self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
         formation(len(self.ids) + 1, self.geometry_payload, self.gravity)  # raises before anything changes
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
-        if self.phase == "gather" or (self.phase == "liftoff" and not self._box_left_ground):
+        if self.phase == Phase.GATHER or (self.phase == Phase.LIFTOFF and not self._box_left_ground):
             self._reform(loaded=set())  # the box is on the ground: all re-form at slack slots, synchronised
             return
         self._assign_slots()
         now = self._current_offsets()
         self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
+
+    def set_goal(self, waypoints) -> str | None:
+        """New box waypoints replacing those not reached yet; the reason if refused (nothing changes then)."""
+        if self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE):
+            return f"too late for new waypoints: the mission is in {self.phase}"
+        new = [np.asarray(w, dtype=float) for w in waypoints]
+        if not new:
+            return "a goal needs at least one waypoint"
+        low = [k for k, w in enumerate(new) if w[2] <= 0]
+        if low:
+            return f"waypoint {low[0]} has z = {new[low[0]][2]:g}; box waypoints must be above the ground"
+        self.waypoints = self.waypoints[:self.wp] + new
+        self._settled_since = None
+        return None
 
     def leave(self, drone_id: str) -> None:
         """A drone leaves: the others re-form around the box, taking up its share over LOAD_S while the box is
@@ -117,7 +134,7 @@ class Planner:
         self.pending.discard(drone_id)
         self._refs.pop(drone_id, None)
         if self.ids:
-            carrying = self.phase not in ("gather", "landing", "done") and self._box_left_ground
+            carrying = self.phase not in (Phase.GATHER, Phase.LANDING, Phase.DONE) and self._box_left_ground
             self._reform(set(self.ids) - self.pending if carrying else set(), min_s=LOAD_S)
             self._await_settle = True
 
@@ -165,7 +182,7 @@ class Planner:
     # --- one tick -------------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> PlanStep:
         self._t = obs.t_s
-        self._events, self._queued = self._queued, []
+        self._events, self._queued = [msgspec.structs.replace(e, t=obs.t_s) for e in self._queued], []
         holding = bool(self.pending) or self.moving or self._await_settle
         if holding and self._hold_at is None:
             self._hold_at = self.box.stopping_point(self.dt)  # brake smoothly, along the way it was going
@@ -173,7 +190,7 @@ class Planner:
             self._hold_at = None
         self.box.step(self._box_target(), self.dt)
         box_obs, box_speed = self._observed_box(obs)
-        if self.phase == "cruise" and not holding and self.box.at_rest and self.payload is not None:
+        if self.phase == Phase.CRUISE and not holding and self.box.at_rest and self.payload is not None:
             err = self.box.pos[2] - box_obs[2]
             self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
                                          HEIGHT_LIMIT_M))
@@ -189,14 +206,14 @@ class Planner:
         for i, p in self.parked.items():
             refs[i], vels[i] = p.copy(), np.zeros(3)
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
-                        self.phase == "done", not (self.pending or self.moving))
+                        self.phase == Phase.DONE, not (self.pending or self.moving))
 
     def _box_target(self) -> np.ndarray:
         if self._hold_at is not None:
             return self._hold_at
-        if self.phase in ("gather", "landing", "done") or self._released:
+        if self.phase in (Phase.GATHER, Phase.LANDING, Phase.DONE) or self._released:
             return self.box.pos
-        if self.phase in ("liftoff", "cruise"):
+        if self.phase in (Phase.LIFTOFF, Phase.CRUISE):
             return self.waypoints[self.wp]
         last = self.waypoints[-1]
         return np.array([last[0], last[1], -SETDOWN_DEPTH_M])  # setdown
@@ -221,8 +238,8 @@ class Planner:
                  and (self.payload is None or np.linalg.norm(obs.drone_pos_m[i] - box_obs) <= reach)]
         for i in ready:
             self.pending.discard(i)
-            self._events.append({"kind": "hooked", "id": i})
-        if ready and not self.pending and self.phase != "gather":  # while gathering all are at slack slots already
+            self._events.append(Event(t=self._t, kind=EventKind.HOOKED, id=i))
+        if ready and not self.pending and self.phase != Phase.GATHER:  # while gathering all are at slack slots already
             self._assign_slots()  # from where the drones are now, so the synchronised paths do not cross
             self._move_to({i: self._slot[i] for i in self.ids}, min_s=LOAD_S)
             self._await_settle = True
@@ -240,39 +257,39 @@ class Planner:
     def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
         if not self._box_left_ground and box_obs[2] > 0.02:
             self._box_left_ground = True
-            self._events.append({"kind": "liftoff"})
-        if self.phase == "gather":
+            self._events.append(Event(t=self._t, kind=EventKind.LIFTOFF))
+        if self.phase == Phase.GATHER:
             if settled:
-                self._set_phase("liftoff")
+                self._set_phase(Phase.LIFTOFF)
                 self._move_to(self._slot, min_s=LOAD_S)  # the ropes take the load
-        elif self.phase in ("liftoff", "cruise"):
+        elif self.phase in (Phase.LIFTOFF, Phase.CRUISE):
             target = self.waypoints[self.wp]
             error = float(np.linalg.norm(box_obs - target))
             if settled and self.box.at_rest and np.allclose(self.box.pos, target) and error <= self.plan.tolerance:
-                self._events.append({"kind": "waypoint", "index": self.wp, "error_m": error})
+                self._events.append(Event(t=self._t, kind=EventKind.WAYPOINT, index=self.wp, error_m=error))
                 self.wp += 1
                 if self.wp == len(self.waypoints):
-                    self._set_phase("setdown" if self.plan.land else "done")
-                elif self.phase == "liftoff":
-                    self._set_phase("cruise")
-        elif self.phase == "setdown":
+                    self._set_phase(Phase.SETDOWN if self.plan.land else Phase.DONE)
+                elif self.phase == Phase.LIFTOFF:
+                    self._set_phase(Phase.CRUISE)
+        elif self.phase == Phase.SETDOWN:
             on_ground = box_obs[2] <= 0.01 if self.payload is not None else True
             if not self._released and settled and self.box.at_rest and on_ground:
-                self._events.append({"kind": "box_landed"})
+                self._events.append(Event(t=self._t, kind=EventKind.BOX_LANDED))
                 self._released = True
                 self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=LOAD_S)
             elif self._released and settled:
                 self._start_landing()
-        elif self.phase == "landing":
+        elif self.phase == Phase.LANDING:
             down = all(obs.drone_pos_m[i][2] < LANDED_Z_M and np.linalg.norm(obs.drone_vel_m_s[i]) < 0.1
                        for i in self.ids)
             if not self.moving and down:
-                self._events.append({"kind": "landed"})
-                self._set_phase("done")
+                self._events.append(Event(t=self._t, kind=EventKind.LANDED))
+                self._set_phase(Phase.DONE)
 
     def _start_landing(self) -> None:
         """Land every drone radially outward of its slot, at least LANDING_RADIUS_M from the box, on the ground."""
-        self._set_phase("landing")
+        self._set_phase(Phase.LANDING)
         targets = {}
         for i, off in self._current_offsets().items():
             r = float(np.linalg.norm(off[:2]))
@@ -281,7 +298,7 @@ class Planner:
             targets[i] = np.array([radial[0], radial[1], -self.box.pos[2] - self._z_corr])
         self._move_to(targets)
 
-    def _set_phase(self, phase: str) -> None:
+    def _set_phase(self, phase: Phase) -> None:
         self.phase = phase
         self._settled_since = None
-        self._events.append({"kind": "phase", "phase": phase})
+        self._events.append(Event(t=self._t, kind=EventKind.PHASE, phase=phase))

@@ -87,6 +87,12 @@ class World:
         self._hooked[drone_id] = True
         self._pack()
 
+    def release(self, drone_id: str) -> None:
+        """Let go of the drone's rope (its cargo hook opens)."""
+        self.index(drone_id)
+        self._hooked[drone_id] = False
+        self._pack()
+
     def index(self, drone_id: str) -> int:
         try:
             return self.ids.index(drone_id)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from cooplift.cli import main
+from app.cli import main
 
 
 def test_bench_sim_writes_contract_json(tmp_path, capsys):

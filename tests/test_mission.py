@@ -9,8 +9,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from cooplift.cli import main
-from cooplift.mission import run_local
+from app.cli import main
+from app.local import run_local
 from cooplift.scenario import load_scenario
 from tests.conftest import ROOT
 
@@ -211,7 +211,7 @@ def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path
 
 
 def test_run_flies_the_mission_once(tmp_path, monkeypatch):
-    from cooplift import mission
+    from app import local as mission
 
     calls = []
     real = mission.LocalMission.run
@@ -244,3 +244,33 @@ def test_out_must_not_be_a_symlink(tmp_path, capsys, monkeypatch):
     (tmp_path / "link").symlink_to("real")
     assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", "link"]) == 2
     assert "symbolic link" in capsys.readouterr().err and not any((tmp_path / "real").iterdir())
+
+
+# --- the refactor's guard and the checks that used to be missing -------------------------------------------------
+NONDETERMINISTIC = ("wall_time_s", "realtime_factor", "solve_ms", "step_ms")
+
+
+def assert_same_report(got: dict, want: dict, rel: float = 1e-9, path: str = "") -> None:
+    """Every deterministic field equal, numbers to rel (timings and pids excluded)."""
+    if isinstance(want, dict):
+        keys = {k for k in want if k not in NONDETERMINISTIC + ("pid", "mode")}
+        assert keys <= set(got), f"{path}: missing {keys - set(got)}"
+        for k in keys:
+            assert_same_report(got[k], want[k], rel, f"{path}.{k}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), f"{path}: {got} != {want}"
+        for k, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert_same_report(g, w, rel, f"{path}[{k}]")
+    elif isinstance(want, float) and isinstance(got, float):
+        assert abs(got - want) <= rel * max(1.0, abs(want)), f"{path}: {got} != {want}"
+    else:
+        assert got == want, f"{path}: {got!r} != {want!r}"
+
+
+def test_local_reports_equal_the_golden_ones(paper_report, three_report):
+    """tests/golden holds the --local reports saved before the message-seam refactor; the refactored runner must
+    fly the same numbers. Regenerate them (cooplift run NAME.toml --local --report ...) only when the physics, the
+    controller or the planner change on purpose, and say so in the commit."""
+    for name, report in (("paper", paper_report), ("paper-three", three_report)):
+        want = json.loads((ROOT / "tests" / "golden" / f"{name}.json").read_text())
+        assert_same_report(json.loads(json.dumps(report)), want)

@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cooplift.geometry import formation
 from cooplift.scenario import Payload, Plan
-from planner.formation import Shaper, assign, formation
+from planner.formation import Shaper, assign
 from planner.planner import Observation, Planner
 
 G = 9.81
@@ -85,7 +86,7 @@ def test_phases_run_in_order_and_references_never_jump():
     planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
     steps = _fly_ideally(planner)
     assert steps[-1].done and planner.wp == 2
-    phases = [e["phase"] for s in steps for e in s.events if e["kind"] == "phase"]
+    phases = [e.phase for s in steps for e in s.events if e.kind == "phase"]
     assert phases == ["liftoff", "cruise", "setdown", "landing", "done"]
     for prev, cur in zip(steps, steps[1:], strict=False):
         for i in cur.refs_m:
@@ -102,7 +103,7 @@ def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart(join_s):
     planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
     steps = _fly_ideally(planner, joins=[(join_s, "d", (2.0, -1.0, 0.0))])
     events = [e for s in steps for e in s.events]
-    assert [e["id"] for e in events if e["kind"] == "hooked"] == ["d"]
+    assert [e.id for e in events if e.kind == "hooked"] == ["d"]
     assert steps[-1].done and planner.formation.n == 4
     for s in steps:
         ids = list(s.refs_m)
@@ -133,7 +134,7 @@ def test_a_join_after_setdown_began_is_parked_and_the_landing_completes():
         box = np.r_[planner.box.pos[:2], max(planner.box.pos[2], 0.0)] if planner.phase != "gather" else box
         if step.done:
             break
-    assert step.done and ("parked", "late") in [(e["kind"], e.get("id")) for e in events]
+    assert step.done and ("parked", "late") in [(e.kind, e.id) for e in events]
     np.testing.assert_allclose(step.refs_m["late"], [2.0, 2.0, 0.0])
 
 

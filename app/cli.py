@@ -56,7 +56,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _load(path) -> Scenario:
     """Read and validate a scenario: the file, its fields and the formation every team size needs."""
-    from planner.formation import check_formations
+    from cooplift.geometry import check_formations
 
     scenario = load_scenario(path)
     check_formations(scenario, str(path))
@@ -72,7 +72,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, quiet: bool,
          trace: bool = False) -> int:
-    from cooplift.launch import (
+    from app.display import (
         fly_local,
         make_folder,
         new_run_folder,
@@ -80,8 +80,8 @@ def _fly(scenario, out: str | None, report_path: str | None, realtime: bool, qui
         point_latest,
         print_summary,
         save_trace,
-        write_report,
     )
+    from cooplift.report import write_report
 
     for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
         problem = path and output_problem(Path(path), kind)
@@ -142,7 +142,7 @@ def _bad(message: str) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from cooplift.launch import make_folder, output_problem
+    from app.display import make_folder, output_problem
 
     if args.name == "swarm":
         return _bad("benchmark 'swarm' is not built yet (it needs the distributed runtime)")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import sys
 import time
@@ -15,7 +13,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cooplift.mission import LocalMission
+from app.local import LocalMission
 from cooplift.scenario import Scenario
 
 
@@ -66,30 +64,11 @@ def point_latest(folder: Path, root: Path = Path("runs")) -> None:
         latest.symlink_to(folder.name)
 
 
-def _finite_json(value):
-    """Replace non-finite floats by None so the report is strict JSON (and a NaN cannot hide in it)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_json(v) for v in value]
-    return value
-
-
-def write_report(report: dict, path: Path) -> None:
-    """Write the report whole or not at all (a temporary file renamed into place)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_finite_json(report), indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-
-
 def save_trace(mission: LocalMission, report: dict, folder: Path) -> None:
     """trace.npz and summary.png of a traced run, into folder."""
-    from cooplift.summary import plot_summary
+    from app.summary import plot_summary
 
-    arrays = mission.trace.arrays()
+    arrays = mission.host.trace.arrays()
     np.savez_compressed(folder / "trace.npz", **arrays)
     plot_summary(arrays, report, folder / "summary.png", mission.s.plan.waypoints)
 
@@ -113,7 +92,7 @@ def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
                 if ahead > 0:
                     time.sleep(ahead)
             if round(t / scenario.sim.control_dt) % 5 == 0:
-                status = f"{m.phase:<8} waypoint {min(m.waypoint + 1, n_wp)}/{n_wp}  drones {len(m.world.ids)}"
+                status = f"{m.phase:<8} waypoint {min(m.waypoint + 1, n_wp)}/{n_wp}  drones {len(m.host.team)}"
                 progress.update(task, completed=t, status=status)
 
         report = mission.run(on_tick)

@@ -1,0 +1,143 @@
+"""The message seam: wire messages round-trip and are checked, the role steps and the Recorder work on messages
+alone, and the kernel imports no role."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import msgspec
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cooplift import wire
+from cooplift.recorder import Recorder
+from cooplift.report import write_report
+from cooplift.scenario import load_scenario, parse_scenario
+from cooplift.state import drone_at_rest
+from cooplift.wire import Command, DroneState, Phase, Plan, Reference, Snapshot
+from tests.conftest import ROOT
+
+KERNEL = ["cooplift", "cooplift.state", "cooplift.scenario", "cooplift.wire", "cooplift.report", "cooplift.recorder",
+          "cooplift.geometry", "cooplift.zconfig"]
+
+
+def test_the_kernel_imports_no_role_and_no_transport():
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in KERNEL) +
+            "bad = [m for m in sys.modules if m.split('.')[0] in "
+            "('agents', 'simhost', 'planner', 'bridge', 'app', 'zenoh', 'rerun', 'matplotlib', 'numba')]\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == ""
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(finite, min_size=4, max_size=4), st.lists(st.tuples(finite, finite, finite), max_size=30))
+def test_a_command_round_trips_exactly(forces, plan):
+    cmd = Command(tick=3, id="d1", rotor_forces_n=tuple(forces), plan_pos_m=tuple(plan))
+    back, reason = wire.decode(Command, wire.encode(cmd))
+    assert reason is None and back == cmd
+
+
+STATE = tuple(drone_at_rest([0.0, 0.0, 1.0]).tolist())
+
+
+@pytest.mark.parametrize("payload,needle", [
+    (b"\x00garbage", "Command"),
+    (msgspec.msgpack.encode({"version": 1, "tick": 0, "id": "d1", "rotor_forces_n": [0.1, 0.1, 0.1]}), "length"),
+    (msgspec.msgpack.encode({"version": 2, "tick": 0, "id": "d1", "rotor_forces_n": [0.1] * 4}), "version"),
+    (msgspec.msgpack.encode({"version": 1, "tick": 0, "id": "d1", "rotor_forces_n": [0.1, float("nan"), 0, 0]}),
+     "finite"),
+    (msgspec.msgpack.encode({"version": 1, "tick": 0, "id": "d1", "rotor_forces_n": [1e308] * 4}), "finite"),
+    (msgspec.msgpack.encode({"version": 1, "tick": -1, "id": "d1", "rotor_forces_n": [0.1] * 4}), "tick"),
+    (msgspec.msgpack.encode({"version": 1, "tick": 0, "id": "D 1", "rotor_forces_n": [0.1] * 4}), "id"),
+    (msgspec.msgpack.encode({"version": 1, "tick": 0, "id": "d1", "rotor_forces_n": [0.1] * 4, "x": 1}), "x"),
+])
+def test_bad_commands_are_refused_with_a_reason(payload, needle):
+    msg, reason = wire.decode(Command, payload)
+    assert msg is None and needle in reason
+
+
+def test_the_gate_checks_tick_and_id_and_counts():
+    gate = wire.Gate()
+    good = wire.encode(Command(tick=5, id="d1", rotor_forces_n=(0.1,) * 4))
+    assert gate.accept(Command, "k", good, tick=5, drone_id="d1") is not None
+    assert gate.accept(Command, "k", good, tick=6, drone_id="d1") is None
+    assert gate.accept(Command, "k", good, tick=5, drone_id="d2") is None
+    assert gate.accept(Command, "k", b"", tick=5) is None
+    assert gate.rejected == 3
+
+
+def test_a_state_must_have_a_unit_quaternion():
+    bad = list(STATE)
+    bad[6] = 2.0
+    msg, reason = wire.decode(DroneState, msgspec.msgpack.encode(
+        {"version": 1, "tick": 0, "t_s": 0.0, "id": "d1", "state": bad}))
+    assert msg is None and "quaternion" in reason
+
+
+def test_a_snapshot_with_mismatched_rows_is_refused():
+    snap = Snapshot(tick=0, t_s=0.0, ids=("a", "b"), states=(STATE,), hooked=(True, True), failsafe=(False, False),
+                    rope_force_n=((0.0, 0.0, 0.0),) * 2)
+    msg, reason = wire.decode(Snapshot, wire.encode(snap))
+    assert msg is None and "states" in reason
+
+
+# --- the Recorder judges what CONTRACT.md says it judges ----------------------------------------------------------
+def _snap(tick, t, z, rope_n):
+    return Snapshot(tick=tick, t_s=t, ids=("d1",), states=(tuple(drone_at_rest([0.0, 0.0, z]).tolist()),),
+                    hooked=(True,), failsafe=(False,), rope_force_n=(rope_n,), box=(0.0, 0.0, 0.5, 0.0, 0.0, 0.0))
+
+
+def test_the_force_estimate_is_judged_from_two_seconds_after_hooking():
+    """The estimate is 1 N wrong for the first 2 s after hooking (t = 0) and exact afterwards: the RMSE is 0."""
+    s = parse_scenario((ROOT / "scenarios" / "paper-three.toml").read_text())
+    rec = Recorder(s)
+    rope = (0.0, 0.01, -0.02)
+    before = _snap(0, 0.0, 1.0, rope)
+    for k in range(40):
+        t = round(k * 0.1, 10)
+        after = _snap(k + 1, t + 0.1, 1.0, rope)
+        plan = Plan(tick=k, t_s=t, phase=Phase.CRUISE, waypoint=1, waypoints_total=5,
+                    refs=(Reference(tick=k, t_s=t, id="d1", pos_m=(0.0, 0.0, 1.0)),))
+        est = (1.0, 0.0, 0.0) if t < 2.0 else rope
+        rec.tick(before, plan, {"d1": Command(tick=k, id="d1", rotor_forces_n=(0.08,) * 4,
+                                              force_estimate_n=est)}, after)
+        before = after
+    report = rec.report(before, True, None, 1.0, mode="local", clock="lockstep")
+    assert report["drones"]["d1"]["disturbance_rmse_n"] == pytest.approx(0.0, abs=1e-15)
+    assert rec.drones["d1"].n_dist == 20
+
+
+def test_the_report_turns_non_finite_numbers_into_null(tmp_path):
+    path = tmp_path / "report.json"
+    write_report({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}}, path)
+    assert json.loads(path.read_text()) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+    assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()
+
+
+def test_a_drone_that_tumbles_fails_the_mission(write_toml):
+    """Rotors on one side only: the drone rolls past 60 deg within a tick and the run ends as lost control."""
+    from planner.node import PlannerNode
+    from simhost.host import SimHost
+
+    s = load_scenario(write_toml('name = "tumble"\n[[drones]]\nid = "a"\nstart = [0.0, 0.0, 1.0]\n'
+                                 '[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\n'))
+    host = SimHost(s)
+    for d in s.drones:
+        assert host.admit(wire.JoinRequest(id=d.id)).ok
+    planner = PlannerNode(s)
+    for _ in range(30):
+        host.plan(planner.step(host.snapshot()))
+        host.step({st.id: Command(tick=st.tick, id=st.id, rotor_forces_n=(0.15, 0.0, 0.0, 0.15))
+                   for st in host.states()})
+        if host.outcome is not None:
+            break
+    ok, failure = host.outcome
+    assert not ok and "lost control" in failure and math.isfinite(host.t_s)
