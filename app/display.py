@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
@@ -13,7 +14,6 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from app.local import LocalMission
 from cooplift.scenario import Scenario
 
 
@@ -64,41 +64,64 @@ def point_latest(folder: Path, root: Path = Path("runs")) -> None:
         latest.symlink_to(folder.name)
 
 
-def save_trace(mission: LocalMission, report: dict, folder: Path) -> None:
+def save_trace(arrays: dict, report: dict, folder: Path, waypoints) -> None:
     """trace.npz and summary.png of a traced run, into folder."""
     from app.summary import plot_summary
 
-    arrays = mission.host.trace.arrays()
     np.savez_compressed(folder / "trace.npz", **arrays)
-    plot_summary(arrays, report, folder / "summary.png", mission.s.plan.waypoints)
+    plot_summary(arrays, report, folder / "summary.png", waypoints)
 
 
-def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
-              trace: bool = False) -> tuple[dict, LocalMission]:
-    """Fly the scenario in one process with a progress display; returns the report and the mission (whose
-    trace is kept when asked)."""
-    mission = LocalMission(scenario, trace=trace)
-    n_wp = len(scenario.plan.waypoints)
+@contextmanager
+def progress_display(scenario: Scenario, quiet: bool):
+    """A progress line; yields update(t_s, phase, waypoint, waypoints_total, drones) and marks the end."""
     console = Console(file=sys.stderr)
-    wall0 = time.perf_counter()
     columns = (TextColumn("[bold]{task.fields[status]}"), BarColumn(), TextColumn("t = {task.completed:5.1f} s"),
                TimeElapsedColumn())
     with Progress(*columns, console=console, disable=quiet, transient=False) as progress:
         task = progress.add_task("mission", total=scenario.sim.duration, status="starting")
 
-        def on_tick(m: LocalMission, t: float) -> None:
+        def update(t_s: float, phase: str, waypoint: int, n_wp: int, drones: int, note: str = "") -> None:
+            status = f"{phase:<8} waypoint {min(waypoint + 1, n_wp)}/{n_wp}  drones {drones}{note}"
+            progress.update(task, completed=t_s, status=status)
+
+        yield update
+        progress.update(task, status="ended")
+
+
+def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
+              trace: bool = False):
+    """Fly the scenario in one process with a progress display; returns the report and the LocalMission (whose
+    trace is kept when asked)."""
+    from app.local import LocalMission
+
+    mission = LocalMission(scenario, trace=trace)
+    wall0 = time.perf_counter()
+    with progress_display(scenario, quiet) as update:
+
+        def on_tick(m, t: float) -> None:
             if realtime:  # pace the simulation on the wall clock
                 ahead = t - (time.perf_counter() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
             if round(t / scenario.sim.control_dt) % 5 == 0:
-                status = f"{m.phase:<8} waypoint {min(m.waypoint + 1, n_wp)}/{n_wp}  drones {len(m.host.team)}"
-                progress.update(task, completed=t, status=status)
+                update(t, m.phase, m.waypoint, m.host.rec.waypoints_total, len(m.host.team))
 
         report = mission.run(on_tick)
-        progress.update(task, completed=report["sim_time_s"], status="done" if report["ok"] else "failed")
     report["clock"] = "realtime" if realtime else "lockstep"
     return report, mission
+
+
+def fly_distributed(launch, quiet: bool = False) -> tuple[dict | None, str | None]:
+    """Fly the scenario as separate processes over Zenoh (app.launcher) with the same progress display."""
+    from app.launcher import fly
+
+    with progress_display(launch.scenario, quiet) as update:
+        def on_progress(p) -> None:
+            note = f"  (waiting for {', '.join(p.awaiting)} to join)" if p.awaiting else ""
+            update(p.t_s, p.phase, p.waypoint, p.waypoints_total, p.drones, note)
+
+        return fly(launch, on_progress)
 
 
 def _num(v, fmt: str = ".3f") -> str:

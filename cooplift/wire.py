@@ -16,7 +16,7 @@ Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Ze
     sim/join             queryable: JoinRequest -> JoinReply   agent -> simhost
     sim/scenario         queryable: -> the Scenario     any role -> simhost
     sim/progress         Progress, a few per wall second, and on every wait for a joiner
-    alive/sim, alive/planner, alive/agent/<id>, alive/launcher   liveliness tokens
+    alive/sim, alive/planner, alive/agent/<id>/<token>   liveliness tokens
 """
 
 from __future__ import annotations
@@ -208,6 +208,7 @@ class JoinRequest(_Msg, frozen=True):
     start: Vec3 | None = None  # on the ground [m; world ENU]; None for a drone of the scenario's initial team
     pid: int | None = None  # the agent's process, for the report
     host: Annotated[str, msgspec.Meta(max_length=255)] = ""
+    token: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{0,64}$")] = ""  # its alive/agent/<id>/<token>
 
     def check(self) -> None:
         super().check()
@@ -341,8 +342,7 @@ class Keys:
         self.goal = f"{self.prefix}/planner/goal"
         self.alive_sim = f"{self.prefix}/alive/sim"
         self.alive_planner = f"{self.prefix}/alive/planner"
-        self.alive_launcher = f"{self.prefix}/alive/launcher"
-        self.alive_agents = f"{self.prefix}/alive/agent/*"
+        self.alive_agents = f"{self.prefix}/alive/agent/**"
 
     def state(self, drone_id: str) -> str:
         return f"{self.prefix}/drone/{drone_id}/state"
@@ -353,13 +353,9 @@ class Keys:
     def cmd(self, drone_id: str) -> str:
         return f"{self.prefix}/drone/{drone_id}/cmd"
 
-    def alive_agent(self, drone_id: str) -> str:
-        return f"{self.prefix}/alive/agent/{drone_id}"
-
-    @staticmethod
-    def agent_of(alive_key: str) -> str:
-        """The drone id of an alive/agent/<id> key."""
-        return alive_key.rsplit("/", 1)[-1]
+    def alive_agent(self, drone_id: str, token: str) -> str:
+        """An agent's liveliness token: per process, so a refused second agent with the same id cannot end it."""
+        return f"{self.prefix}/alive/agent/{drone_id}/{token}"
 
     @staticmethod
     def run_of(key: str) -> str:

@@ -75,6 +75,10 @@ class SimHost:
         """The drones flown by agents."""
         return [i for i in self.world.ids if i not in self.failsafes]
 
+    @property
+    def last_plan(self) -> Plan | None:
+        return self._plan
+
     def due_joins(self) -> list[str]:
         """Scheduled joiners whose time has come and who have not joined yet."""
         return [e.join.id for e in self.scheduled if e.at <= self.world.t_s + 1e-9]
