@@ -237,6 +237,7 @@ class SimProcess:
     def _tick(self, t0: float) -> None:
         h, opts = self.host, self.opts
         realtime = opts.clock == "realtime"
+        self._boundary()
         due = tuple(h.due_joins()) if not realtime else ()
         if due and not self._wait("join", lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
             h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "

@@ -1,0 +1,261 @@
+"""Layer (d): the distributed runtime with real processes over real Zenoh sessions on loopback.
+
+Every run listens on its own free port with its own run id, multicast scouting off; the tests wait on Zenoh
+messages (the simhost's progress) with timeouts, never on sleeps, and every process they start is gone at the end
+(checked by run id)."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from cooplift import wire
+from cooplift.wire import Keys, Progress
+from cooplift.zconfig import ZenohOptions, open_session
+from tests.conftest import ROOT
+from tests.test_mission import assert_same_report
+
+SCENARIOS = ROOT / "scenarios"
+pytestmark = pytest.mark.timeout(240)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def processes_of(run: str) -> list[int]:
+    """Live processes started for this run (their command line names it)."""
+    out = subprocess.run(["pgrep", "-f", "--", f"--run {run}"], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split() if int(p) != os.getpid()]
+
+
+def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+class Launched:
+    """`cooplift run` as a user starts it, plus a Zenoh session of the test's own to watch and poke the run."""
+
+    def __init__(self, tmp_path: Path, scenario: Path, *extra: str) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.run = f"t{os.getpid()}-{self.port}"
+        self.report = tmp_path / "report.json"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "run", str(scenario), "--quiet", "--listen", self.endpoint,
+             "--run", self.run, "--report", str(self.report), *extra],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        self.progress: queue.SimpleQueue = queue.SimpleQueue()
+        self.session = open_session(ZenohOptions(run=self.run, connect=(self.endpoint,)))
+        self.keys = Keys(self.run)
+        self._sub = self.session.declare_subscriber(self.keys.progress,
+                                                    lambda s: self.progress.put(s.payload.to_bytes()))
+
+    def wait_for(self, done, timeout_s: float = 60.0) -> Progress:
+        """The first progress message for which done(p) holds."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            try:
+                msg, _ = wire.decode(Progress, self.progress.get(timeout=1.0))
+            except queue.Empty:
+                assert self.proc.poll() is None, f"the launcher exited: {self.proc.communicate()}"
+                continue
+            if msg is not None and done(msg):
+                return msg
+        raise AssertionError("the run never reached the awaited state")
+
+    def finish(self, timeout_s: float = 180.0) -> tuple[int, dict]:
+        _, err = self.proc.communicate(timeout=timeout_s)
+        self.close()
+        assert self.report.is_file(), err
+        return self.proc.returncode, json.loads(self.report.read_text())
+
+    def close(self) -> None:
+        if not self.session.is_closed():
+            self.session.close()
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+@pytest.fixture
+def launched(tmp_path):
+    runs: list[Launched] = []
+
+    def start(scenario: Path, *extra: str) -> Launched:
+        runs.append(Launched(tmp_path, scenario, *extra))
+        return runs[-1]
+
+    yield start
+    for r in runs:
+        killed = r.proc.poll() is None
+        r.close()
+        deadline = time.monotonic() + (5.0 if killed else 0.0)  # a launcher that ended itself left no one behind
+        while processes_of(r.run) and time.monotonic() < deadline:
+            time.sleep(0.1)  # only after a killed launcher: its children die of PR_SET_PDEATHSIG
+        assert processes_of(r.run) == [], "processes of the run outlived it"
+
+
+def test_paper_distributed_lockstep_equals_local(launched):
+    """The whole paper mission, hot-join included, one process per drone: every deterministic figure and the
+    final state equal the --local run's (tests/golden) to 1e-9."""
+    run = launched(SCENARIOS / "paper.toml")
+    code, report = run.finish()
+    assert code == 0, report["failure"]
+    assert report["mode"] == "distributed" and report["clock"] == "lockstep"
+    assert_same_report(report, json.loads((ROOT / "tests" / "golden" / "paper.json").read_text()))
+    pids = {i: d["pid"] for i, d in report["drones"].items()}
+    assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
+    assert report["deadline_misses"] == 0 and report["rejected_messages"] == 0
+
+
+def test_hot_join_from_another_terminal_and_a_taken_id(launched):
+    """A three-drone run; during the cruise a separately started `cooplift agent` joins, hooks and takes a quarter
+    of the load; a second agent with a taken id is refused with the reason, and the mission is unaffected."""
+    run = launched(SCENARIOS / "paper-three.toml", "--clock", "realtime", "--speed", "4")
+    run.wait_for(lambda p: p.phase == "cruise")
+    joiner = subprocess.Popen([sys.executable, "-m", "app.cli", "agent", "--id", "d4", "--start", "2,-1,0",
+                               "--connect", run.endpoint, "--run", run.run], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        run.wait_for(lambda p: p.drones == 4)
+        taken = cli("agent", "--id", "d2", "--connect", run.endpoint, "--run", run.run)
+        assert taken.returncode == 2 and "taken" in taken.stderr and len(taken.stderr.strip().splitlines()) == 1
+        code, report = run.finish()
+    finally:
+        joiner.wait(timeout=30)
+    assert code == 0, report["failure"]
+    kinds = [(e["kind"], e.get("id")) for e in report["events"]]
+    assert ("join", "d4") in kinds and ("hooked", "d4") in kinds
+    assert set(report["drones"]) == {"d1", "d2", "d3", "d4"}
+    assert report["drones"]["d4"]["pid"] == joiner.pid
+    four = next(s for s in report["load_share_segments"] if len(s["team"]) == 4)["shares"]
+    assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
+
+
+def _garbage(drone_id: str) -> list[tuple[str, bytes]]:
+    """Malformed messages for every key the processes read: bytes, NaN, wrong shapes, a wrong version."""
+    keys = Keys("X")
+    state = [0.0] * 13
+    state[6] = 1.0
+    nan_state = [float("nan")] * 13
+    pack = msgspec.msgpack.encode
+    bad_cmds = [b"\xc1garbage", pack({"version": 1, "tick": 0, "id": drone_id, "rotor_forces_n": [float("nan")] * 4}),
+                pack({"version": 1, "tick": 0, "id": drone_id, "rotor_forces_n": [0.1] * 7}),
+                pack({"version": 99, "tick": 0, "id": drone_id, "rotor_forces_n": [0.1] * 4})]
+    bad_states = [b"", pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "state": nan_state}),
+                  pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "state": state[:5]}),
+                  pack({"version": 7, "tick": 0, "t_s": 0.0, "id": drone_id, "state": state})]
+    bad_refs = [b"\x00" * 64, pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [float("inf")] * 3}),
+                pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [1.0]}),
+                pack({"version": 2, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [0.0, 0.0, 1.0]})]
+    bad_world = [b"nonsense", pack({"version": 1, "tick": 0, "t_s": 0.0, "ids": ["a"], "states": [],
+                                    "hooked": [], "failsafe": [], "rope_force_n": []})]
+    return ([(keys.cmd(drone_id), b) for b in bad_cmds] + [(keys.state(drone_id), b) for b in bad_states]
+            + [(keys.ref(drone_id), b) for b in bad_refs] + [(keys.world, b) for b in bad_world]
+            + [(keys.plan, b"\x93\x01\x02")])
+
+
+def test_bad_messages_are_rejected_counted_and_survived(launched):
+    run = launched(SCENARIOS / "drones-only.toml")
+    run.wait_for(lambda p: p.t_s > 1.0)
+    sent = 0
+    for key, payload in _garbage("d1"):
+        run.session.put(key.replace("cooplift/X/", f"{run.keys.prefix}/"), payload)
+        sent += 1
+    code, report = run.finish()
+    assert code == 0, report["failure"]
+    assert report["rejected_messages"] == sent, (report["rejected_messages"], sent)
+    assert report["waypoints_reached"] == 5
+
+
+def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched):
+    run = launched(SCENARIOS / "paper-three.toml")
+    run.wait_for(lambda p: p.phase == "cruise")
+    victims = [p for p in processes_of(run.run)
+               if "--id d2" in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
+    assert len(victims) == 1
+    os.kill(victims[0], signal.SIGKILL)
+    code, report = run.finish()
+    assert code == 0, report["failure"]
+    leave = [e for e in report["events"] if e["kind"] == "leave"]
+    assert [e["id"] for e in leave] == ["d2"] and report["drones"]["d2"]["left_at_s"] > 20.0
+    assert report["waypoints_reached"] == 5 and report["box"]["landed"]
+    assert any(s["team"] == ["d1", "d3"] for s in report["load_share_segments"])
+
+
+def test_realtime_clock_counts_deadline_misses_and_takes_goals(launched, tmp_path):
+    """20 s of simulated time on the wall clock; meanwhile a bad goal is refused and a good one accepted."""
+    text = (SCENARIOS / "drones-only.toml").read_text().replace("duration = 150.0", "duration = 20.0")
+    assert "duration = 20.0" in text
+    path = tmp_path / "short.toml"
+    path.write_text(text)
+    run = launched(path, "--clock", "realtime")
+    run.wait_for(lambda p: p.t_s > 0.5)
+    bad = cli("goal", "1,1,-1", "--connect", run.endpoint, "--run", run.run)
+    assert bad.returncode == 2 and "above the ground" in bad.stderr
+    good = cli("goal", "0.5,0.5,1.0", "1,1,1", "--connect", run.endpoint, "--run", run.run)
+    assert good.returncode == 0 and "accepted" in good.stdout
+    code, report = run.finish()
+    assert code == 1 and report["failure"].startswith("timeout")  # 20 s is too short for the whole mission
+    assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(20.0)
+    assert report["wall_time_s"] >= 19.5
+    assert report["waypoints_total"] == 2  # the goal replaced the scenario's five waypoints
+    ticks = round(report["sim_time_s"] / 0.1)
+    print(f"deadline misses in realtime: {report['deadline_misses']} of {3 * ticks} commands")
+    assert report["deadline_misses"] <= 0.02 * 3 * ticks
+
+
+def test_sigint_to_the_launcher_stops_every_child_and_reports(launched):
+    run = launched(SCENARIOS / "paper-three.toml")
+    run.wait_for(lambda p: p.t_s > 2.0)
+    children = processes_of(run.run)
+    assert len(children) >= 5  # simhost, planner, three agents
+    t0 = time.monotonic()
+    run.proc.send_signal(signal.SIGINT)
+    code, report = run.finish(timeout_s=10.0)
+    assert time.monotonic() - t0 < 5.0
+    assert code == 130 and report["failure"].startswith("interrupted")
+    assert all(not Path(f"/proc/{p}").exists() or _zombie(p) for p in children)
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def test_a_busy_port_is_refused_before_anything_starts(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = cli("run", str(SCENARIOS / "paper.toml"), "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "--listen" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["agent", "--id", "Bad!"], "--id"),
+    (["agent", "--id", "d9", "--start", "1,2"], "--start"),
+    (["goal", "1,1,nan"], "X,Y,Z"),
+    (["sim", "nope.toml"], "nope.toml"),
+    (["run", "x.toml", "--run", "BAD RUN"], "--run"),
+])
+def test_role_commands_refuse_bad_arguments_in_one_line(args, needle):
+    r = cli(*args)
+    assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
