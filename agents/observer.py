@@ -10,8 +10,11 @@ makes T exceed m g; with it, d estimates the external force itself.
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
+
 import numpy as np
-from scipy.signal import place_poles
 
 from agents.model import LinearModel
 from cooplift.state import L_ANG, LIN_DIM, N_DIST, PITCH, ROLL
@@ -32,10 +35,36 @@ def augmented(model: LinearModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
 
 
 def observer_gain(model: LinearModel, poles) -> np.ndarray:
-    """(15, 12) gain L with eig(Aa - L C) = poles (scipy place_poles on the dual system)."""
+    """(15, 12) gain L with eig(Aa - L C) = poles (scipy place_poles on the dual system).
+
+    The gain is cached on disk by its inputs: scipy.signal costs an agent process ~50 MB, so the simhost computes
+    the gains of its scenario's vehicles once at start and agents on the same machine only load them."""
     Aa, _, _, _ = augmented(model)
     C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, N_DIST))])
-    return place_poles(Aa.T, C.T, np.asarray(poles, dtype=float)).gain_matrix.T
+    poles = np.asarray(poles, dtype=float)
+    path = _cache_dir() / f"observer-{hashlib.sha256(Aa.tobytes() + poles.tobytes()).hexdigest()[:32]}.npy"
+    try:
+        gain = np.load(path)
+        if gain.shape == (AUG_DIM, LIN_DIM) and np.all(np.isfinite(gain)):
+            return gain
+    except (OSError, ValueError):
+        pass
+    from scipy.signal import place_poles  # only on a cache miss
+
+    gain = place_poles(Aa.T, C.T, poles).gain_matrix.T
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, gain)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # no cache: the next process computes it again
+    return gain
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cooplift"
 
 
 def thrust_residual_n(x_lin: np.ndarray, quat: np.ndarray, thrust_n: float, mass_kg: float,

@@ -33,6 +33,16 @@ class Child:
     name: str
     proc: subprocess.Popen
     log: Path
+    peak_rss_mb: float | None = None  # VmHWM, sampled while it runs
+
+    def sample_rss(self) -> None:
+        try:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text()
+        except OSError:
+            return
+        for line in status.splitlines():
+            if line.startswith("VmHWM:"):
+                self.peak_rss_mb = max(self.peak_rss_mb or 0.0, int(line.split()[1]) / 1024)
 
 
 @dataclass
@@ -98,8 +108,9 @@ class Launch:
             _signal_group(c.proc, signal.SIGKILL)
             c.proc.wait()
 
-    def pids(self) -> dict[str, int]:
-        return {c.name: c.proc.pid for c in self.children}
+    def processes(self) -> dict[str, dict]:
+        """Each child's pid and peak resident memory [MB] (for the report)."""
+        return {c.name: {"pid": c.proc.pid, "peak_rss_mb": c.peak_rss_mb} for c in self.children}
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -156,6 +167,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                     continue
                 if kind != "progress":
                     continue
+                for c in launch.children:  # peak memory only grows: a sample now and then finds it
+                    c.sample_rss()
                 msg, _ = wire.decode(Progress, payload)
                 if msg is None:
                     continue
@@ -176,7 +189,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     import json
 
     report = json.loads(launch.report_path.read_text())
-    report["processes"] = launch.pids()
+    report["processes"] = launch.processes()
     return report, None
 
 

@@ -214,8 +214,18 @@ class SimProcess:
         return True
 
     # --- the run ----------------------------------------------------------------------------------------------
+    def _warm(self) -> None:
+        """Build one controller per distinct vehicle before the agents start: what it computes once (and caches
+        on disk, like the observer gain) the agents then only load."""
+        if self.host.make_failsafe is None:
+            return
+        s = self.s
+        for vehicle in {*s.vehicles().values(), s.vehicle}:
+            self.host.make_failsafe(vehicle, s.sim.gravity, s.sim.control_dt, s.controller)
+
     def run(self) -> dict:
         h, opts = self.host, self.opts
+        self._warm()
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")

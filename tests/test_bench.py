@@ -30,3 +30,15 @@ def test_bench_mpc_writes_contract_json(tmp_path):
             assert r["rss_mb"] > 0
         else:
             assert 0 < r["p50_ms"] <= r["p99_ms"] <= r["max_ms"] and r["fallbacks"] == 0
+
+
+def test_bench_swarm_writes_contract_json(tmp_path):
+    path = tmp_path / "swarm.json"
+    assert main(["bench", "swarm", "--quick", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())["results"]
+    assert [r["drones"] for r in rows] == [3, 8]
+    for r in rows:
+        for key in ("realtime_factor", "tick_ms_p50", "physics_ms_p50", "messaging_ms_p50", "slowest_agent_ms_p50",
+                    "agent_rss_mb_max"):
+            assert r[key] > 0, key
+        assert r["physics_ms_p50"] < r["tick_ms_p50"]
