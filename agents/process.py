@@ -58,7 +58,7 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         gate = wire.Gate(lambda m: _log(drone_id, m))
         state: DroneState | None = None
         ref: Reference | None = None
-        last = reply.tick - 1
+        last, sent = reply.tick - 1, None
         while True:
             kind, payload = inbox.get()
             if kind == "gone":
@@ -67,8 +67,11 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
                               if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
             if msg is None:
                 continue
-            if msg.tick <= last:
-                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} is not after {last}")
+            if msg.tick == last and sent is not None:  # the simhost started this tick again: same answer
+                pub.put(sent)
+                continue
+            if msg.tick < last:
+                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} is before {last}")
                 continue
             if kind == "state":
                 state = msg
@@ -82,7 +85,7 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
             except ValueError as exc:  # the controller refused its input: the simhost holds the last command
                 gate.reject(kind, f"controller: {exc}")
                 continue
-            last = state.tick
-            pub.put(wire.encode(cmd))
+            last, sent = state.tick, wire.encode(cmd)
+            pub.put(sent)
         del keep
     return 0

@@ -108,6 +108,8 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--trace", metavar="PATH", help="write the per-tick time series here (.npz)")
     sim.add_argument("--start-timeout", type=_positive, default=120.0,
                      help="seconds to wait for the planner and the initial team")
+    sim.add_argument("--join-timeout", type=_positive, default=60.0,
+                     help="lockstep: seconds the clock waits at a scheduled join for that joiner to ask")
     sim.add_argument("--quiet", action="store_true", help="no closing table")
     _zenoh_flags(sim, "default")
 
@@ -269,7 +271,7 @@ def _sim(args: argparse.Namespace) -> int:
         if problem:
             return _bad(f"--report: {problem}")
     opts = SimOptions(zenoh=_zenoh(args), clock=args.clock, speed=args.speed, deadline_s=args.deadline_ms / 1e3,
-                      start_timeout_s=args.start_timeout, trace=bool(args.trace))
+                      start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace))
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
     if report_path is not None:

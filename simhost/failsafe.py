@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 HOLD_S = 1.0  # hold position this long before moving
-CLEAR_M = 1.0  # move out horizontally to at least this far from the box (or the team's centre)
+CLEAR_M = 1.0  # move out horizontally to at least this far from the box (or the team's centre) ...
+OUTWARD_M = 0.5  # ... and at least this much farther out than it was, clear of the ring it leaves
 SPEED_M_S = 0.3  # horizontal and vertical speed of the failsafe's moves
 LANDED_Z_M = 0.02
 
@@ -30,7 +31,8 @@ class Failsafe:
         out = self.hold[:2] - np.asarray(away_from_m, dtype=float)[:2]
         r = float(np.linalg.norm(out))
         direction = out / r if r > 1e-6 else np.array([1.0, 0.0])
-        self.clear = np.array([*(np.asarray(away_from_m)[:2] + direction * max(r, CLEAR_M)), self.hold[2]])
+        centre = np.asarray(away_from_m, dtype=float)[:2]
+        self.clear = np.array([*(centre + direction * max(r + OUTWARD_M, CLEAR_M)), self.hold[2]])
         self.ground = np.array([self.clear[0], self.clear[1], -0.05])  # a little below: it surely touches down
         self.t_move = t_s + HOLD_S
         self.move_s = max(1.5 * float(np.linalg.norm(self.clear - self.hold)) / SPEED_M_S, 1.0)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.local import run_local
+from app.local import LocalMission, run_local
 from cooplift.scenario import load_scenario
 from tests.conftest import ROOT
 
@@ -280,3 +280,25 @@ def test_local_reports_equal_the_golden_ones(paper_report, three_report):
     for name, report in (("paper", paper_report), ("paper-three", three_report)):
         want = json.loads((ROOT / "tests" / "golden" / f"{name}.json").read_text())
         assert_same_report(json.loads(json.dumps(report)), want)
+
+
+def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
+    """What the simhost does on a vanished liveliness token, in one process: at t = 40 s d2's rope is released,
+    its failsafe holds, moves out and lands; d1 and d3 re-form, take up the load and finish the mission."""
+    mission = LocalMission(load_scenario(SCENARIOS / "paper-three.toml"))
+    box_at_leave = []
+
+    def lose_d2(m, t):
+        if abs(t - 40.0) < 1e-6:
+            box_at_leave.append(m.host.world.box[:3].copy())
+            m.host.leave("d2", "agent lost")
+            del m.agents["d2"]
+
+    r = mission.run(lose_d2)
+    assert r["ok"], r["failure"]
+    assert r["drones"]["d2"]["left_at_s"] == 40.0 and ("leave", "d2") in [(e["kind"], e.get("id")) for e in r["events"]]
+    final = np.array(r["final_state"]["d2"])
+    assert final[2] < 0.02 and np.linalg.norm(final[:2] - box_at_leave[0][:2]) >= 1.0  # down, clear of the box
+    assert any(s["team"] == ["d1", "d3"] and all(abs(v - 0.5) <= 0.02 for v in s["shares"].values())
+               for s in r["load_share_segments"])
+    assert r["min_separation_m"] >= 0.5
