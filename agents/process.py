@@ -12,7 +12,7 @@ import sys
 from agents.node import AgentNode
 from cooplift import wire
 from cooplift.wire import DroneState, JoinReply, JoinRequest, Keys, Reference
-from cooplift.zconfig import ZenohOptions, ZenohSetupError, find_sim, open_session, watch_sim
+from cooplift.zconfig import ZenohOptions, ask, find_sim, open_session, watch_sim
 
 
 class JoinRefused(RuntimeError):
@@ -24,16 +24,10 @@ def _log(drone_id: str, msg: str) -> None:
 
 
 def join(z, keys: Keys, req: JoinRequest, timeout_s: float) -> JoinReply:
-    for reply in z.get(keys.join, payload=wire.encode(req), timeout=timeout_s):
-        if reply.ok is None:
-            continue
-        msg, reason = wire.decode(JoinReply, reply.ok.payload.to_bytes())
-        if msg is None:
-            raise ZenohSetupError(f"the simhost's join reply does not decode: {reason}")
-        if not msg.ok:
-            raise JoinRefused(msg.reason)
-        return msg
-    raise ZenohSetupError(f"the simhost did not answer the join within {timeout_s:g} s")
+    reply = ask(z, keys.join, req, JoinReply, timeout_s, "simhost")
+    if not reply.ok:
+        raise JoinRefused(reply.reason)
+    return reply
 
 
 def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: float = 30.0) -> int:

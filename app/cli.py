@@ -263,7 +263,7 @@ def _sim(args: argparse.Namespace) -> int:
     from simhost.process import SimOptions, SimProcess
 
     scenario = _load(args.scenario)
-    _, report_path = (None, Path(args.report)) if args.report else (None, None)
+    report_path = Path(args.report) if args.report else None
     if report_path is not None:
         from app.display import make_folder, output_problem
 
@@ -298,9 +298,8 @@ def _agent(args: argparse.Namespace) -> int:
     import re
 
     from agents.process import JoinRefused, serve
-    from cooplift.wire import DroneId  # noqa: F401 (the pattern below is the wire's)
 
-    if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):
+    if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):  # the wire's DroneId
         return _bad(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
     try:
         return serve(_zenoh(args), args.id, args.start)
@@ -309,23 +308,16 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _goal(args: argparse.Namespace) -> int:
-    from cooplift import wire
     from cooplift.wire import Goal, GoalReply, Keys
-    from cooplift.zconfig import find_sim, open_session
+    from cooplift.zconfig import ask, find_sim, open_session
 
     with open_session(_zenoh(args)) as z:
         keys = Keys(find_sim(z, args.run, 10.0))
-        for reply in z.get(keys.goal, payload=wire.encode(Goal(waypoints=tuple(args.waypoints))), timeout=10.0):
-            if reply.ok is None:
-                continue
-            msg, reason = wire.decode(GoalReply, reply.ok.payload.to_bytes())
-            if msg is None:
-                return _bad(f"goal: the planner's reply does not decode: {reason}")
-            if not msg.ok:
-                return _bad(f"goal refused: {msg.reason}")
-            print(f"goal accepted: {len(args.waypoints)} waypoints for run {keys.run!r}")
-            return EXIT_OK
-    return _bad("goal: no planner answered (is a mission running?)")
+        reply = ask(z, keys.goal, Goal(waypoints=tuple(args.waypoints)), GoalReply, 10.0, "planner")
+    if not reply.ok:
+        return _bad(f"goal refused: {reply.reason}")
+    print(f"goal accepted: {len(args.waypoints)} waypoints for run {keys.run!r}")
+    return EXIT_OK
 
 
 def _not_built(args: argparse.Namespace) -> int:

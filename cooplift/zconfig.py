@@ -122,3 +122,18 @@ def watch_sim(session, run: str, on_gone) -> object:
             on_gone()
 
     return session.liveliness().declare_subscriber(f"cooplift/{run}/alive/sim", seen)
+
+
+def ask(session, key: str, request, reply_type, timeout_s: float, who: str):
+    """Send a request (a wire message) to a queryable and return its decoded reply; ZenohSetupError if nobody
+    answers within timeout_s or the answer does not decode."""
+    from cooplift import wire
+
+    for reply in session.get(key, payload=wire.encode(request), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        msg, reason = wire.decode(reply_type, reply.ok.payload.to_bytes())
+        if msg is None:
+            raise ZenohSetupError(f"the {who}'s reply does not decode: {reason}")
+        return msg
+    raise ZenohSetupError(f"no {who} answered within {timeout_s:g} s (is a mission running?)")

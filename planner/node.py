@@ -31,8 +31,12 @@ class PlannerNode:
     def step(self, snap: Snapshot) -> Plan:
         p = self.planner
         for e in snap.events:
-            if e.kind == EventKind.JOIN:
-                p.join(e.id, np.array(snap.states[snap.ids.index(e.id)][POS]))
+            if e.kind == EventKind.JOIN and e.id in snap.ids:
+                pos = np.array(snap.states[snap.ids.index(e.id)][POS])
+                try:
+                    p.join(e.id, pos)
+                except ValueError:  # the simhost admitted what the planner cannot fly: it stays on the ground
+                    p.parked[e.id] = pos
             elif e.kind == EventKind.LEAVE and e.id in p.ids:
                 p.leave(e.id)
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]

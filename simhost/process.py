@@ -184,7 +184,9 @@ class SimProcess:
                 h.leave(drone_id, "agent lost")
         self.leaves = []
         for query, req in self.joins:
-            if req.token and req.token in self.dead_tokens:
+            if not req.token:  # without one its leaving could not be seen
+                reply = JoinReply(ok=False, reason="a join needs the agent's liveliness token", run=h.run)
+            elif req.token in self.dead_tokens:
                 reply = JoinReply(ok=False, reason="the agent's liveliness token is already gone", run=h.run)
             else:
                 reply = h.admit(req)
@@ -198,7 +200,7 @@ class SimProcess:
         h.rejected_messages = (self.gate.rejected + sum(self.agent_rejected.values())
                                + (self.last_plan.rejected if self.last_plan else 0))
 
-    def _wait(self, what: str, done: Callable[[], bool], timeout_s: float, awaiting: tuple[str, ...] = ()) -> bool:
+    def _wait(self, done: Callable[[], bool], timeout_s: float, awaiting: tuple[str, ...] = ()) -> bool:
         """Handle the inbox (boundary work included) until done() or timeout; False on timeout."""
         end = time.perf_counter() + timeout_s
         while not done():
@@ -230,7 +232,7 @@ class SimProcess:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")
             initial = set(h.initial)
-            if not self._wait("start", lambda: self.planner_alive and initial <= h.joined, opts.start_timeout_s):
+            if not self._wait(lambda: self.planner_alive and initial <= h.joined, opts.start_timeout_s):
                 missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"])
                 h.outcome = (False, f"not started: {', '.join(missing)} did not come up within "
                                     f"{opts.start_timeout_s:g} s")
@@ -241,6 +243,9 @@ class SimProcess:
                     self._tick(t0)
             except KeyboardInterrupt:
                 h.interrupt()
+            except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
+                _log(f"internal error: {type(exc).__name__}: {exc}")
+                h.interrupt(f"internal error in the simhost ({type(exc).__name__}: {exc})")
             self.wall_s = time.perf_counter() - t0
             return self._end()
 
@@ -249,7 +254,7 @@ class SimProcess:
         realtime = opts.clock == "realtime"
         self._boundary()
         due = tuple(h.due_joins()) if not realtime else ()
-        if due and not self._wait("join", lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
+        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
             h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
                                 f"{opts.join_timeout_s:g} s")
             return
