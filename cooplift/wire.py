@@ -199,6 +199,16 @@ class Plan(_Msg, frozen=True):
     done: bool = False
     rejected: Count = 0  # messages the planner has rejected so far
 
+    def check(self) -> None:
+        super().check()
+        for r in self.refs:
+            r.check()
+            if r.tick != self.tick:
+                raise ValueError(f"refs: the reference of {r.id!r} is for tick {r.tick}, not {self.tick}")
+        if len({r.id for r in self.refs}) != len(self.refs):
+            raise ValueError("refs: two references for one drone")
+        _bounded("events", (e.error_m for e in self.events if e.error_m is not None))
+
     def ref(self, drone_id: str) -> Reference | None:
         return next((r for r in self.refs if r.id == drone_id), None)
 
@@ -282,7 +292,7 @@ def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
 class Gate:
     """Context checks on decoded messages and the count of everything rejected (the report's rejected_messages).
 
-    `log` is called with one line per rejection (rate-limited by the caller if it wishes)."""
+    `log` gets one line for each of the first few rejections of every message type, not a flood."""
 
     def __init__(self, log=None) -> None:
         self.rejected = 0

@@ -141,3 +141,12 @@ def test_a_drone_that_tumbles_fails_the_mission(write_toml):
             break
     ok, failure = host.outcome
     assert not ok and "lost control" in failure and math.isfinite(host.t_s)
+
+
+def test_a_plan_with_a_non_finite_reference_is_refused():
+    ref = Reference(tick=3, t_s=0.3, id="d1", pos_m=(0.0, float("nan"), 1.0))
+    plan = Plan(tick=3, t_s=0.3, phase=Phase.CRUISE, waypoint=1, waypoints_total=2, refs=(ref,))
+    msg, reason = wire.decode(Plan, wire.encode(plan))
+    assert msg is None and "pos_m" in reason
+    ok = msgspec.structs.replace(plan, refs=(msgspec.structs.replace(ref, pos_m=(0.0, 0.0, 1.0)),))
+    assert wire.decode(Plan, wire.encode(ok))[0] == ok
