@@ -16,9 +16,17 @@ import msgspec
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
-Vec3 = tuple[float, float, float]
+# Every number has a physical range, so no overflow can reach the math (the bounds are generous: from a Crazyflie
+# to a heavy-lift frame, from elastic cord to steel line, metres to kilometres).
+Coord = Annotated[float, msgspec.Meta(ge=-1e4, le=1e4)]  # m, world ENU
+Vec3 = tuple[Coord, Coord, Coord]
+Mass = Annotated[float, msgspec.Meta(gt=0, le=1000.0)]  # kg
+Weight = Annotated[float, msgspec.Meta(ge=1e-6, le=1e6)]  # an MPC weight (dimensionless per unit of its quantity)
 DroneId = Annotated[str, msgspec.Meta(pattern=r"^[a-z0-9_-]{1,32}$")]
 LIFT_MARGIN = 1.2  # the team's total rotor thrust must be at least this times the weight it carries
+RK4_OMEGA_DT_MAX = 1.0  # the fastest rope mode times physics_dt; RK4 goes unstable at 2.8 (2 sqrt 2), stay well inside
+INERTIA_RATIO = (0.05, 10.0)  # a quadrotor's J_ii / (m arm^2): ~0.3-1 for real frames; outside, the numbers are wrong
+START_GAP_M = 0.2  # drones stand at least this far apart (and 2 rotor spans), joiners included
 _STEP_RATIO_TOL = 1e-9
 
 
@@ -49,14 +57,18 @@ class _Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=T
 
 
 class SimConfig(_Config):
-    control_dt: Positive = 0.1  # s: controller, observer and planner period
-    physics_dt: Positive = 0.001  # s: integrator substep; control_dt must be a whole multiple
-    duration: Positive = 120.0  # s: the mission fails if not complete by then
-    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
-    gravity: Positive = 9.81  # m/s^2
+    # s: controller, observer and planner period; beyond 0.25 s the MPC cannot hold the paper's 10 deg/s rate limit
+    # over a tick and every solve hits its iteration cap
+    control_dt: Annotated[float, msgspec.Meta(gt=0, le=0.25)] = 0.1
+    physics_dt: Annotated[float, msgspec.Meta(ge=1e-5, le=0.01)] = 0.001  # s: substep; control_dt a whole multiple
+    duration: Annotated[float, msgspec.Meta(gt=0, le=86400.0)] = 120.0  # s: the mission fails if not done by then
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)] = 0  # nothing random yet: the run is deterministic
+    gravity: Annotated[float, msgspec.Meta(ge=0.1, le=100.0)] = 9.81  # m/s^2
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.duration < self.control_dt:
+            raise ValueError(f"duration: {self.duration} s is shorter than one tick (control_dt = {self.control_dt} s)")
         ratio = self.control_dt / self.physics_dt
         if ratio < 1 - _STEP_RATIO_TOL or abs(ratio - round(ratio)) > _STEP_RATIO_TOL * ratio:
             raise ValueError(f"control_dt: must be a whole multiple of physics_dt "
@@ -68,20 +80,37 @@ class SimConfig(_Config):
         return round(self.control_dt / self.physics_dt)
 
 
+Inertia = Annotated[float, msgspec.Meta(gt=0, le=1e3)]  # kg m^2
+
+
 class Vehicle(_Config):
-    mass: Positive = 0.032  # kg
-    inertia: tuple[Positive, Positive, Positive] = (16e-6, 16e-6, 29e-6)  # kg m^2, diagonal of J (body FLU)
-    arm: Positive = 0.033  # m: rotor offset along body x and y (paper's l)
-    kappa: Positive = 0.01  # m: yaw moment per unit rotor thrust
-    max_rotor_force: Positive = 0.15  # N per rotor
+    mass: Mass = 0.032  # kg
+    inertia: tuple[Inertia, Inertia, Inertia] = (16e-6, 16e-6, 29e-6)  # kg m^2, diagonal of J (body FLU)
+    arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] = 0.033  # m: rotor offset along body x and y (paper's l)
+    kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] = 0.01  # m: yaw moment per unit rotor thrust
+    max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] = 0.15  # N per rotor
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        ref = self.mass * self.arm**2
+        lo, hi = INERTIA_RATIO
+        for axis, j in zip("xyz", self.inertia, strict=True):
+            if not lo * ref <= j <= hi * ref:
+                raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a quadrotor's "
+                                 f"is {lo:g}-{hi:g} x ({lo * ref:.3g}-{hi * ref:.3g} kg m^2 for this mass and arm)")
+
+    @property
+    def span_m(self) -> float:
+        """Rotor to rotor across the diagonal: two drones whose centres are closer than this have collided."""
+        return 2.0 * math.sqrt(2.0) * self.arm
 
 
 class Payload(_Config):
-    mass: Positive = 0.01  # kg, point mass
+    mass: Mass = 0.01  # kg, point mass
     start: Vec3 = (0.0, 0.0, 0.0)  # m, world ENU
-    rope_length: Positive = 1.0  # m, unstretched l0
-    rope_stiffness: Positive = 0.11  # N/m
-    rope_damping: NonNegative = 0.0222  # N s/m, along the rope
+    rope_length: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 1.0  # m, unstretched l0
+    rope_stiffness: Annotated[float, msgspec.Meta(gt=0, le=1e7)] = 0.11  # N/m
+    rope_damping: Annotated[float, msgspec.Meta(ge=0, le=1e5)] = 0.0222  # N s/m, along the rope
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -90,16 +119,17 @@ class Payload(_Config):
 
 
 class ControllerConfig(_Config):
-    horizon: Annotated[int, msgspec.Meta(ge=2, le=200)] = 25  # steps of control_dt
+    horizon: Annotated[int, msgspec.Meta(ge=2, le=60)] = 25  # steps of control_dt (the QP's size grows with it)
     backend: Annotated[str, msgspec.Meta(pattern=r"^(daqp|osqp|lqr)$")] = "daqp"  # lqr: limits ignored (baseline)
     discretization: Annotated[str, msgspec.Meta(pattern=r"^(zoh|euler)$")] = "zoh"
-    max_tilt_deg: Positive = 15.0  # |roll|, |pitch| limit
-    max_rate_deg_s: Positive = 10.0  # |roll rate|, |pitch rate| limit (paper's 10 deg/s)
-    q_pos: Positive = 4.0  # state weights (diagonal of Q, per unit of the state)
-    q_vel: Positive = 2.0
-    q_angle: Positive = 1.0
-    q_rate: Positive = 0.1
-    r_force: Positive = 100.0  # input weight (diagonal of R, per N^2)
+    # |roll|, |pitch| limit: the hover model is a small-angle one, and past 60 deg a drone counts as lost
+    max_tilt_deg: Annotated[float, msgspec.Meta(gt=0, le=45.0)] = 15.0
+    max_rate_deg_s: Annotated[float, msgspec.Meta(gt=0, le=720.0)] = 10.0  # |roll, pitch rate| limit (paper's 10)
+    q_pos: Weight = 4.0  # state weights (diagonal of Q, per unit of the state)
+    q_vel: Weight = 2.0
+    q_angle: Weight = 1.0
+    q_rate: Weight = 0.1
+    r_force: Weight = 100.0  # input weight (diagonal of R, per N^2)
     observer_poles: tuple[Positive, ...] = tuple((93.0 + i) / 130.0 for i in range(15))  # discrete, inside unit disc
 
     def __post_init__(self) -> None:
@@ -124,11 +154,11 @@ class DroneSpec(_Config):
     id: DroneId
     start: Vec3  # m, world ENU; z = 0 on the ground
     # per-drone overrides of [vehicle]; None keeps the default
-    mass: Positive | None = None
-    inertia: tuple[Positive, Positive, Positive] | None = None
-    arm: Positive | None = None
-    kappa: Positive | None = None
-    max_rotor_force: Positive | None = None
+    mass: Mass | None = None
+    inertia: tuple[Inertia, Inertia, Inertia] | None = None
+    arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] | None = None
+    kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] | None = None
+    max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -143,11 +173,11 @@ class DroneSpec(_Config):
 
 
 class Plan(_Config):
-    waypoints: tuple[Vec3, ...]  # m: where the BOX should go, in order (world ENU)
-    tolerance: Positive = 0.15  # m: a waypoint counts as reached when the box is within this distance
+    waypoints: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)]  # m: where the BOX goes, in order
+    tolerance: Annotated[float, msgspec.Meta(gt=0, le=10.0)] = 0.15  # m: a waypoint is reached this close
     land: bool = True  # lower the box under the last waypoint, then land the drones
-    speed: Positive = 0.3  # m/s: how fast the references move
-    settle_s: NonNegative = 1.0  # s: the team must be settled this long at a waypoint before advancing
+    speed: Annotated[float, msgspec.Meta(gt=0, le=10.0)] = 0.3  # m/s: how fast the references move
+    settle_s: Annotated[float, msgspec.Meta(ge=0, le=600.0)] = 1.0  # s settled at a waypoint before advancing
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -202,6 +232,18 @@ class Scenario(_Config):
             if e.at >= self.sim.duration:
                 raise ValueError(f"events[{i}].at: {e.at} s is not before sim.duration = {self.sim.duration} s")
             last = e.at
+        vehicles = self._resolved_vehicles()
+        for i, (d, v) in enumerate(zip(self.drones, vehicles, strict=True)):
+            own = 4 * v.max_rotor_force / (v.mass * self.sim.gravity)
+            if own < LIFT_MARGIN:
+                field = (f"drones[{i}].max_rotor_force" if d.max_rotor_force is not None else
+                         f"drones[{i}].mass" if d.mass is not None else "vehicle.max_rotor_force")
+                raise ValueError(f"{field}: {d.id}'s rotors give {own:.3f}x its own weight; each drone "
+                                 f"needs >= {LIFT_MARGIN}x (max_rotor_force >= "
+                                 f"{LIFT_MARGIN * v.mass * self.sim.gravity / 4:.4g} N for {v.mass:g} kg)")
+        self._check_starts(vehicles)
+        if self.payload is not None:
+            self._check_rope_integration(min(v.mass for v in vehicles))
         margin = self.thrust_margin
         if margin < LIFT_MARGIN:
             raise ValueError(
@@ -214,6 +256,43 @@ class Scenario(_Config):
                 if gap > self.payload.rope_length:
                     raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from the payload, beyond "
                                      f"rope_length = {self.payload.rope_length:g} m (its rope would be taut at t = 0)")
+
+    def _resolved_vehicles(self) -> list[Vehicle]:
+        out = []
+        for i, d in enumerate(self.drones):
+            try:
+                out.append(d.vehicle(self.vehicle))
+            except ValueError as exc:  # an override that makes the vehicle unphysical names the drone
+                raise ValueError(f"drones[{i}].{exc}") from None
+        return out
+
+    def _check_starts(self, vehicles: list[Vehicle]) -> None:
+        """Drones (joiners included) stand at least START_GAP_M and two rotor spans apart."""
+        gap = max(START_GAP_M, 2 * max(v.span_m for v in [*vehicles, self.vehicle]))
+        places = [(f"drones[{i}].start", d.id, d.start) for i, d in enumerate(self.drones)]
+        places += [(f"events[{i}].join.start", e.join.id, e.join.start) for i, e in enumerate(self.events)]
+        for k, (field, who, p) in enumerate(places):
+            for _, other, q in places[:k]:
+                if math.dist(p, q) < gap:
+                    raise ValueError(f"{field}: {who} starts {math.dist(p, q):.3f} m from {other}; drones must "
+                                     f"stand at least {gap:.2f} m apart")
+
+    def _check_rope_integration(self, lightest_drone_kg: float) -> None:
+        """RK4 must resolve the fastest rope mode at physics_dt: a box held by every drone the scenario reaches,
+        each rope pulling box and drone apart (stiffness: omega = sqrt(k (n / m_box + 1 / m_drone)); damping:
+        the rate c (n / m_box + 1 / m_drone))."""
+        p, dt = self.payload, self.sim.physics_dt
+        inv_mass = (len(self.drones) + len(self.events)) / p.mass + 1.0 / lightest_drone_kg
+        omega = math.sqrt(p.rope_stiffness * inv_mass)
+        rate = p.rope_damping * inv_mass
+        fastest = max(omega, rate)
+        if fastest * dt > RK4_OMEGA_DT_MAX:
+            cause = (f"rope_stiffness = {p.rope_stiffness:g} N/m gives a rope mode of {omega:.0f} rad/s"
+                     if omega >= rate else f"rope_damping = {p.rope_damping:g} N s/m gives a rope rate of "
+                                          f"{rate:.0f} 1/s")
+            raise ValueError(f"sim.physics_dt: {dt:g} s is too coarse for these ropes: {cause} with a "
+                             f"{p.mass:g} kg box; RK4 needs physics_dt <= {RK4_OMEGA_DT_MAX / fastest:.2g} s "
+                             f"(or softer ropes, or a heavier box)")
 
     def vehicles(self) -> dict[str, Vehicle]:
         """Each initial drone's resolved vehicle, by id."""
@@ -257,6 +336,8 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         raise ScenarioError(f"{source}: {field}: {reason}".replace("\n", " ")) from None
     except msgspec.DecodeError as exc:
         raise ScenarioError(f"{source}: invalid TOML: {exc}".replace("\n", " ")) from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: invalid TOML: nested too deeply") from None
 
 
 def load_scenario(path: str | Path) -> Scenario:

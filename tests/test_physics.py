@@ -113,9 +113,9 @@ def test_rope_never_pushes():
 
 @pytest.mark.parametrize("stiffness", [0.11, 1.1], ids=["paper", "10x stiffer"])
 def test_bouncing_box_keeps_its_energy_without_damping(stiffness):
-    """A box on an undamped rope below a fixed anchor (a drone of 1e6 kg hovering): energy within 0.5 % over 10 s."""
+    """A box on an undamped rope below a fixed anchor (a drone of 1000 kg hovering): energy within 0.5 % over 10 s."""
     payload = Payload(mass=0.01, start=(0.0, 0.0, 1.0), rope_length=1.0, rope_stiffness=stiffness, rope_damping=0.0)
-    anchor = Vehicle(mass=1e6, max_rotor_force=1e7)
+    anchor = Vehicle(mass=1000.0, inertia=(1.0, 1.0, 2.0), max_rotor_force=1e4)
     world = World(0.1, 0.001, G, payload)
     world.add_drone("anchor", anchor, (0.0, 0.0, 3.0), hooked=True)
     world.box[2] = 1.5  # start stretched 0.5 m: it bounces, going slack near the top
@@ -152,7 +152,7 @@ def test_falling_drone_lands_without_penetrating_or_sinking():
 
 def test_box_leaves_the_ground_only_once_the_ropes_carry_its_weight():
     payload = Payload(mass=0.01, start=(0.0, 0.0, 0.0))
-    lifter = Vehicle(mass=1.0, max_rotor_force=100.0)  # heavy and strong: rises at a steady 0.05 m/s^2
+    lifter = Vehicle(mass=1.0, inertia=(1e-3, 1e-3, 2e-3), max_rotor_force=100.0)  # rises at a steady 0.05 m/s^2
     world = World(0.1, 0.001, G, payload)
     world.add_drone("lift", lifter, (0.0, 0.0, 0.9), hooked=True)
     forces = np.full((1, 4), lifter.mass * (G + 0.05) / 4)

@@ -97,6 +97,34 @@ BAD = [
      "events[0].at"),
     ("bad controller backend", lambda t: t + '[controller]\nbackend = "magic"\n', "controller.backend"),
     ("invalid TOML", lambda t: t + "\n[sim\n", "invalid TOML"),
+    # physical validation: each of these was once accepted and then stalled, crashed or blamed the wrong thing
+    ("control_dt the MPC cannot serve", lambda t: t.replace("control_dt = 0.1", "control_dt = 0.5\nphysics_dt = 0.01")
+     .replace("physics_dt = 0.001\n", ""), "sim.control_dt"),
+    ("huge horizon", lambda t: t + "[controller]\nhorizon = 200\n", "controller.horizon"),
+    ("tiny inertia", lambda t: t.replace("mass = 0.032", "mass = 0.032\ninertia = [1e-12, 1e-12, 1e-12]"),
+     "vehicle.inertia"),
+    ("huge kappa", lambda t: t.replace("mass = 0.032", "mass = 0.032\nkappa = 1e6"), "vehicle.kappa"),
+    ("endless duration", lambda t: t.replace("duration = 30.0", "duration = 1e308"), "sim.duration"),
+    ("endless rope", lambda t: t.replace("mass = 0.01", "mass = 0.01\nrope_length = 1e308"), "payload.rope_length"),
+    ("no gravity", lambda t: t.replace("physics_dt = 0.001", "physics_dt = 0.001\ngravity = 1e-308"), "sim.gravity"),
+    ("vanishing steps", lambda t: t.replace("control_dt = 0.1", "control_dt = 1e-300")
+     .replace("physics_dt = 0.001", "physics_dt = 1e-300"), "sim.physics_dt"),
+    ("rope too stiff for RK4", lambda t: t.replace("mass = 0.01", "mass = 0.01\nrope_stiffness = 1e5"),
+     "sim.physics_dt: 0.001 s is too coarse for these ropes: rope_stiffness"),
+    ("rope too damped for RK4", lambda t: t.replace("mass = 0.01", "mass = 0.01\nrope_damping = 100.0"),
+     "sim.physics_dt: 0.001 s is too coarse for these ropes: rope_damping"),
+    ("two drones on one spot", lambda t: t.replace("start = [-0.35, 0.0, 0.0]", "start = [0.0, 0.6, 0.0]"),
+     "drones[1].start"),
+    ("a join on a drone", lambda t: t + '[[events]]\nat = 5.0\njoin = { id = "d9", start = [0.0, 0.6, 0.0] }\n',
+     "events[0].join.start"),
+    ("a drone that cannot lift itself", lambda t: t.replace('id = "d2"', 'id = "d2"\nmax_rotor_force = 0.08')
+     .replace("[vehicle]\nmass = 0.032", "[vehicle]\nmass = 0.032\nmax_rotor_force = 0.5"),
+     "drones[1].max_rotor_force"),
+    ("an unphysical override", lambda t: t.replace('id = "d2"', 'id = "d2"\nmass = 100.0'), "drones[1].inertia"),
+    ("tilt past the lost-control limit", lambda t: t + "[controller]\nmax_tilt_deg = 1000.0\n",
+     "controller.max_tilt_deg"),
+    ("shorter than a tick", lambda t: t.replace("duration = 30.0", "duration = 0.05"), "sim.duration"),
+    ("nested too deeply", lambda t: "x = " + "[" * 100000, "nested too deeply"),
 ]
 
 
