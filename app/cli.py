@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import signal
@@ -11,7 +12,7 @@ from pathlib import Path
 
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 NOT_BUILT = ("bridge", "view")
 
@@ -191,7 +192,6 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
          clock: str = "lockstep", speed: float = 1.0, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0) -> int:
     from app.display import fly_distributed, fly_local, point_latest, print_summary, save_trace
-    from cooplift.report import write_report
 
     if not local:
         from app.launcher import Launch, endpoint_problem
@@ -222,7 +222,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
 
             with np.load(trace_path) as npz:
                 arrays = {k: npz[k] for k in npz.files}
-    write_report(report, path)  # first: whatever follows, the measured report is kept
+    path = _keep_report(report, path, folder)  # first: whatever follows, the measured report is kept
     if folder is not None and not out:
         point_latest(folder)
     print_summary(report, path)
@@ -232,9 +232,45 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
             print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
         except (OSError, ValueError, KeyboardInterrupt) as exc:
             print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
-    if str(report["failure"]).startswith("interrupted"):
+    return _exit_code(report)
+
+
+def _exit_code(report: dict) -> int:
+    """0 done, 1 the mission failed, 3 an internal error ended it, 128 + N a signal N stopped it (130: Ctrl-C)."""
+    failure = str(report["failure"])
+    if failure.startswith("interrupted"):
+        for name in ("SIGTERM", "SIGHUP"):
+            if name in failure:
+                return 128 + getattr(signal, name)
         return EXIT_INTERRUPTED
+    if "internal error" in failure:
+        return EXIT_INTERNAL
     return EXIT_OK if report["ok"] else EXIT_FAILED
+
+
+def _keep_report(report: dict, path: Path, folder: Path | None) -> Path:
+    """Write the report where asked or, if that fails, in the run folder, the working folder or the temporary
+    one, saying where: a measured run is never lost. Returns where it went."""
+    import tempfile
+    from datetime import datetime
+
+    from cooplift.report import write_report
+
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    tries = [path] + ([folder / "report.json"] if folder is not None else [])
+    name = f"cooplift-report-{stamp}.json"
+    tries += [Path.cwd() / name, Path(tempfile.gettempdir()) / name]
+    problem = None
+    for where in dict.fromkeys(tries):
+        try:
+            write_report(report, where)
+        except OSError as exc:
+            problem = problem or f"cannot write {where}: {exc.strerror or exc}"
+            continue
+        if where != path:
+            print(f"cooplift: warning: {problem}; the report is at {where}", file=sys.stderr)
+        return where
+    raise OSError(problem)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -259,7 +295,6 @@ def _run(args: argparse.Namespace) -> int:
 def _sim(args: argparse.Namespace) -> int:
     from agents.controller import Controller
     from app.display import print_summary
-    from cooplift.report import write_report
     from simhost.process import SimOptions, SimProcess
 
     scenario = _load(args.scenario)
@@ -275,16 +310,14 @@ def _sim(args: argparse.Namespace) -> int:
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
     if report_path is not None:
-        write_report(report, report_path)
+        report_path = _keep_report(report, report_path, None)
     if args.trace and proc.host.trace is not None:
         import numpy as np
 
         np.savez_compressed(args.trace, **proc.host.trace.arrays())
     if not args.quiet:
         print_summary(report, report_path or Path("(not written: no --report)"))
-    if str(report["failure"]).startswith("interrupted"):
-        return EXIT_INTERRUPTED
-    return EXIT_OK if report["ok"] else EXIT_FAILED
+    return _exit_code(report)
 
 
 def _planner(args: argparse.Namespace) -> int:
@@ -341,6 +374,10 @@ def _bench(args: argparse.Namespace) -> int:
 
         run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
     elif args.name == "mpc":
+        missing = [m for m in ("cvxpy", "clarabel") if importlib.util.find_spec(m) is None]
+        if missing:
+            return _bad(f"bench mpc: the paper's CVXPY baseline needs {' and '.join(missing)}: "
+                        f"pip install 'cooplift[bench]' (make test installs it too)")
         from benchmarks.mpc import run
 
         run(args.json_path, ticks=30 if args.quick else 300)
@@ -354,8 +391,16 @@ def _bench(args: argparse.Namespace) -> int:
 ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal}
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP: the run ends like Ctrl-C (a report is written), and says which signal it was."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.why = f"interrupted by {signal.Signals(signum).name}"
+
+
 def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+    raise Interrupted(signum)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -364,7 +409,8 @@ def main(argv: list[str] | None = None) -> int:
         from app.launcher import die_with_parent
 
         die_with_parent()
-        signal.signal(signal.SIGTERM, _interrupt)  # a role stopped by its launcher ends like Ctrl-C
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # end like Ctrl-C: a run still writes its report
+        signal.signal(sig, _interrupt)
     handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, **ROLES}.get(args.command, _not_built)
     try:
         return handler(args)
@@ -385,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"cooplift: internal error: {type(exc).__name__}: {exc} (COOPLIFT_TRACEBACK=1 shows where)",
               file=sys.stderr)
-        return EXIT_FAILED
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

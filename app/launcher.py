@@ -145,7 +145,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     called for each progress message. Every child is gone when this returns."""
     progress: queue.SimpleQueue = queue.SimpleQueue()
     joiners = {e.join.id: e.join.start for e in launch.scenario.events}
-    interrupted = False
+    interrupted = None  # why the launcher was stopped (Ctrl-C, SIGTERM, SIGHUP)
     try:
         sim = launch.start_sim()
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,))) as z:
@@ -177,8 +177,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                         launch.start_agent(drone_id, joiners.pop(drone_id))
                 if on_progress is not None:
                     on_progress(msg)
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as exc:
+        interrupted = getattr(exc, "why", "interrupted")
     except ZenohSetupError as exc:
         launch.stop()
         return None, str(exc)
@@ -190,6 +190,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
 
     report = json.loads(launch.report_path.read_text())
     report["processes"] = launch.processes()
+    if interrupted and str(report["failure"]).startswith("interrupted"):  # the simhost saw only our SIGINT
+        report["failure"] = interrupted + report["failure"][len("interrupted"):]
     return report, None
 
 

@@ -52,8 +52,10 @@ class LocalMission:
                 host.step(commands)
                 if on_tick and host.outcome is None:
                     on_tick(self, host.t_s)
-        except KeyboardInterrupt:  # Ctrl-C: stop, and still report what was measured
-            host.interrupt()
+        except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM, SIGHUP): stop, and still report what was measured
+            host.interrupt(getattr(exc, "why", "interrupted"))
+        except Exception as exc:  # a bug, in our code or a user's controller: the report of what flew is kept
+            host.interrupt(f"internal error ({type(exc).__name__}: {exc})")
         return host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
 
     @property

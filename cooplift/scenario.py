@@ -96,8 +96,9 @@ class Vehicle(_Config):
         lo, hi = INERTIA_RATIO
         for axis, j in zip("xyz", self.inertia, strict=True):
             if not lo * ref <= j <= hi * ref:
-                raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a quadrotor's "
-                                 f"is {lo:g}-{hi:g} x ({lo * ref:.3g}-{hi * ref:.3g} kg m^2 for this mass and arm)")
+                raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a "
+                                 f"quadrotor's is {lo:g}-{hi:g} x ({lo * ref:.3g}-{hi * ref:.3g} kg m^2 for this "
+                                 f"mass and arm)")
 
     @property
     def span_m(self) -> float:

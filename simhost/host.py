@@ -17,7 +17,7 @@ import numpy as np
 from cooplift.geometry import team_problem
 from cooplift.recorder import Recorder, Trace, tilt_deg
 from cooplift.scenario import Payload, Scenario
-from cooplift.state import POS, QUAT
+from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Command,
     DroneState,
@@ -33,6 +33,8 @@ from simhost.failsafe import Failsafe
 from simhost.world import World
 
 LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission fails
+MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails
+DIVERGED = (1e4, 1e3, 1e4)  # |position| [m], |velocity| [m/s], |body rate| [rad/s] beyond which the state diverged
 ENDED_PHASES = (Phase.SETDOWN, Phase.LANDING, Phase.DONE)
 
 
@@ -64,6 +66,7 @@ class SimHost:
         self._rope: dict[str, tuple] = {}  # each drone's rope force, mean over the last tick [N; world ENU]
         self._plan: Plan | None = None
         self._held: dict[str, np.ndarray] = {}  # each drone's last rotor forces
+        self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
 
     # --- between ticks --------------------------------------------------------------------------------------
     @property
@@ -194,13 +197,14 @@ class SimHost:
                 forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
             elif i in commands:
                 forces[k] = self._held[i] = np.asarray(commands[i].rotor_forces_n)
+                self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
             else:
                 self.deadline_misses += 1
                 forces[k] = self._held.get(i, 0.0)
         result = w.step(forces)
         self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
         self._events, self._snap = [], None
-        failure = self._check()
+        failure = self._check() or self._failed_controller(commands)
         after = self.snapshot()
         self.rec.tick(before, self._plan, commands, after)
         if self.trace is not None:
@@ -216,13 +220,45 @@ class SimHost:
             self.outcome = (False, f"{why} at t = {self.world.t_s:.1f} s")
 
     def _check(self) -> str | None:
+        """The physical failures, the integrator's first: a blown-up state is not a drone's fault."""
         w = self.world
-        if not np.all(np.isfinite(w.states)) or not np.all(np.isfinite(w.box)):
-            return f"non-finite state at t = {w.t_s:.1f} s"
+        x = w.states
+        limits = np.array(DIVERGED)
+        worst = np.column_stack([np.abs(x[:, POS]).max(axis=1), np.abs(x[:, VEL]).max(axis=1),
+                                 np.abs(x[:, RATE]).max(axis=1)]) if len(x) else np.zeros((0, 3))
+        bad = ~np.all(np.isfinite(x), axis=1) | np.any(worst > limits, axis=1)
+        if bad.any() or not np.all(np.isfinite(w.box)) or np.abs(w.box).max() > DIVERGED[0]:
+            who = f"drone {w.ids[int(np.argmax(bad))]}" if bad.any() else "the box"
+            return (f"the simulation diverged at t = {w.t_s:.1f} s ({who}'s state is non-finite or beyond "
+                    f"{DIVERGED[0]:g} m, {DIVERGED[1]:g} m/s): the RK4 integrator at physics_dt = {w.physics_dt:g} s "
+                    f"cannot follow it; a smaller physics_dt, softer ropes or a heavier box")
         for k, i in enumerate(w.ids):
-            tilt = tilt_deg(w.states[k, QUAT])
+            tilt = tilt_deg(x[k, QUAT])
             if tilt > LOST_TILT_DEG:
                 return f"drone {i} lost control at t = {w.t_s:.1f} s (tilt {tilt:.0f} deg)"
+        return self._collision()
+
+    def _collision(self) -> str | None:
+        """Two drones closer than a rotor span (either in the air) have collided."""
+        w = self.world
+        if len(w.ids) < 2:
+            return None
+        pos = w.states[:, POS]
+        span = np.array([w.vehicles[i].span_m for i in w.ids])
+        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+        airborne = pos[:, 2] > 0.02
+        hit = (d < np.maximum(span[:, None], span[None, :])) & (airborne[:, None] | airborne[None, :])
+        np.fill_diagonal(hit, False)
+        if not hit.any():
+            return None
+        a, b = np.argwhere(hit)[0]
+        return f"collision {w.ids[a]}-{w.ids[b]} at t = {w.t_s:.1f} s (centres {d[a, b]:.3f} m apart)"
+
+    def _failed_controller(self, commands: dict[str, Command]) -> str | None:
+        for i, n in self._fallbacks.items():
+            if n >= MAX_FALLBACKS and i in commands:
+                return (f"controller of {i} failed: {n} consecutive solver failures at t = {self.world.t_s:.1f} s "
+                        f"(last status: {commands[i].status or 'unknown'})")
         return None
 
     def _timeout(self) -> str:

@@ -241,8 +241,8 @@ class SimProcess:
             try:
                 while h.outcome is None:
                     self._tick(t0)
-            except KeyboardInterrupt:
-                h.interrupt()
+            except KeyboardInterrupt as exc:
+                h.interrupt(getattr(exc, "why", "interrupted"))
             except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
                 _log(f"internal error: {type(exc).__name__}: {exc}")
                 h.interrupt(f"internal error in the simhost ({type(exc).__name__}: {exc})")

@@ -42,3 +42,13 @@ def test_bench_swarm_writes_contract_json(tmp_path):
                     "agent_rss_mb_max"):
             assert r[key] > 0, key
         assert r["physics_ms_p50"] < r["tick_ms_p50"]
+
+
+def test_bench_mpc_without_its_baseline_says_what_to_install(monkeypatch, capsys):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "cvxpy" else real(name, *a))
+    assert main(["bench", "mpc", "--quick"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cvxpy" in err and "cooplift[bench]" in err and len(err.splitlines()) == 1

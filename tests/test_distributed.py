@@ -232,6 +232,15 @@ def test_sigint_to_the_launcher_stops_every_child_and_reports(launched):
     assert all(not Path(f"/proc/{p}").exists() or _zombie(p) for p in children)
 
 
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_sigterm_and_sighup_end_a_run_like_ctrl_c(launched, sig, code):
+    run = launched(SCENARIOS / "drones-only.toml")
+    run.wait_for(lambda p: p.t_s > 1.0)
+    run.proc.send_signal(sig)
+    got, report = run.finish(timeout_s=10.0)
+    assert got == code and report["failure"].startswith(f"interrupted by {signal.Signals(sig).name} at t = ")
+
+
 def _zombie(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"

@@ -302,3 +302,53 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
     assert any(s["team"] == ["d1", "d3"] and all(abs(v - 0.5) <= 0.02 for v in s["shares"].values())
                for s in r["load_share_segments"])
     assert r["min_separation_m"] >= 0.5
+
+
+def test_sigterm_in_a_local_run_is_reported_with_its_name():
+    from app.cli import Interrupted, _exit_code
+
+    def terminate(mission, t):
+        if t >= 5.0:
+            raise Interrupted(15)
+
+    report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), on_tick=terminate)
+    assert report["failure"] == "interrupted by SIGTERM at t = 5.0 s" and _exit_code(report) == 143
+
+
+def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
+    """A controller that breaks at t = 3 s: the run ends with that reason, a full report and its own exit code."""
+    from agents.controller import Controller
+    from app.cli import _exit_code
+
+    class Breaks(Controller):
+        def step(self, state, ref_pos_m, t_s, ref_yaw_rad=0.0, ref_vel_m_s=None):
+            if t_s >= 3.0:
+                raise ZeroDivisionError("a bug")
+            return super().step(state, ref_pos_m, t_s, ref_yaw_rad, ref_vel_m_s)
+
+    report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Breaks)
+    assert report["failure"] == "internal error (ZeroDivisionError: a bug) at t = 3.0 s"
+    assert report["sim_time_s"] == pytest.approx(3.0) and _exit_code(report) == 3 and _no_nan(report)
+
+
+def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path, monkeypatch, capsys):
+    """The path passed every check before the flight, and then the disk was full: the report goes elsewhere."""
+    import errno
+
+    from cooplift import report as report_module
+
+    real = report_module.write_report
+    asked = tmp_path / "r" / "report.json"
+
+    def disk_full_there(report, path):
+        if path == asked:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(report, path)
+
+    monkeypatch.setattr(report_module, "write_report", disk_full_there)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--report", str(asked)]) == 0
+    kept = list(tmp_path.glob("cooplift-report-*.json"))
+    assert len(kept) == 1 and json.loads(kept[0].read_text())["ok"] and not asked.exists()
+    err = capsys.readouterr().err
+    assert f"cannot write {asked}: No space left on device" in err and str(kept[0]) in err

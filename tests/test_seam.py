@@ -150,3 +150,46 @@ def test_a_plan_with_a_non_finite_reference_is_refused():
     assert msg is None and "pos_m" in reason
     ok = msgspec.structs.replace(plan, refs=(msgspec.structs.replace(ref, pos_m=(0.0, 0.0, 1.0)),))
     assert wire.decode(Plan, wire.encode(ok))[0] == ok
+
+
+def _hovering_host(write_toml, starts):
+    from planner.node import PlannerNode
+    from simhost.host import SimHost
+
+    drones = "".join(f'[[drones]]\nid = "{i}"\nstart = [{x}, {y}, {z}]\n' for i, (x, y, z) in starts.items())
+    s = load_scenario(write_toml(f'name = "h"\n{drones}[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\n'))
+    host = SimHost(s)
+    for d in s.drones:
+        assert host.admit(wire.JoinRequest(id=d.id)).ok
+    return host, PlannerNode(s)
+
+
+def test_drones_that_touch_have_collided(write_toml):
+    host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 1.0), "b": (0.5, 0.0, 1.0)})
+    host.world.states[1, 0] = 0.05  # b blown into a (the physics has no drone-drone contact)
+    host.plan(planner.step(host.snapshot()))
+    host.step({s.id: Command(tick=s.tick, id=s.id, rotor_forces_n=(0.0785,) * 4) for s in host.states()})
+    ok, failure = host.outcome
+    assert not ok and failure.startswith("collision a-b at t = 0.1 s")
+
+
+def test_a_controller_whose_solver_keeps_failing_ends_the_run_and_says_so(write_toml):
+    from simhost.host import MAX_FALLBACKS
+
+    host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 0.0)})
+    for k in range(MAX_FALLBACKS):
+        assert host.outcome is None
+        host.plan(planner.step(host.snapshot()))
+        host.step({"a": Command(tick=k, id="a", rotor_forces_n=(0.0,) * 4, fallback=True, status="iteration cap")})
+    ok, failure = host.outcome
+    assert not ok and failure == (f"controller of a failed: {MAX_FALLBACKS} consecutive solver failures at "
+                                  f"t = 2.0 s (last status: iteration cap)")
+
+
+def test_a_diverging_state_blames_the_integrator_not_the_drone(write_toml):
+    host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 1.0)})
+    host.world.states[0, 5] = 5e3  # climbing at 5 km/s: nothing physical does
+    host.plan(planner.step(host.snapshot()))
+    host.step({"a": Command(tick=0, id="a", rotor_forces_n=(0.0785,) * 4)})
+    ok, failure = host.outcome
+    assert not ok and "diverged" in failure and "physics_dt" in failure and "lost control" not in failure
