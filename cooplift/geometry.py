@@ -33,7 +33,7 @@ class Formation:
 
 
 def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 25.0,
-              min_separation_m: float = 0.5) -> Formation:
+              min_separation_m: float = 0.5) -> Formation:  # defaults: ROPE_ANGLE_DEG, MIN_SEPARATION_M
     """Static equilibrium of a box hanging from n drones on identical ropes at the given angle from vertical:
     n T cos(a) = m g, rope length L = l0 + T / k, slot at radius L sin(a), height L cos(a). The angle widens until
     neighbouring slots are at least min_separation_m apart."""
@@ -64,24 +64,48 @@ def slack_offset(offset: np.ndarray, rope_length_m: float, slack_m: float = SLAC
     return offset / np.linalg.norm(offset) * reach
 
 
-def team_problem(n: int, payload: Payload, gravity: float) -> str | None:
-    """Why a team of n drones cannot carry this payload in formation (None if it can)."""
+MIN_SEPARATION_M = 0.5  # neighbouring slots at least this far apart
+ROPE_ANGLE_DEG = 25.0  # the loaded ropes' angle from the vertical, widened only if the ring needs it
+
+
+def team_problem(n: int, payload: Payload, gravity: float) -> tuple[str, str] | None:
+    """(field to blame, reason) if a team of n drones cannot carry this payload in formation; None if it can."""
     try:
         f = formation(n, payload, gravity)
     except ValueError as exc:
-        return str(exc)
+        return "payload.rope_length", str(exc)
     if n > 1 and f.radius_m >= payload.rope_length - SLACK_M:
-        return (f"ropes of {payload.rope_length:g} m cannot hang slack below a ring of {n} drones "
-                f"{f.separation_m:.2f} m apart")
+        stretch = f.tension_n / payload.rope_stiffness
+        if stretch > 0.5 * payload.rope_length:  # the ropes are long enough; they stretch too much
+            return "payload.rope_stiffness", (
+                f"ropes of {payload.rope_stiffness:g} N/m stretch {stretch:.2f} m under their share of the box "
+                f"({f.tension_n:.3g} N), which spreads the ring of {n} beyond the ropes' slack reach; stiffen them "
+                f"to >= {2 * f.tension_n / payload.rope_length:.3g} N/m")
+        return "payload.rope_length", (f"ropes of {payload.rope_length:g} m cannot hang slack below a ring of {n} "
+                                       f"drones {f.separation_m:.2f} m apart")
     return None
+
+
+def virtual_payload(n: int, gravity: float) -> Payload:
+    """Without a box a team flies the formation of a virtual one: the paper's box and ropes, the ropes lengthened
+    when a ring of n drones needs it (there is no rope to be too short)."""
+    p = Payload()
+    if n < 2 or team_problem(n, p, gravity) is None:
+        return p
+    radius = MIN_SEPARATION_M / (2 * np.sin(np.pi / n))
+    return Payload(rope_length=float(np.ceil((radius / np.sin(np.deg2rad(ROPE_ANGLE_DEG)) + 0.1) * 10) / 10))
+
+
+def carried(s: Scenario, n: int) -> Payload:
+    """The payload whose formation a team of n flies in this scenario (the virtual one without a box)."""
+    return s.payload if s.payload is not None else virtual_payload(n, s.sim.gravity)
 
 
 def check_formations(s: Scenario, source: str) -> None:
     """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
     raise ScenarioError naming the field otherwise (so nothing starts)."""
-    payload = s.payload or Payload()
     sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
     for n, field in sizes:
-        problem = team_problem(n, payload, s.sim.gravity)
+        problem = team_problem(n, carried(s, n), s.sim.gravity)
         if problem:
-            raise ScenarioError(f"{source}: payload.rope_length: {problem} (team of {n}, {field})")
+            raise ScenarioError(f"{source}: {problem[0]}: {problem[1]} (team of {n}, {field})")

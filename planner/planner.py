@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from cooplift.geometry import SLACK_M, Formation, formation, slack_offset
+from cooplift.geometry import SLACK_M, Formation, formation, slack_offset, virtual_payload
 from cooplift.scenario import Payload, Plan
 from cooplift.wire import Event, EventKind, Phase
 from planner.formation import Shaper, assign, smoothstep
@@ -68,7 +68,6 @@ class Planner:
     def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
                  drone_starts_m: dict[str, np.ndarray]) -> None:
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
-        self.geometry_payload = payload or Payload()  # drones-only flies the same formation
         self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
         self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
         self.phase = Phase.GATHER
@@ -102,7 +101,7 @@ class Planner:
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
-        formation(len(self.ids) + 1, self.geometry_payload, self.gravity)  # raises before anything changes
+        formation(len(self.ids) + 1, self._geometry(len(self.ids) + 1), self.gravity)  # raises before any change
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
@@ -137,6 +136,14 @@ class Planner:
             carrying = self.phase not in (Phase.GATHER, Phase.LANDING, Phase.DONE) and self._box_left_ground
             self._reform(set(self.ids) - self.pending if carrying else set(), min_s=LOAD_S)
             self._await_settle = True
+
+    def _geometry(self, n: int) -> Payload:
+        """The payload whose formation n drones fly (without a box: a virtual one, sized for the ring)."""
+        return self.payload if self.payload is not None else virtual_payload(n, self.gravity)
+
+    @property
+    def geometry_payload(self) -> Payload:
+        return self._geometry(len(self.ids))
 
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""

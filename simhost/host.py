@@ -14,9 +14,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cooplift.geometry import team_problem
+from cooplift.geometry import carried, team_problem
 from cooplift.recorder import Recorder, Trace, tilt_deg
-from cooplift.scenario import Payload, Scenario
+from cooplift.scenario import START_GAP_M, Scenario
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Command,
@@ -128,10 +128,17 @@ class SimHost:
             return f"drone {req.id!r} is not in the scenario: give its start position (--start X,Y,Z)"
         if req.start is not None and req.start[2] < 0:
             return f"start z = {req.start[2]} is below the ground"
-        payload = self.s.payload or Payload()
-        problem = team_problem(len(self.team) + 1, payload, self.s.sim.gravity)
+        n = len(self.team) + 1
+        problem = team_problem(n, carried(self.s, n), self.s.sim.gravity)
         if problem:
-            return f"a team of {len(self.team) + 1} cannot carry this payload: {problem}"
+            return f"a team of {n} cannot fly in formation: {problem[1]}"
+        start = req.start if req.start is not None else next(e.join.start for e in self.scheduled
+                                                             if e.join.id == req.id)
+        gap = max(START_GAP_M, 2 * max(v.span_m for v in [*self.world.vehicles.values(), self.s.vehicle]))
+        for i in self.world.ids:
+            d = float(np.linalg.norm(np.asarray(start) - self.world.state(i)[POS]))
+            if d < gap:
+                return f"start {tuple(start)} is {d:.2f} m from {i}; a drone must appear at least {gap:.2f} m away"
         return None
 
     def leave(self, drone_id: str, reason: str) -> None:

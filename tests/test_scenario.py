@@ -233,3 +233,22 @@ def _in_table(text: str, line: str, table: str) -> bool:
         if ln == line:
             return current == table
     return False
+
+
+def test_ropes_that_stretch_too_far_blame_the_stiffness(write_toml, capsys):
+    path = write_toml(PAPER.read_text().replace("rope_stiffness = 0.11 ", "rope_stiffness = 0.02 "))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "payload.rope_stiffness" in err and "stretch" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_big_team_without_a_box_is_not_refused_for_its_ropes(write_toml):
+    """Without a box there is no rope to be too short: the virtual formation widens for the team."""
+    import math
+
+    from cooplift.geometry import check_formations
+
+    drones = "".join(f'[[drones]]\nid = "d{k}"\nstart = [{1.2 * math.cos(k * math.pi / 6):.4f}, '
+                     f'{1.2 * math.sin(k * math.pi / 6):.4f}, 0.0]\n' for k in range(12))
+    s = load_scenario(write_toml(f'name = "twelve"\n{drones}[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\n'))
+    check_formations(s, "twelve.toml")  # no ScenarioError

@@ -193,3 +193,11 @@ def test_a_diverging_state_blames_the_integrator_not_the_drone(write_toml):
     host.step({"a": Command(tick=0, id="a", rotor_forces_n=(0.0785,) * 4)})
     ok, failure = host.outcome
     assert not ok and "diverged" in failure and "physics_dt" in failure and "lost control" not in failure
+
+
+def test_a_join_on_top_of_a_drone_is_refused_and_changes_nothing(write_toml):
+    host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 0.0), "b": (1.0, 0.0, 0.0)})
+    before = host.snapshot()
+    reply = host.admit(wire.JoinRequest(id="c", start=(0.01, 0.0, 0.0), token="t"))
+    assert not reply.ok and "0.01 m from a" in reply.reason
+    assert host.snapshot() == before and host.admit(wire.JoinRequest(id="c", start=(3.0, 0.0, 0.0))).ok
