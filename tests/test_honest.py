@@ -40,7 +40,8 @@ def scenarios(draw) -> str:
     return (f'name = "drawn"\n[sim]\ncontrol_dt = {control_dt}\nphysics_dt = {physics_dt:.10g}\n'
             f"duration = {draw(st.floats(0.25, 4.0)):.3f}\ngravity = {draw(log_uniform(1.0, 30.0)):.4g}\n"
             f"[vehicle]\nmass = {mass:.6g}\narm = {arm:.4g}\ninertia = [{j:.6g}, {j:.6g}, {2 * j:.6g}]\n"
-            f"kappa = {draw(log_uniform(0.001, 0.2)):.4g}\nmax_rotor_force = {mass * 9.81 * draw(log_uniform(0.2, 3)):.6g}\n"
+            f"kappa = {draw(log_uniform(0.001, 0.2)):.4g}\n"
+            f"max_rotor_force = {mass * 9.81 * draw(log_uniform(0.2, 3)):.6g}\n"
             f"{payload}[controller]\nhorizon = {draw(st.integers(2, 60))}\n"
             f"max_tilt_deg = {draw(st.floats(1.0, 45.0)):.3f}\nmax_rate_deg_s = {draw(log_uniform(1.0, 720.0)):.4g}\n"
             f"q_pos = {draw(log_uniform(1e-3, 1e3)):.4g}\nr_force = {draw(log_uniform(1e-3, 1e4)):.4g}\n"
