@@ -1,0 +1,150 @@
+"""One drone's controller: observer + steady-state target + MPC (paper section III), one `step` per control tick.
+
+The controller knows its own vehicle and nothing else: the box, its ropes and the other drones reach it only as the
+force its observer estimates.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from agents.model import hover_input, hover_model
+from agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
+from agents.observer import DisturbanceObserver, thrust_residual_n
+from agents.target import SteadyStateTarget
+from cooplift.scenario import ControllerConfig, Vehicle
+from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear
+
+
+class ControllerInputError(ValueError):
+    """A measurement or reference the controller refuses (its state is left unchanged)."""
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    rotor_forces_n: np.ndarray  # (4,) to apply now [N], always finite and within [0, max_rotor_force]
+    predicted_states: np.ndarray  # (N+1, 12) linear-model prediction x_0..x_N of the plan in use
+    force_estimate_n: np.ndarray  # (3,) external force estimate [N; world ENU]
+    target_state: np.ndarray  # (12,) steady-state target x_inf
+    target_input: np.ndarray  # (4,) steady-state target u_inf [N]
+    solve_ms: float  # QP solver time
+    step_ms: float  # the whole step: observer + target + QP + bookkeeping
+    iterations: int
+    status: str
+    fallback: bool  # the QP failed and the previous plan (or hover) was used
+    soft_violation: float  # largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
+
+
+class DroneController(Protocol):
+    """What the mission needs of a drone's controller; implement it to fly your own (see README)."""
+
+    def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
+             ref_vel_m_s=None) -> ControlOutput:
+        """Measured state (13,), reference position (3,) [m; world ENU], time [s], reference velocity (3,)
+        [m/s; world ENU] or None -> ControlOutput."""
+        ...
+
+
+def _vector(name: str, value, size: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ControllerInputError(f"{name}: must be {size} numbers") from None
+    if arr.shape != (size,):
+        raise ControllerInputError(f"{name}: must have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ControllerInputError(f"{name}: must be finite, got {arr.tolist()}")
+    return arr
+
+
+def weights(cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(Q (12, 12), R (4, 4)) from the per-unit diagonal weights of the config."""
+    q = np.repeat([cfg.q_pos, cfg.q_vel, cfg.q_angle, cfg.q_rate], 3)
+    return np.diag(q), cfg.r_force * np.eye(N_INPUTS)
+
+
+class Controller:
+    def __init__(self, vehicle: Vehicle, gravity: float, dt: float, cfg: ControllerConfig | None = None) -> None:
+        cfg = cfg or ControllerConfig()
+        self.cfg, self.vehicle, self.gravity, self.dt = cfg, vehicle, gravity, dt
+        self.model = hover_model(vehicle, gravity, dt, cfg.discretization)
+        Q, R = weights(cfg)
+        P = solve_discrete_are(self.model.A, self.model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
+        self.problem = MPCProblem(self.model, Q, R, 0.5 * (P + P.T), cfg.horizon, vehicle.max_rotor_force,
+                                  np.deg2rad(cfg.max_tilt_deg), np.deg2rad(cfg.max_rate_deg_s))
+        self.backend = make_backend(cfg.backend, self.problem)
+        self.observer = DisturbanceObserver(self.model, cfg.observer_poles)
+        self.target = SteadyStateTarget(self.model, R)
+        self._gamma, self._free = free_response_map(self.problem)
+        self._hover = hover_input(vehicle, gravity)
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
+        self._plan: np.ndarray | None = None  # (N, 4) last successful plan
+        self._plan_age = 0
+        self._t_s = -np.inf
+        self.last_w: np.ndarray | None = None
+        self.ticks = 0
+        self.fallbacks = 0  # ticks on which the QP failed
+        self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
+
+    def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
+             ref_vel_m_s=None) -> ControlOutput:
+        """Measured drone state (13,) (layout cooplift.state), reference position [m; world ENU], time [s],
+        optionally the reference's velocity [m/s; world ENU] (a moving reference is then tracked without lag) ->
+        rotor forces and diagnostics. Non-finite or wrongly shaped input raises ControllerInputError."""
+        t0 = time.perf_counter()
+        x13 = _vector("state", state, DRONE_DIM)
+        ref = _vector("ref_pos_m", ref_pos_m, 3)
+        ref_vel = np.zeros(3) if ref_vel_m_s is None else _vector("ref_vel_m_s", ref_vel_m_s, 3)
+        t_s, ref_yaw = _vector("t_s", [t_s], 1)[0], _vector("ref_yaw_rad", [ref_yaw_rad], 1)[0]
+        if t_s < self._t_s:
+            raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
+        quat = x13[QUAT]
+        if abs(np.linalg.norm(quat) - 1.0) > 1e-6:
+            raise ControllerInputError("state: quaternion must have unit norm")
+
+        x = to_linear(x13)
+        x[YAW] = ref_yaw + np.angle(np.exp(1j * (x[YAW] - ref_yaw)))  # yaw measured next to its reference
+        m, g = self.vehicle.mass, self.gravity
+        if self._last is None:
+            self.observer.reset(x)
+        else:
+            x_prev, q_prev, u_prev = self._last
+            self.observer.update(x_prev, u_prev, thrust_residual_n(x_prev, q_prev, u_prev.sum(), m, g))
+        force = self.observer.force_n
+        u_last = self._last[2] if self._last is not None else self._hover
+        d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
+        x_inf, u_inf = self.target.solve(ref, ref_yaw, d_model)
+        w = pack_w(x, d_model, x_inf, u_inf, ref_vel)
+        self.last_w = w  # the QP data of this tick (for checks against a reference solver)
+        sol = self.backend.solve(w)
+        u, plan, fallback = self._choose(sol, u_inf)
+        states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)
+        predicted = np.vstack([x, states])
+
+        self._last = (x, quat.copy(), u)
+        self._t_s = t_s
+        self.ticks += 1
+        violation = float(np.max(sol.slack, initial=0.0)) if sol.ok else 0.0
+        self.soft_active_ticks += violation > 1e-6
+        return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
+                             sol.iterations, sol.status, fallback, violation)
+
+    def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""
+        fmax = self.vehicle.max_rotor_force
+        if sol.ok:
+            plan = np.clip(sol.u_n, 0.0, fmax)
+            self._plan, self._plan_age = plan, 0
+            return plan[0].copy(), plan, False
+        self.fallbacks += 1
+        self._plan_age += 1
+        if self._plan is not None and self._plan_age < len(self._plan):
+            shifted = np.vstack([self._plan[self._plan_age:], np.repeat(self._plan[-1:], self._plan_age, axis=0)])
+            return shifted[0].copy(), shifted, True
+        hover = np.clip(u_inf if np.all(np.isfinite(u_inf)) else self._hover, 0.0, fmax)
+        return hover, np.repeat(hover[None, :], self.cfg.horizon, axis=0), True

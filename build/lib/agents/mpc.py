@@ -1,0 +1,309 @@
+"""The MPC of paper eq. (17), built once per controller, with two solver backends behind one small interface.
+
+    min  sum_{k=1}^{N-1} |x_k - r_k|_Q^2 + |x_N - r_N|_P^2 + sum_{k=0}^{N-1} |u_k - u_inf|_R^2
+         + w1 sum(s) + w2 |s|^2
+    s.t. x_{k+1} = A x_k + B u_k + c,   c = b + Bd d   (d held constant over the horizon)
+         0 <= u_k <= F_max
+         |roll_k|, |pitch_k| <= tilt_max + s_angle   (k = 1..N)
+         |roll rate_k|, |pitch rate_k| <= rate_max + s_rate   (k = 1..N-1)
+         s >= 0   (one slack per limited quantity, shared over the horizon)
+
+The state limits are softened with an exact penalty (w1 exceeds the multipliers met in flight), so the problem stays
+feasible when a rope jerk pushes the drone past a limit, and is the hard-constrained problem whenever that one is
+feasible. The state reference r_k = x_inf + (k dt v, v, 0, 0) extends the paper's static target x_inf along the
+reference velocity v (zero for a fixed point, which is exactly eq. 17): a reference moving at constant speed is then
+tracked without lag. The per-tick data is w = (x0, d, x_inf, u_inf, v, 1): every vector the solvers need is one
+mat-vec of it.
+
+Backends: `DaqpBackend`, the condensed problem (inputs and slacks only) with the dual active-set solver DAQP,
+warm-started through its model update (fast default); `OsqpBackend`, the sparse problem (states and inputs) with
+OSQP (the general path, any horizon). Both return the same `Solution`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+
+from agents.model import LinearModel
+from cooplift.state import LIN_DIM, N_DIST, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE
+
+N_SLACK = 4  # roll, pitch, roll rate, pitch rate
+# the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) and its parts
+W_X0 = slice(0, LIN_DIM)
+W_D = slice(W_X0.stop, W_X0.stop + N_DIST)
+W_XINF = slice(W_D.stop, W_D.stop + LIN_DIM)
+W_UINF = slice(W_XINF.stop, W_XINF.stop + N_INPUTS)
+W_VREF = slice(W_UINF.stop, W_UINF.stop + 3)
+W_DIM = W_VREF.stop + 1
+SLACK_LINEAR = 1e5  # w1: exact-penalty weight per unit of violation [cost / rad or rad/s]
+SLACK_QUADRATIC = 1e2  # w2: keeps the Hessian positive definite
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """Everything that defines the QP except the per-tick vector w."""
+
+    model: LinearModel
+    Q: np.ndarray  # (12, 12)
+    R: np.ndarray  # (4, 4)
+    P: np.ndarray  # (12, 12) terminal weight
+    horizon: int
+    max_force_n: float
+    max_tilt_rad: float
+    max_rate_rad_s: float
+
+    def constrained_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Indices into the stacked states X = (x_1..x_N) of the limited quantities, their limits and slack index."""
+        idx, lim, slack = [], [], []
+        for k in range(1, self.horizon + 1):
+            for j, (state, limit) in enumerate(((ROLL, self.max_tilt_rad), (PITCH, self.max_tilt_rad),
+                                                (ROLL_RATE, self.max_rate_rad_s), (PITCH_RATE, self.max_rate_rad_s))):
+                if j >= 2 and k == self.horizon:
+                    continue  # rate limits on steps 1..N-1 (paper)
+                idx.append((k - 1) * LIN_DIM + state)
+                lim.append(limit)
+                slack.append(j)
+        return np.array(idx), np.array(lim), np.array(slack)
+
+    def stage_weights(self) -> np.ndarray:
+        """(N*12, N*12) block diagonal of Q (steps 1..N-1) and P (step N)."""
+        return sp.block_diag([self.Q] * (self.horizon - 1) + [self.P]).toarray()
+
+
+@dataclass(frozen=True)
+class Solution:
+    u_n: np.ndarray  # (N, 4) planned rotor forces [N]
+    states: np.ndarray  # (N, 12) predicted x_1..x_N of the plan (the solver's own, for the sparse problem)
+    slack: np.ndarray  # (4,) violation of (roll, pitch, roll rate, pitch rate) limits [rad, rad/s]
+    ok: bool
+    status: str
+    iterations: int
+    solve_ms: float  # wall time of the solver call alone
+
+
+class Backend(Protocol):
+    problem: MPCProblem
+
+    def solve(self, w: np.ndarray) -> Solution:
+        """Solve for the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) (W_DIM,)."""
+        ...
+
+
+def prediction_matrices(model: LinearModel, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """X = Phi x0 + Gamma U + Lambda c for X = (x_1..x_N), U = (u_0..u_{N-1}): (Phi, Gamma, Lambda)."""
+    n, m = LIN_DIM, N_INPUTS
+    A, B = model.A, model.B
+    Phi = np.zeros((horizon * n, n))
+    Gamma = np.zeros((horizon * n, horizon * m))
+    Lam = np.zeros((horizon * n, n))
+    power = np.eye(n)
+    acc = np.zeros((n, n))
+    for k in range(horizon):
+        acc = acc + power  # sum_{j<=k} A^j
+        power = A @ power  # A^(k+1)
+        Phi[k * n:(k + 1) * n] = power
+        Lam[k * n:(k + 1) * n] = acc
+        for j in range(k + 1):
+            Gamma[k * n:(k + 1) * n, j * m:(j + 1) * m] = np.linalg.matrix_power(A, k - j) @ B
+    return Phi, Gamma, Lam
+
+
+def reference_map(problem: MPCProblem) -> np.ndarray:
+    """(N*12, W_DIM) map of w to the stacked state reference r_1..r_N, r_k = x_inf + (k dt v, v, 0, 0)."""
+    N, dt = problem.horizon, problem.model.dt
+    out = np.zeros((N * LIN_DIM, W_DIM))
+    for k in range(1, N + 1):
+        rows = slice((k - 1) * LIN_DIM, k * LIN_DIM)
+        out[rows, W_XINF] = np.eye(LIN_DIM)
+        out[rows.start:rows.start + 3, W_VREF] = k * dt * np.eye(3)
+        out[rows.start + 3:rows.start + 6, W_VREF] = np.eye(3)
+    return out
+
+
+def free_response_map(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(Gamma, M) with X = Gamma U + M w: the predicted states as a map of the per-tick data."""
+    model, N = problem.model, problem.horizon
+    Phi, Gamma, Lam = prediction_matrices(model, N)
+    M = np.zeros((N * LIN_DIM, W_DIM))
+    M[:, W_X0] = Phi
+    M[:, W_D] = Lam @ model.Bd
+    M[:, -1] = Lam @ model.b
+    return Gamma, M
+
+
+def condensed_cost(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """(H (4N, 4N), F (4N, W_DIM)): the cost in the inputs U alone is 0.5 U' H U + (F w)' U + const."""
+    N = problem.horizon
+    Gamma, M = free_response_map(problem)
+    Qbar = problem.stage_weights()
+    Rbar = np.kron(np.eye(N), problem.R)
+    H = Gamma.T @ Qbar @ Gamma + Rbar
+    F = Gamma.T @ Qbar @ (M - reference_map(problem))  # deviation of the free response from the reference
+    F[:, W_UINF] -= Rbar @ np.tile(np.eye(N_INPUTS), (N, 1))
+    return 0.5 * (H + H.T), F
+
+
+class DaqpBackend:
+    """Condensed QP in z = (U, s), solved by DAQP; H and A built once, f and bounds updated per tick."""
+
+    def __init__(self, problem: MPCProblem) -> None:
+        import daqp  # noqa: PLC0415  (optional at import time of this module)
+
+        self.problem = problem
+        nu = problem.horizon * N_INPUTS
+        Gamma, M = free_response_map(problem)
+        Hu, Fu = condensed_cost(problem)
+        self.H = np.zeros((nu + N_SLACK, nu + N_SLACK))
+        self.H[:nu, :nu] = Hu
+        self.H[nu:, nu:] = SLACK_QUADRATIC * np.eye(N_SLACK)
+        self.F = np.zeros((nu + N_SLACK, W_DIM))  # f = F w
+        self.F[:nu] = Fu
+        self.F[nu:, -1] = 0.5 * SLACK_LINEAR
+        idx, lim, slack = problem.constrained_rows()
+        G = Gamma[idx]
+        T = np.zeros((len(idx), N_SLACK))
+        T[np.arange(len(idx)), slack] = 1.0
+        self.A = np.vstack([np.hstack([G, -T]), np.hstack([-G, -T])])
+        self.offset = np.vstack([-M[idx], M[idx]])  # upper = lim + offset w
+        self.lim = np.r_[lim, lim]
+        self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
+        self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
+        self.Gamma, self.M = Gamma, M
+        self.model = daqp.Model()
+        self._set_up = False
+        self.nu = nu
+
+    def solve(self, w: np.ndarray) -> Solution:
+        f = self.F @ w
+        upper = np.r_[self.upper_bounds, self.lim + self.offset @ w]
+        t0 = time.perf_counter()
+        if not self._set_up:
+            self.model.setup(self.H, f, self.A, upper, self.lower)
+            self._set_up = True
+        else:
+            self.model.update(f=f, bupper=upper)
+        z, _, flag, info = self.model.solve()
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        z = np.asarray(z)
+        ok = flag >= 1 and bool(np.all(np.isfinite(z)))
+        states = (self.Gamma @ z[:self.nu] + self.M @ w).reshape(-1, LIN_DIM)
+        return Solution(z[:self.nu].reshape(-1, N_INPUTS), states, z[self.nu:], ok, f"daqp:{flag}",
+                        int(info.get("iterations", -1)) if isinstance(info, dict) else -1, dt_ms)
+
+
+class OsqpBackend:
+    """Sparse QP in z = (X, U, s), solved by OSQP; matrices built once, q and the dynamics rows updated per tick."""
+
+    def __init__(self, problem: MPCProblem, eps: float = 1e-5, max_iter: int = 20000, slack_unit: float = 1e-2) -> None:
+        import osqp  # noqa: PLC0415
+
+        self.slack_unit = slack_unit
+        self.problem = problem
+        N, n, m = problem.horizon, LIN_DIM, N_INPUTS
+        A, B = problem.model.A, problem.model.B
+        nx, nu = N * n, N * m
+        self.nx, self.nu = nx, nu
+        nz = nx + nu + N_SLACK
+        Qbar = sp.csc_matrix(problem.stage_weights())
+        P = sp.block_diag([Qbar, sp.kron(sp.eye(N), problem.R), SLACK_QUADRATIC * slack_unit**2 * sp.eye(N_SLACK)],
+                          format="csc")
+        # dynamics: x_{k+1} - A x_k - B u_k = c  (x_0 given: first row block = A x0 + c)
+        Ax = sp.eye(nx) - sp.kron(sp.eye(N, k=-1), A)
+        Au = -sp.kron(sp.eye(N), B)
+        Aeq = sp.hstack([Ax, Au, sp.csc_matrix((nx, N_SLACK))])
+        Abox = sp.hstack([sp.csc_matrix((nu + N_SLACK, nx)), sp.eye(nu + N_SLACK)])
+        idx, lim, slack = problem.constrained_rows()
+        S = sp.csc_matrix((np.ones(len(idx)), (np.arange(len(idx)), idx)), shape=(len(idx), nx))
+        T = sp.csc_matrix((np.full(len(idx), slack_unit), (np.arange(len(idx)), slack)), shape=(len(idx), N_SLACK))
+        Asoft = sp.vstack([sp.hstack([S, sp.csc_matrix((len(idx), nu)), -T]),
+                           sp.hstack([-S, sp.csc_matrix((len(idx), nu)), -T])])
+        Acon = sp.vstack([Aeq, Abox, Asoft], format="csc")
+        self.n_eq = nx
+        # equality right-hand side as a map of w: first block A x0 + b + Bd d, the rest b + Bd d
+        E = np.zeros((nx, W_DIM))
+        E[:n, W_X0] = A
+        E[:, W_D] = np.tile(problem.model.Bd, (N, 1))
+        E[:, -1] = np.tile(problem.model.b, N)
+        self.E = E
+        # q as a map of w: -Qbar r, -Rbar 1 u_inf, w1 / 2
+        Fq = np.zeros((nz, W_DIM))
+        Fq[:nx] = -(Qbar @ reference_map(problem))
+        Fq[nx:nx + nu, W_UINF] = -np.kron(np.eye(N), problem.R) @ np.tile(np.eye(m), (N, 1))
+        Fq[nx + nu:, -1] = 0.5 * SLACK_LINEAR * slack_unit
+        self.Fq = Fq
+        inf = np.inf
+        self.l = np.r_[np.zeros(nx), np.zeros(nu + N_SLACK), np.full(2 * len(idx), -inf)]
+        self.u = np.r_[np.zeros(nx), np.full(nu, problem.max_force_n), np.full(N_SLACK, inf), np.r_[lim, lim]]
+        self.solver = osqp.OSQP()
+        self._setup_args = (P, np.zeros(nz), Acon, self.l, self.u)
+        # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible
+        self._setup_kw = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True, verbose=False,
+                              warm_starting=True, adaptive_rho_interval=25, rho=1.0)
+        self.solver.setup(*self._setup_args, **self._setup_kw)
+        self._last_x: np.ndarray | None = None
+
+    def _shifted(self, x: np.ndarray) -> np.ndarray:
+        """The last solution moved one step on (the usual MPC warm start): x_2..x_N, x_N; u_1..u_{N-1}, u_{N-1}."""
+        n, m = LIN_DIM, N_INPUTS
+        X, U = x[:self.nx], x[self.nx:self.nx + self.nu]
+        return np.concatenate([X[n:], X[-n:], U[m:], U[-m:], x[self.nx + self.nu:]])
+
+    def solve(self, w: np.ndarray) -> Solution:
+        rhs = self.E @ w
+        self.l[:self.n_eq] = rhs
+        self.u[:self.n_eq] = rhs
+        q = self.Fq @ w
+        t0 = time.perf_counter()
+        self.solver.update(q=q, l=self.l, u=self.u)
+        if self._last_x is not None:
+            self.solver.warm_start(x=self._shifted(self._last_x))
+        res = self.solver.solve(raise_error=False)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        status = str(res.info.status)
+        ok = res.info.status_val == 1 and res.x is not None and bool(np.all(np.isfinite(res.x)))
+        self._last_x = res.x.copy() if ok else None
+        x = res.x if res.x is not None else np.full(self.nx + self.nu + N_SLACK, np.nan)
+        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[:self.nx].reshape(-1, LIN_DIM),
+                        x[self.nx + self.nu:] * self.slack_unit, ok,
+                        f"osqp:{status}", int(res.info.iter), dt_ms)
+
+
+class LqrBackend:
+    """The same cost without the inequality constraints: U = -H^-1 F w, one mat-vec per tick, then clipped to the
+    rotor limits. With the Riccati terminal cost this is exactly the infinite-horizon LQR (plus the target and the
+    reference feed-forward): the baseline that shows what the tilt and rate limits cost and buy."""
+
+    def __init__(self, problem: MPCProblem) -> None:
+        self.problem = problem
+        H, F = condensed_cost(problem)
+        self.K = -np.linalg.solve(H, F)  # (4N, W_DIM)
+        self.Gamma, self.M = free_response_map(problem)
+
+    def solve(self, w: np.ndarray) -> Solution:
+        t0 = time.perf_counter()
+        u = np.clip(self.K @ w, 0.0, self.problem.max_force_n)
+        dt_ms = (time.perf_counter() - t0) * 1e3
+        states = (self.Gamma @ u + self.M @ w).reshape(-1, LIN_DIM)
+        ok = bool(np.all(np.isfinite(u)))
+        return Solution(u.reshape(-1, N_INPUTS), states, np.zeros(N_SLACK), ok, "lqr", 0, dt_ms)
+
+
+BACKENDS = {"daqp": DaqpBackend, "osqp": OsqpBackend, "lqr": LqrBackend}
+
+
+def make_backend(name: str, problem: MPCProblem) -> Backend:
+    try:
+        return BACKENDS[name](problem)
+    except KeyError:
+        raise ValueError(f"unknown MPC backend {name!r} ({', '.join(BACKENDS)})") from None
+
+
+def pack_w(x0: np.ndarray, d: np.ndarray, x_inf: np.ndarray, u_inf: np.ndarray,
+           v_ref: np.ndarray | None = None) -> np.ndarray:
+    """The per-tick data vector (W_DIM,)."""
+    return np.concatenate([x0, d, x_inf, u_inf, np.zeros(3) if v_ref is None else v_ref, (1.0,)])

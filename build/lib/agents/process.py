@@ -1,0 +1,85 @@
+"""The agent process: one drone's controller. It subscribes only to its own state and reference, publishes its
+command, and knows nothing of the box or the other drones. Transport only: the work is AgentNode's."""
+
+from __future__ import annotations
+
+import os
+import queue
+import secrets
+import socket
+import sys
+
+from agents.node import AgentNode
+from cooplift import wire
+from cooplift.wire import DroneState, JoinReply, JoinRequest, Keys, Reference
+from cooplift.zconfig import ZenohOptions, ask, find_sim, open_session, watch_sim
+
+
+class JoinRefused(RuntimeError):
+    """The simhost refused this drone; str() is its reason."""
+
+
+def _log(drone_id: str, msg: str) -> None:
+    print(f"[agent {drone_id}] {msg}", file=sys.stderr, flush=True)
+
+
+def join(z, keys: Keys, req: JoinRequest, timeout_s: float) -> JoinReply:
+    reply = ask(z, keys.join, req, JoinReply, timeout_s, "simhost")
+    if not reply.ok:
+        raise JoinRefused(reply.reason)
+    return reply
+
+
+def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: float = 30.0) -> int:
+    """Join the running mission and fly until the simhost goes away. Returns the exit code."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    with open_session(opts) as z:
+        run = find_sim(z, opts.run, start_timeout_s)
+        keys = Keys(run)
+        token = secrets.token_hex(4)
+        keep = [
+            watch_sim(z, run, lambda: inbox.put(("gone", None))),
+            z.declare_subscriber(keys.state(drone_id), lambda s: inbox.put(("state", s.payload.to_bytes()))),
+            z.declare_subscriber(keys.ref(drone_id), lambda s: inbox.put(("ref", s.payload.to_bytes()))),
+            z.liveliness().declare_token(keys.alive_agent(drone_id, token)),
+        ]
+        req = JoinRequest(id=drone_id, start=None if start_m is None else tuple(start_m), pid=os.getpid(),
+                          host=socket.gethostname()[:255], token=token)
+        reply = join(z, keys, req, start_timeout_s)
+        _log(drone_id, f"joined run {run!r} at t = {reply.t_s:.1f} s")
+        node = AgentNode(reply)
+        pub = z.declare_publisher(keys.cmd(drone_id))
+        gate = wire.Gate(lambda m: _log(drone_id, m))
+        state: DroneState | None = None
+        ref: Reference | None = None
+        last, sent = reply.tick - 1, None
+        while True:
+            kind, payload = inbox.get()
+            if kind == "gone":
+                break
+            msg = gate.accept(DroneState if kind == "state" else Reference, keys.state(drone_id)
+                              if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
+            if msg is None:
+                continue
+            if msg.tick == last and sent is not None:  # the simhost started this tick again: same answer
+                pub.put(sent)
+                continue
+            if msg.tick < last:
+                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} is before {last}")
+                continue
+            if kind == "state":
+                state = msg
+            else:
+                ref = msg
+            if state is None or ref is None or state.tick != ref.tick:
+                continue
+            node.rejected = gate.rejected
+            try:
+                cmd = node.step(state, ref)
+            except ValueError as exc:  # the controller refused its input: the simhost holds the last command
+                gate.reject(kind, f"controller: {exc}")
+                continue
+            last, sent = state.tick, wire.encode(cmd)
+            pub.put(sent)
+        del keep
+    return 0

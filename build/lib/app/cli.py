@@ -1,0 +1,438 @@
+"""The `cooplift` command line (CONTRACT.md). Parsing and exit codes live here; the work lives elsewhere."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import os
+import signal
+import sys
+from pathlib import Path
+
+from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
+NOT_BUILT = ("bridge", "view")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad arguments as one line and exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT)
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    """X,Y,Z in metres -> three finite floats (argparse turns the ValueError into a one-line error)."""
+    parts = text.split(",")
+    try:
+        v = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not X,Y,Z (three numbers in metres)") from None
+    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not X,Y,Z (three finite numbers in metres)")
+    return v  # type: ignore[return-value]
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
+    return v
+
+
+def _run_id(text: str) -> str:
+    from cooplift.wire import check_run
+
+    problem = None if text == "*" else check_run(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text
+
+
+def _zenoh_flags(p: argparse.ArgumentParser, run_default: str) -> None:
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--run", type=_run_id, default=run_default,
+                   help=f"run id: keys live under cooplift/<run>/ (default {run_default!r}"
+                        + (", any run found" if run_default == "*" else "") + ")")
+    z.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (default tcp/127.0.0.1:7447)")
+    z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh's own JSON5 config, the base for the flags")
+    z.add_argument("--multicast", action="store_true", help="turn Zenoh's multicast scouting on (off by default)")
+
+
+def _run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--speed", type=_positive, default=1.0, help="realtime: simulated seconds per wall second")
+    p.add_argument("--deadline-ms", type=_positive, default=2000.0,
+                   help="lockstep: how long a tick waits for the plan and every command before stepping anyway")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cooplift", description="Cooperative aerial lifting with decentralised MPC.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    demo = sub.add_parser("demo", help="the paper's lift with a fourth drone joining mid-flight, one process each")
+    demo.add_argument("--out", help="run folder (default runs/<timestamp>)")
+    demo.add_argument("--viewer", choices=["none", "spawn", "web"], default="none")
+    demo.add_argument("--local", action="store_true", help="one process, same math")
+    demo.add_argument("--listen", metavar="ENDPOINT", help="the simhost's endpoint (default tcp/127.0.0.1:7447)")
+
+    check = sub.add_parser("check", help="validate a scenario and print its summary")
+    check.add_argument("scenario")
+
+    run = sub.add_parser("run", help="run a scenario (one process per drone over Zenoh unless --local)")
+    run.add_argument("scenario")
+    run.add_argument("--local", action="store_true", help="one process, same math")
+    _run_flags(run)
+    run.add_argument("--report", help="report path (default OUT/report.json)")
+    run.add_argument("--rrd", help="rerun recording path")
+    run.add_argument("--out", help="run folder (default runs/<timestamp>)")
+    run.add_argument("--quiet", action="store_true", help="no progress display")
+    run.add_argument("--trace", action="store_true",
+                     help="also save per-tick time series to OUT/trace.npz and a plot to OUT/summary.png")
+    run.add_argument("--listen", metavar="ENDPOINT", help="the simhost's endpoint (default tcp/127.0.0.1:7447)")
+    run.add_argument("--run", type=_run_id, help="run id (default run-<time>-<pid>)")
+
+    sim = sub.add_parser("sim", help="the simulation host alone: world, clock, join desk (a Zenoh router)")
+    sim.add_argument("scenario")
+    _run_flags(sim)
+    sim.add_argument("--report", help="write the report here when the run ends")
+    sim.add_argument("--trace", metavar="PATH", help="write the per-tick time series here (.npz)")
+    sim.add_argument("--start-timeout", type=_positive, default=120.0,
+                     help="seconds to wait for the planner and the initial team")
+    sim.add_argument("--join-timeout", type=_positive, default=60.0,
+                     help="lockstep: seconds the clock waits at a scheduled join for that joiner to ask")
+    sim.add_argument("--quiet", action="store_true", help="no closing table")
+    _zenoh_flags(sim, "default")
+
+    planner = sub.add_parser("planner", help="the motion planner alone")
+    planner.add_argument("--scenario", help="scenario file (default: the one the simhost is flying)")
+    _zenoh_flags(planner, "*")
+
+    agent = sub.add_parser("agent", help="one drone's controller; joins the running mission")
+    agent.add_argument("--id", required=True, help="drone id, [a-z0-9_-]{1,32}")
+    agent.add_argument("--start", type=_vec3, help="X,Y,Z [m] where the drone stands (a drone not in the scenario)")
+    _zenoh_flags(agent, "*")
+
+    goal = sub.add_parser("goal", help="new box waypoints for the running mission")
+    goal.add_argument("waypoints", nargs="+", type=_vec3, metavar="X,Y,Z")
+    _zenoh_flags(goal, "*")
+
+    for role in NOT_BUILT:
+        sub.add_parser(role, help=f"the {role} role alone (not built yet)")
+
+    bench = sub.add_parser("bench", help="benchmarks, JSON output")
+    bench.add_argument("name", choices=["sim", "mpc", "swarm"])
+    bench.add_argument("--json", dest="json_path", help="write the results here")
+    bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
+    return p
+
+
+def _load(path) -> Scenario:
+    """Read and validate a scenario: the file, its fields and the formation every team size needs."""
+    from cooplift.geometry import check_formations
+
+    scenario = load_scenario(path)
+    check_formations(scenario, str(path))
+    return scenario
+
+
+def _check(args: argparse.Namespace) -> int:
+    scenario = _load(args.scenario)
+    print(summary(scenario))
+    print("ok")
+    return EXIT_OK
+
+
+def _zenoh(args: argparse.Namespace, run: str | None = None):
+    from cooplift.zconfig import ZenohOptions
+
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        raise _BadInput(f"--zenoh-config: {args.zenoh_config} is not a file")
+    return ZenohOptions(run=run or args.run, listen=tuple(args.listen), connect=tuple(args.connect),
+                        multicast=args.multicast, config_file=args.zenoh_config)
+
+
+class _BadInput(Exception):
+    """A bad argument found after parsing; str() is the message."""
+
+
+def _outputs(out: str | None, report_path: str | None, trace: bool) -> tuple[Path | None, Path]:
+    """Check and create the run's outputs before anything starts: (run folder or None, report path)."""
+    from app.display import make_folder, new_run_folder, output_problem
+
+    for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
+        if path == "":
+            raise _BadInput(f"{flag}: an empty path")
+        problem = path and output_problem(Path(path), kind)
+        if problem:
+            raise _BadInput(f"{flag}: {problem}")
+    needs_folder = trace or not report_path  # a lone --report needs no run folder
+    folders = [Path(report_path).parent] if report_path else []
+    if out and needs_folder:
+        folders.append(Path(out))
+    for f in folders:
+        problem = make_folder(f)
+        if problem:
+            raise _BadInput(problem)
+    folder = (Path(out) if out else new_run_folder()) if needs_folder else None
+    return folder, Path(report_path) if report_path else folder / "report.json"
+
+
+def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
+         clock: str = "lockstep", speed: float = 1.0, quiet: bool = False, trace: bool = False,
+         listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0) -> int:
+    from app.display import fly_distributed, fly_local, point_latest, print_summary, save_trace
+
+    if not local:
+        from app.launcher import Launch, endpoint_problem
+        from cooplift.zconfig import DEFAULT_ENDPOINT
+
+        endpoint = listen or DEFAULT_ENDPOINT
+        problem = endpoint_problem(endpoint)
+        if problem:
+            raise _BadInput(f"--listen: {problem}")
+    folder, path = _outputs(out, report_path, trace)
+    arrays = None
+    if local:
+        if speed != 1.0:
+            print("cooplift: note: --speed paces the distributed clock; --local realtime runs at 1x", file=sys.stderr)
+        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace)
+        arrays = mission.host.trace.arrays() if trace else None
+    else:
+        logs = (folder / "logs") if folder is not None else path.with_name(path.stem + "-logs")
+        trace_path = folder / "trace.npz" if trace else None
+        launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
+                        deadline_ms=deadline_ms, trace_path=trace_path, **({"run": run} if run else {}))
+        report, why = fly_distributed(launch, quiet=quiet)
+        if report is None:
+            print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
+            return EXIT_FAILED
+        if trace_path is not None and trace_path.is_file():
+            import numpy as np
+
+            with np.load(trace_path) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+    path = _keep_report(report, path, folder)  # first: whatever follows, the measured report is kept
+    if folder is not None and not out:
+        point_latest(folder)
+    print_summary(report, path)
+    if arrays is not None:
+        try:
+            save_trace(arrays, report, folder, scenario.plan.waypoints)
+            print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
+        except (OSError, ValueError, KeyboardInterrupt) as exc:
+            print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return _exit_code(report)
+
+
+def _exit_code(report: dict) -> int:
+    """0 done, 1 the mission failed, 3 an internal error ended it, 128 + N a signal N stopped it (130: Ctrl-C)."""
+    failure = str(report["failure"])
+    if failure.startswith("interrupted"):
+        for name in ("SIGTERM", "SIGHUP"):
+            if name in failure:
+                return 128 + getattr(signal, name)
+        return EXIT_INTERRUPTED
+    if "internal error" in failure:
+        return EXIT_INTERNAL
+    return EXIT_OK if report["ok"] else EXIT_FAILED
+
+
+def _keep_report(report: dict, path: Path, folder: Path | None) -> Path:
+    """Write the report where asked or, if that fails, in the run folder, the working folder or the temporary
+    one, saying where: a measured run is never lost. Returns where it went."""
+    import tempfile
+    from datetime import datetime
+
+    from cooplift.report import write_report
+
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    tries = [path] + ([folder / "report.json"] if folder is not None else [])
+    name = f"cooplift-report-{stamp}.json"
+    tries += [Path.cwd() / name, Path(tempfile.gettempdir()) / name]
+    problem = None
+    for where in dict.fromkeys(tries):
+        try:
+            write_report(report, where)
+        except OSError as exc:
+            problem = problem or f"cannot write {where}: {exc.strerror or exc}"
+            continue
+        if where != path:
+            print(f"cooplift: warning: {problem}; the report is at {where}", file=sys.stderr)
+        return where
+    raise OSError(problem)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    scenario = _load(DEFAULT_SCENARIO)
+    if args.viewer != "none":
+        return _bad("--viewer: the rerun viewer is not built yet; use --viewer none")
+    print(summary(scenario))
+    print("Flying in one process." if args.local else
+          "Flying: a simhost, a planner and one agent process per drone over Zenoh on loopback.")
+    return _fly(scenario, DEFAULT_SCENARIO, args.out, None, local=args.local, trace=True, listen=args.listen)
+
+
+def _run(args: argparse.Namespace) -> int:
+    scenario = _load(args.scenario)  # validate before anything starts
+    if args.rrd:
+        return _bad("--rrd: rerun recordings are not built yet")
+    return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
+                speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
+                deadline_ms=args.deadline_ms)
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from agents.controller import Controller
+    from app.display import print_summary
+    from simhost.process import SimOptions, SimProcess
+
+    scenario = _load(args.scenario)
+    report_path = Path(args.report) if args.report else None
+    if report_path is not None:
+        from app.display import make_folder, output_problem
+
+        problem = output_problem(report_path, "file") or make_folder(report_path.parent)
+        if problem:
+            return _bad(f"--report: {problem}")
+    opts = SimOptions(zenoh=_zenoh(args), clock=args.clock, speed=args.speed, deadline_s=args.deadline_ms / 1e3,
+                      start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace))
+    proc = SimProcess(scenario, opts, failsafe_factory=Controller)
+    report = proc.run()
+    if report_path is not None:
+        report_path = _keep_report(report, report_path, None)
+    if args.trace and proc.host.trace is not None:
+        import numpy as np
+
+        np.savez_compressed(args.trace, **proc.host.trace.arrays())
+    if not args.quiet:
+        print_summary(report, report_path or Path("(not written: no --report)"))
+    return _exit_code(report)
+
+
+def _planner(args: argparse.Namespace) -> int:
+    from planner.process import serve
+
+    scenario = _load(args.scenario) if args.scenario else None
+    return serve(_zenoh(args), scenario)
+
+
+def _agent(args: argparse.Namespace) -> int:
+    import re
+
+    from agents.process import JoinRefused, serve
+
+    if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):  # the wire's DroneId
+        return _bad(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
+    try:
+        return serve(_zenoh(args), args.id, args.start)
+    except JoinRefused as exc:
+        return _bad(f"join refused: {exc}")
+
+
+def _goal(args: argparse.Namespace) -> int:
+    from cooplift.wire import Goal, GoalReply, Keys
+    from cooplift.zconfig import ask, find_sim, open_session
+
+    with open_session(_zenoh(args)) as z:
+        keys = Keys(find_sim(z, args.run, 10.0))
+        reply = ask(z, keys.goal, Goal(waypoints=tuple(args.waypoints)), GoalReply, 10.0, "planner")
+    if not reply.ok:
+        return _bad(f"goal refused: {reply.reason}")
+    print(f"goal accepted: {len(args.waypoints)} waypoints for run {keys.run!r}")
+    return EXIT_OK
+
+
+def _not_built(args: argparse.Namespace) -> int:
+    return _bad(f"{args.command}: not built yet (see the issues: the MAVLink bridge and the rerun viewer)")
+
+
+def _bad(message: str) -> int:
+    print(f"cooplift: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from app.display import make_folder, output_problem
+
+    problem = args.json_path and (output_problem(Path(args.json_path), "file")
+                                  or make_folder(Path(args.json_path).parent))
+    if problem:
+        return _bad(f"--json: {problem}")
+    if args.name == "sim":
+        from benchmarks.sim import run
+
+        run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
+    elif args.name == "mpc":
+        missing = [m for m in ("cvxpy", "clarabel") if importlib.util.find_spec(m) is None]
+        if missing:
+            return _bad(f"bench mpc: the paper's CVXPY baseline needs {' and '.join(missing)}: "
+                        f"pip install 'cooplift[bench]' (make test installs it too)")
+        from benchmarks.mpc import run
+
+        run(args.json_path, ticks=30 if args.quick else 300)
+    else:
+        from benchmarks.swarm import run
+
+        run(args.json_path, quick=args.quick)
+    return EXIT_OK
+
+
+ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal}
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP: the run ends like Ctrl-C (a report is written), and says which signal it was."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.why = f"interrupted by {signal.Signals(signum).name}"
+
+
+def _interrupt(signum, frame) -> None:
+    raise Interrupted(signum)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command in ROLES:
+        from app.launcher import die_with_parent
+
+        die_with_parent()
+    for sig in (signal.SIGTERM, signal.SIGHUP):  # end like Ctrl-C: a run still writes its report
+        signal.signal(sig, _interrupt)
+    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, **ROLES}.get(args.command, _not_built)
+    try:
+        return handler(args)
+    except ScenarioError as exc:
+        print(f"cooplift: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except _BadInput as exc:
+        return _bad(str(exc))
+    except KeyboardInterrupt:
+        print("cooplift: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug must still reach the user as one line (the traceback on request)
+        from cooplift.zconfig import ZenohSetupError
+
+        if isinstance(exc, ZenohSetupError):
+            return _bad(str(exc))
+        if os.environ.get("COOPLIFT_TRACEBACK"):
+            raise
+        print(f"cooplift: internal error: {type(exc).__name__}: {exc} (COOPLIFT_TRACEBACK=1 shows where)",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""The launcher of a distributed run: a simhost, a planner and one agent process per drone (a scenario's joiners
+each started as its own agent at its time), the progress display, the report, and no orphans, ever.
+
+Every child runs in its own process group and dies with the launcher (PR_SET_PDEATHSIG, set by the child itself);
+the launcher waits on liveliness and messages, never on sleeps, and on any exit stops the simhost first (so it
+writes its report), then every other group: SIGTERM, then SIGKILL.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+from cooplift import wire
+from cooplift.scenario import Scenario
+from cooplift.wire import Keys, Progress
+from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
+
+PARENT_ENV = "COOPLIFT_PARENT_PID"  # set for children: they arrange to die with the launcher
+STOP_GRACE_S = 3.0
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+    peak_rss_mb: float | None = None  # VmHWM, sampled while it runs
+
+    def sample_rss(self) -> None:
+        try:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text()
+        except OSError:
+            return
+        for line in status.splitlines():
+            if line.startswith("VmHWM:"):
+                self.peak_rss_mb = max(self.peak_rss_mb or 0.0, int(line.split()[1]) / 1024)
+
+
+@dataclass
+class Launch:
+    """One distributed run: its settings and its children."""
+
+    scenario: Scenario
+    scenario_path: Path
+    report_path: Path  # the simhost writes the report here
+    logs: Path  # one log file per child
+    clock: str = "lockstep"
+    speed: float = 1.0
+    endpoint: str = DEFAULT_ENDPOINT
+    run: str = field(default_factory=lambda: datetime.now().strftime("run-%Y%m%d-%H%M%S-") + str(os.getpid()))
+    deadline_ms: float = 2000.0
+    trace_path: Path | None = None
+    children: list[Child] = field(default_factory=list)
+
+    def _spawn(self, name: str, *args: str) -> Child:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = self.logs / f"{name}.log"
+        env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        with open(log, "wb") as out:
+            proc = subprocess.Popen([sys.executable, "-m", "app.cli", *args], stdin=subprocess.DEVNULL, stdout=out,
+                                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        child = Child(name, proc, log)
+        self.children.append(child)
+        return child
+
+    def _zenoh_args(self) -> list[str]:
+        return ["--run", self.run, "--connect", self.endpoint]
+
+    def start_sim(self) -> Child:
+        args = ["sim", str(self.scenario_path), "--run", self.run, "--listen", self.endpoint, "--clock", self.clock,
+                "--speed", repr(self.speed), "--deadline-ms", repr(self.deadline_ms), "--report",
+                str(self.report_path), "--quiet"]
+        if self.trace_path is not None:
+            args += ["--trace", str(self.trace_path)]
+        return self._spawn("sim", *args)
+
+    def start_planner(self) -> Child:
+        return self._spawn("planner", "planner", "--scenario", str(self.scenario_path), *self._zenoh_args())
+
+    def start_agent(self, drone_id: str, start=None) -> Child:
+        args = ["agent", "--id", drone_id, *self._zenoh_args()]
+        if start is not None:
+            args += ["--start", ",".join(repr(float(c)) for c in start)]
+        return self._spawn(f"agent-{drone_id}", *args)
+
+    def stop(self) -> None:
+        """Stop every child: the simhost first (SIGINT: it ends the run and writes its report), then the rest."""
+        sim = next((c for c in self.children if c.name == "sim"), None)
+        if sim is not None and sim.proc.poll() is None:
+            _signal_group(sim.proc, signal.SIGINT)
+            _wait(sim.proc, STOP_GRACE_S)
+        for c in self.children:
+            if c.proc.poll() is None:
+                _signal_group(c.proc, signal.SIGTERM)
+        end = time.monotonic() + STOP_GRACE_S
+        for c in self.children:
+            _wait(c.proc, max(end - time.monotonic(), 0.05))
+        for c in self.children:  # whatever is left, and any grandchild in the group
+            _signal_group(c.proc, signal.SIGKILL)
+            c.proc.wait()
+
+    def processes(self) -> dict[str, dict]:
+        """Each child's pid and peak resident memory [MB] (for the report)."""
+        return {c.name: {"pid": c.proc.pid, "peak_rss_mb": c.peak_rss_mb} for c in self.children}
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _wait(proc: subprocess.Popen, timeout_s: float) -> None:
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        pass
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why the simhost could not listen on a tcp/HOST:PORT endpoint (None if it can, or if it is not tcp)."""
+    if not endpoint.startswith("tcp/"):
+        return None
+    host, _, port = endpoint[4:].rpartition(":")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+            s.bind((host.strip("[]"), int(port)))
+    except (OSError, ValueError) as exc:
+        return f"cannot listen on {endpoint}: {getattr(exc, 'strerror', None) or exc} (is another run using it?)"
+    return None
+
+
+def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
+    """Run the mission; returns (the simhost's report or None, why there is none). on_progress(Progress) is
+    called for each progress message. Every child is gone when this returns."""
+    progress: queue.SimpleQueue = queue.SimpleQueue()
+    joiners = {e.join.id: e.join.start for e in launch.scenario.events}
+    interrupted = None  # why the launcher was stopped (Ctrl-C, SIGTERM, SIGHUP)
+    try:
+        sim = launch.start_sim()
+        with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,))) as z:
+            keys = Keys(launch.run)
+            keep = [  # noqa: F841 (kept for the session's life)
+                z.declare_subscriber(keys.progress, lambda s: progress.put(("progress", s.payload.to_bytes()))),
+                z.liveliness().declare_subscriber(keys.alive_sim, lambda s: progress.put(("sim", None)),
+                                                  history=True),
+            ]
+            if not _wait_for(progress, "sim", sim.proc, 60.0):
+                return None, _died("the simhost", sim)
+            launch.start_planner()
+            for d in launch.scenario.drones:
+                launch.start_agent(d.id)
+            while sim.proc.poll() is None:
+                try:
+                    kind, payload = progress.get(timeout=0.25)
+                except queue.Empty:
+                    continue
+                if kind != "progress":
+                    continue
+                for c in launch.children:  # peak memory only grows: a sample now and then finds it
+                    c.sample_rss()
+                msg, _ = wire.decode(Progress, payload)
+                if msg is None:
+                    continue
+                for drone_id in msg.awaiting:  # a scheduled joiner's time has come: its own agent process
+                    if drone_id in joiners:
+                        launch.start_agent(drone_id, joiners.pop(drone_id))
+                if on_progress is not None:
+                    on_progress(msg)
+    except KeyboardInterrupt as exc:
+        interrupted = getattr(exc, "why", "interrupted")
+    except ZenohSetupError as exc:
+        launch.stop()
+        return None, str(exc)
+    finally:
+        launch.stop()
+    if not launch.report_path.is_file():
+        return None, ("interrupted before the run started" if interrupted else _died("the simhost", sim))
+    import json
+
+    report = json.loads(launch.report_path.read_text())
+    report["processes"] = launch.processes()
+    if interrupted and str(report["failure"]).startswith("interrupted"):  # the simhost saw only our SIGINT
+        report["failure"] = interrupted + report["failure"][len("interrupted"):]
+    return report, None
+
+
+def _wait_for(q: queue.SimpleQueue, kind: str, proc: subprocess.Popen, timeout_s: float) -> bool:
+    """Wait for a message of this kind while the process lives."""
+    end = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < end:
+        try:
+            if q.get(timeout=0.2)[0] == kind:
+                return True
+        except queue.Empty:
+            pass
+    return False
+
+
+def _died(what: str, child: Child) -> str:
+    code = child.proc.poll()
+    tail = ""
+    if child.log.is_file():
+        lines = [ln for ln in child.log.read_text(errors="replace").splitlines() if ln.strip()]
+        tail = f": {lines[-1]}" if lines else ""
+    return f"{what} exited (code {code}){tail} (log: {child.log})"
+
+
+def die_with_parent() -> None:
+    """In a child of the launcher: die when it dies (Linux PR_SET_PDEATHSIG), and at once if it already has."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    if os.getppid() != int(parent):
+        os._exit(1)

@@ -1,0 +1,73 @@
+"""The mission in one process (`cooplift run --local`): the same role steps as the distributed run, wired by an
+in-process bus. Every message a role would publish is handed straight to the role that subscribes to it."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from agents.controller import Controller, DroneController
+from agents.node import AgentNode
+from cooplift.geometry import check_formations
+from cooplift.scenario import Scenario
+from cooplift.wire import JoinRequest
+from planner.node import PlannerNode
+from simhost.host import SimHost
+
+
+class LocalMission:
+    """simhost + planner + one agent per drone in one process; `run` flies the scenario and returns the report."""
+
+    def __init__(self, scenario: Scenario, source: str = "<scenario>",
+                 controller_factory: Callable[..., DroneController] = Controller, trace: bool = False) -> None:
+        """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller;
+        trace keeps per-tick time series in self.host.trace (see cooplift.recorder.Trace)."""
+        check_formations(scenario, source)
+        self.s = scenario
+        self.make_controller = controller_factory
+        self.host = SimHost(scenario, failsafe_factory=controller_factory, trace=trace)
+        self.planner = PlannerNode(scenario)
+        self.agents: dict[str, AgentNode] = {}
+        for d in scenario.drones:
+            self._join(JoinRequest(id=d.id))
+
+    def _join(self, req: JoinRequest) -> None:
+        reply = self.host.admit(req)
+        if not reply.ok:
+            raise ValueError(f"join of {req.id!r} refused: {reply.reason}")
+        self.agents[req.id] = AgentNode(reply, self.make_controller)
+
+    def run(self, on_tick: Callable[[LocalMission, float], None] | None = None) -> dict:
+        """Fly until done, failed, timed out or interrupted; returns the report."""
+        host = self.host
+        wall0 = time.perf_counter()
+        try:
+            while host.outcome is None:
+                for drone_id in host.due_joins():  # the scenario's joiners, as their agents would ask
+                    self._join(JoinRequest(id=drone_id))
+                plan = self.planner.step(host.snapshot())
+                if host.plan(plan):
+                    break
+                commands = {s.id: self.agents[s.id].step(s, plan.ref(s.id)) for s in host.states()}
+                host.step(commands)
+                if on_tick and host.outcome is None:
+                    on_tick(self, host.t_s)
+        except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM, SIGHUP): stop, and still report what was measured
+            host.interrupt(getattr(exc, "why", "interrupted"))
+        except Exception as exc:  # a bug, in our code or a user's controller: the report of what flew is kept
+            host.interrupt(f"internal error ({type(exc).__name__}: {exc})")
+        return host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
+
+    @property
+    def phase(self) -> str:
+        return self.host.phase
+
+    @property
+    def waypoint(self) -> int:
+        """Index of the waypoint being approached."""
+        return self.host.waypoint
+
+
+def run_local(scenario: Scenario, on_tick=None,
+              controller_factory: Callable[..., DroneController] = Controller) -> dict:
+    return LocalMission(scenario, controller_factory=controller_factory).run(on_tick)

@@ -1,0 +1,75 @@
+"""`cooplift bench swarm`: the distributed runtime in lockstep, one process per drone, N drones lifting a box.
+
+Per team size: the real-time factor of the ticking (simulated s per wall s, start-up excluded and given apart), the
+simhost's per-tick breakdown (p50: the whole tick, physics, the slowest agent's own step, and the rest: messaging,
+the planner and wake-ups), and each agent process's peak resident memory."""
+
+from __future__ import annotations
+
+import math
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.common import emit
+from cooplift.geometry import check_formations
+from cooplift.scenario import parse_scenario
+
+TEAMS = (3, 8, 16, 32, 64)
+SPACING_M = 0.5
+
+
+def scenario_text(n: int, duration_s: float) -> str:
+    """N paper drones on the ground in a ring around a box of n x 3.3 g, ropes long enough for the ring."""
+    rope_m = max(1.0, SPACING_M / (2 * math.sin(math.pi / n)) / math.sin(math.radians(40.0)))
+    ring_m = 0.7 * rope_m
+    drones = "".join(f'[[drones]]\nid = "d{k}"\nstart = [{ring_m * math.cos(2 * math.pi * k / n):.6f}, '
+                     f'{ring_m * math.sin(2 * math.pi * k / n):.6f}, 0.0]\n' for k in range(n))
+    return (f'name = "swarm-{n}"\n[sim]\ncontrol_dt = 0.1\nduration = {duration_s}\n'
+            f'[payload]\nmass = {0.01 * n / 3:.6f}\nrope_length = {rope_m:.4f}\n'
+            f'{drones}[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\nland = false\n')
+
+
+def measure(n: int, duration_s: float, port: int) -> dict:
+    from app.launcher import Launch, fly
+
+    text = scenario_text(n, duration_s)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"swarm-{n}.toml"
+        path.write_text(text)
+        scenario = parse_scenario(text, str(path))
+        check_formations(scenario, str(path))
+        launch = Launch(scenario, path, Path(tmp) / "report.json", Path(tmp) / "logs",
+                        endpoint=f"tcp/127.0.0.1:{port}", run=f"bench-swarm-{n}")
+        t0 = time.perf_counter()
+        report, why = fly(launch)
+        total = time.perf_counter() - t0
+    if report is None:
+        raise RuntimeError(f"swarm of {n}: {why}")
+    timing = report["timing"]
+    agents = [p["peak_rss_mb"] for k, p in report["processes"].items() if k.startswith("agent-")]
+    return {"drones": n, "realtime_factor": report["realtime_factor"], "tick_ms_p50": timing["tick_ms"],
+            "physics_ms_p50": timing["physics_ms"], "messaging_ms_p50": timing["messaging_ms"],
+            "slowest_agent_ms_p50": timing["slowest_agent_ms"],
+            "agent_rss_mb_max": max((a for a in agents if a is not None), default=None),
+            "sim_rss_mb": report["processes"]["sim"]["peak_rss_mb"], "sim_seconds": report["sim_time_s"],
+            "startup_s": total - report["wall_time_s"], "deadline_misses": report["deadline_misses"],
+            "phase_reached": next((e["phase"] for e in reversed(report["events"]) if e["kind"] == "phase"),
+                                  "gather")}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(json_path: str | None = None, quick: bool = False) -> dict:
+    teams = (3, 8) if quick else TEAMS
+    rows = [measure(n, 2.0 if quick else 30.0, _free_port()) for n in teams]
+    return emit("swarm", rows, json_path, notes={
+        "setup": "lockstep, control_dt 0.1 s, physics_dt 1 ms, each agent its own process, simhost a Zenoh router "
+                 "on loopback, every other role a client; realtime_factor over the ticking only",
+        "targets": "3 drones >= 20x, 16 >= 4x, 32 >= 2x real time; agent RSS <= 100 MB",
+        "peers": "crazyswarm2 simulator 0.05x at 16 drones; gym-pybullet-drones 2.1x at 10 (REFERENCE.md)"})

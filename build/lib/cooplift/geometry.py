@@ -1,0 +1,111 @@
+"""Formation statics (pure): where N drones hold a box on their ropes, and which team sizes a scenario can fly.
+
+Kernel code: the scenario check, the simhost's join admission and the planner all use it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cooplift.scenario import Payload, Scenario, ScenarioError
+
+
+@dataclass(frozen=True)
+class Formation:
+    """N slots evenly spaced on a circle around the box, at the height where each rope holds its share statically."""
+
+    n: int
+    radius_m: float  # horizontal distance slot - box
+    height_m: float  # slot height above the box
+    tension_n: float  # static rope tension per drone
+    rope_angle_rad: float  # rope angle from the vertical
+
+    def offsets(self, phase_rad: float = np.pi / 2) -> np.ndarray:
+        """(n, 3) slot positions relative to the box [m; world ENU]; slot 0 at phase_rad (default +y)."""
+        a = phase_rad + 2 * np.pi * np.arange(self.n) / self.n
+        return np.column_stack([self.radius_m * np.cos(a), self.radius_m * np.sin(a), np.full(self.n, self.height_m)])
+
+    @property
+    def separation_m(self) -> float:
+        """Distance between neighbouring slots."""
+        return 2 * self.radius_m * np.sin(np.pi / self.n) if self.n > 1 else np.inf
+
+
+def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 25.0,
+              min_separation_m: float = 0.5) -> Formation:  # defaults: ROPE_ANGLE_DEG, MIN_SEPARATION_M
+    """Static equilibrium of a box hanging from n drones on identical ropes at the given angle from vertical:
+    n T cos(a) = m g, rope length L = l0 + T / k, slot at radius L sin(a), height L cos(a). The angle widens until
+    neighbouring slots are at least min_separation_m apart."""
+    if n < 1:
+        raise ValueError("a formation needs at least one drone")
+    if n == 1:
+        rope_angle_deg = 0.0  # a lone drone holds the box from straight above
+    for angle in np.arange(rope_angle_deg, 80.0, 0.5):
+        a = np.deg2rad(angle)
+        tension = payload.mass * gravity / (n * np.cos(a))
+        length = payload.rope_length + tension / payload.rope_stiffness
+        f = Formation(n, length * np.sin(a), length * np.cos(a), tension, a)
+        if f.separation_m >= min_separation_m:
+            return f
+    raise ValueError(f"no formation of {n} drones keeps them {min_separation_m} m apart on these ropes")
+
+
+SLACK_M = 0.05  # a slack slot leaves the rope this much shorter than its unstretched length
+
+
+def slack_offset(offset: np.ndarray, rope_length_m: float, slack_m: float = SLACK_M) -> np.ndarray:
+    """The slot with the rope just slack (slack_m short of its unstretched length): same radius, lower, so the
+    slack ring keeps the loaded ring's spacing; straight in along the rope if the ring is wider than the rope."""
+    reach = rope_length_m - slack_m
+    r = float(np.linalg.norm(offset[:2]))
+    if r < reach:
+        return np.array([offset[0], offset[1], np.sqrt(reach**2 - r**2)])
+    return offset / np.linalg.norm(offset) * reach
+
+
+MIN_SEPARATION_M = 0.5  # neighbouring slots at least this far apart
+ROPE_ANGLE_DEG = 25.0  # the loaded ropes' angle from the vertical, widened only if the ring needs it
+
+
+def team_problem(n: int, payload: Payload, gravity: float) -> tuple[str, str] | None:
+    """(field to blame, reason) if a team of n drones cannot carry this payload in formation; None if it can."""
+    try:
+        f = formation(n, payload, gravity)
+    except ValueError as exc:
+        return "payload.rope_length", str(exc)
+    if n > 1 and f.radius_m >= payload.rope_length - SLACK_M:
+        stretch = f.tension_n / payload.rope_stiffness
+        if stretch > 0.5 * payload.rope_length:  # the ropes are long enough; they stretch too much
+            return "payload.rope_stiffness", (
+                f"ropes of {payload.rope_stiffness:g} N/m stretch {stretch:.2f} m under their share of the box "
+                f"({f.tension_n:.3g} N), which spreads the ring of {n} beyond the ropes' slack reach; stiffen them "
+                f"to >= {2 * f.tension_n / payload.rope_length:.3g} N/m")
+        return "payload.rope_length", (f"ropes of {payload.rope_length:g} m cannot hang slack below a ring of {n} "
+                                       f"drones {f.separation_m:.2f} m apart")
+    return None
+
+
+def virtual_payload(n: int, gravity: float) -> Payload:
+    """Without a box a team flies the formation of a virtual one: the paper's box and ropes, the ropes lengthened
+    when a ring of n drones needs it (there is no rope to be too short)."""
+    p = Payload()
+    if n < 2 or team_problem(n, p, gravity) is None:
+        return p
+    radius = MIN_SEPARATION_M / (2 * np.sin(np.pi / n))
+    return Payload(rope_length=float(np.ceil((radius / np.sin(np.deg2rad(ROPE_ANGLE_DEG)) + 0.1) * 10) / 10))
+
+
+def carried(s: Scenario, n: int) -> Payload:
+    """The payload whose formation a team of n flies in this scenario (the virtual one without a box)."""
+    return s.payload if s.payload is not None else virtual_payload(n, s.sim.gravity)
+
+
+def check_formations(s: Scenario, source: str) -> None:
+    """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
+    raise ScenarioError naming the field otherwise (so nothing starts)."""
+    sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
+    for n, field in sizes:
+        problem = team_problem(n, carried(s, n), s.sim.gravity)
+        if problem:
+            raise ScenarioError(f"{source}: {problem[0]}: {problem[1]} (team of {n}, {field})")

@@ -1,0 +1,238 @@
+"""The measured report of a run (CONTRACT.md), built from the wire messages alone: snapshots, plans and commands.
+
+The local and the distributed runs feed the same Recorder the same messages, so their reports agree. Per tick:
+`snapshot(s_k)` (join and leave events), `plan(p_k)` (the planner's events), then, once the world has stepped,
+`tick(s_k, p_k, commands_k, s_k+1)` (the figures). Nothing per tick is kept but running sums; `Trace` keeps the
+time series when asked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+
+from cooplift.scenario import Scenario
+from cooplift.state import POS, QUAT, quat_to_euler
+from cooplift.wire import Command, Event, EventKind, Phase, Plan, Snapshot
+
+AIRBORNE_Z_M = 0.02
+BOX_AIRBORNE_Z_M = 0.05
+ESTIMATE_GRACE_S = 2.0  # the force estimate is judged from this long after hooking (CONTRACT.md)
+
+
+@dataclass
+class DroneLog:
+    """Running sums for one drone's report entry."""
+
+    joined_at_s: float | None
+    hooked_at_s: float | None
+    left_at_s: float | None = None
+    sq_track: float = 0.0
+    n_track: int = 0
+    max_tilt_deg: float = 0.0
+    sq_dist: float = 0.0
+    n_dist: int = 0
+    tension_sum_n: float = 0.0
+    share_sum: float = 0.0
+    n_share: int = 0
+
+
+def tilt_deg(quat) -> float:
+    """Largest of |roll|, |pitch| [deg] of a (w, x, y, z) attitude."""
+    return float(np.rad2deg(np.abs(quat_to_euler(np.asarray(quat))[:2]).max()))
+
+
+def _percentiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.array(values)
+    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def _rms(sq: float, n: int) -> float | None:
+    return float(np.sqrt(sq / n)) if n else None
+
+
+@dataclass
+class Recorder:
+    """Everything the report needs, accumulated tick by tick.
+
+    Load shares are taken while every drone of the team is hooked, the box is airborne and no formation change is
+    in progress (a load being taken up or given back is not a share)."""
+
+    scenario: Scenario
+    drones: dict[str, DroneLog] = field(default_factory=dict)
+    events: list[dict] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+    soft_limit_ticks: int = 0
+    min_sep: float = np.inf
+    box_max_z: float = 0.0
+    waypoint_errors: list[float] = field(default_factory=list)
+    segments: dict[tuple[str, ...], dict] = field(default_factory=dict)  # load shares per hooked team
+    max_ref_speed: float = 0.0
+    _last_refs: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.waypoints_total = len(self.scenario.plan.waypoints)  # a goal sent at run time may change it
+        hooked_at = 0.0 if self.scenario.payload is not None else None
+        self.drones = {d.id: DroneLog(None, hooked_at) for d in self.scenario.drones}
+
+    def _event(self, e: Event) -> None:
+        self.events.append({"t": round(e.t, 6), **{k: v for k, v in msgspec.to_builtins(e).items() if k != "t"}})
+
+    def snapshot(self, s: Snapshot) -> None:
+        """The simhost's events of this tick (join, leave)."""
+        for e in s.events:
+            if e.kind == EventKind.JOIN:
+                self.drones[e.id] = DroneLog(s.t_s, None)
+            elif e.kind == EventKind.LEAVE and e.id in self.drones:
+                self.drones[e.id].left_at_s = s.t_s
+            self._event(e)
+
+    def plan(self, p: Plan) -> None:
+        """The planner's events of this tick."""
+        self.waypoints_total = p.waypoints_total
+        for e in p.events:
+            if e.kind == EventKind.HOOKED:
+                self.drones[e.id].hooked_at_s = p.t_s
+            elif e.kind == EventKind.WAYPOINT:
+                self.waypoint_errors.append(e.error_m)
+            self._event(e)
+
+    def tick(self, before: Snapshot, plan: Plan, commands: dict[str, Command], after: Snapshot) -> None:
+        """One tick: the world was `before` when the plan and the commands were made and is `after` now."""
+        for c in commands.values():
+            self.solve_ms.append(c.solve_ms)
+            self.step_ms.append(c.step_ms)
+            self.fallbacks += c.fallback
+            self.soft_limit_ticks += c.soft_violation > 1e-6
+        t, dt = before.t_s, self.scenario.sim.control_dt
+        refs = {r.id: np.array(r.pos_m) for r in plan.refs}
+        states = np.array(after.states).reshape(-1, 13)
+        pos_at_ref = {i: np.array(x[POS]) for i, x in zip(before.ids, before.states, strict=True)}
+        pos = states[:, POS]
+        airborne = pos[:, 2] > AIRBORNE_Z_M
+        rope = np.array(after.rope_force_n).reshape(-1, 3)
+        tension = np.linalg.norm(rope, axis=1)
+        for i, r in refs.items():
+            if i in self._last_refs:
+                self.max_ref_speed = max(self.max_ref_speed, float(np.linalg.norm(r - self._last_refs[i])) / dt)
+            self._last_refs[i] = r
+        payload = self.scenario.payload is not None
+        for k, i in enumerate(after.ids):
+            log = self.drones[i]
+            if not airborne[k] or i not in refs:
+                continue
+            log.sq_track += float(np.sum((pos_at_ref[i] - refs[i]) ** 2))
+            log.n_track += 1
+            log.max_tilt_deg = max(log.max_tilt_deg, tilt_deg(states[k, QUAT]))
+            if payload:  # judged from ESTIMATE_GRACE_S after hooking (CONTRACT.md)
+                start = None if log.hooked_at_s is None else log.hooked_at_s + ESTIMATE_GRACE_S
+            else:  # no rope: the estimate should read zero from ESTIMATE_GRACE_S after the drone starts
+                start = (log.joined_at_s or 0.0) + ESTIMATE_GRACE_S
+            if start is not None and t >= start and i in commands:
+                log.sq_dist += float(np.sum((np.array(commands[i].force_estimate_n) - rope[k]) ** 2))
+                log.n_dist += 1
+                log.tension_sum_n += float(tension[k])
+        if airborne.any() and len(after.ids) > 1:
+            d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+            either = airborne[:, None] | airborne[None, :]
+            np.fill_diagonal(either, False)
+            if either.any():
+                self.min_sep = min(self.min_sep, float(d[either].min()))
+        if not payload:
+            return
+        self.box_max_z = max(self.box_max_z, float(after.box[2]))
+        team = [k for k, f in enumerate(after.failsafe) if not f]
+        ids = tuple(after.ids[k] for k in team)
+        total = tension[team].sum()
+        if all(after.hooked[k] for k in team) and plan.steady and after.box[2] > BOX_AIRBORNE_Z_M and total > 0:
+            shares = tension[team] / total
+            seg = self.segments.setdefault(ids, {"from_s": t, "n": 0, "sums": np.zeros(len(ids))})
+            seg["to_s"], seg["n"], seg["sums"] = t, seg["n"] + 1, seg["sums"] + shares
+            if plan.phase == Phase.CRUISE:
+                for k, i in enumerate(ids):
+                    self.drones[i].share_sum += float(shares[k])
+                    self.drones[i].n_share += 1
+
+    def report(self, final: Snapshot, ok: bool, failure: str | None, wall_s: float, *, mode: str, clock: str,
+               pids: dict[str, int] | None = None) -> dict:
+        """The report (CONTRACT.md), with the world as it is in `final`."""
+        s = self.scenario
+        drones = {}
+        for i, log in self.drones.items():
+            entry = {
+                "tracking_rmse_m": _rms(log.sq_track, log.n_track),
+                "max_tilt_deg": log.max_tilt_deg,
+                "load_share": log.share_sum / log.n_share if log.n_share else None,
+                "disturbance_rmse_n": _rms(log.sq_dist, log.n_dist),
+                "mean_rope_tension_n": log.tension_sum_n / log.n_dist if log.n_dist else None,
+                "joined_at_s": log.joined_at_s,
+                "hooked_at_s": log.hooked_at_s,
+            }
+            if log.left_at_s is not None:
+                entry["left_at_s"] = log.left_at_s
+            if pids is not None and i in pids:
+                entry["pid"] = pids[i]
+            drones[i] = entry
+        final_state = {i: list(x) for i, x in zip(final.ids, final.states, strict=True)}
+        if s.payload is not None:
+            final_state = {"box": list(final.box), **final_state}
+            box = {"max_height_m": self.box_max_z, "final_position_m": list(final.box[:3]),
+                   "waypoint_errors_m": self.waypoint_errors, "landed": bool(final.box[2] <= 0.01)}
+        else:
+            box = {"virtual": True, "waypoint_errors_m": self.waypoint_errors}
+        return {
+            "scenario": s.name, "mode": mode, "clock": clock,
+            "ok": ok, "failure": failure,
+            "sim_time_s": final.t_s, "wall_time_s": wall_s,
+            "realtime_factor": final.t_s / wall_s if wall_s > 0 else None,
+            "waypoints_reached": len(self.waypoint_errors), "waypoints_total": self.waypoints_total,
+            "box": box,
+            "drones": drones,
+            "min_separation_m": self.min_sep if np.isfinite(self.min_sep) else None,
+            "max_reference_speed_m_s": self.max_ref_speed,
+            "solve_ms": _percentiles(self.solve_ms),
+            "step_ms": _percentiles(self.step_ms),
+            "solver_fallbacks": self.fallbacks, "soft_limit_ticks": self.soft_limit_ticks,
+            "deadline_misses": final.deadline_misses, "rejected_messages": final.rejected_messages,
+            "load_share_segments": [
+                {"team": list(team), "from_s": seg["from_s"], "to_s": seg["to_s"],
+                 "shares": dict(zip(team, (seg["sums"] / seg["n"]).tolist(), strict=True))}
+                for team, seg in self.segments.items()],
+            "events": self.events,
+            "final_state": final_state,
+        }
+
+
+class Trace:
+    """Per-tick time series of a run (opt-in), saved as one .npz: for each body its times and states, and for each
+    drone its reference, rotor forces, rope force (mean over the tick) and force estimate."""
+
+    def __init__(self) -> None:
+        self.series: dict[str, list] = {}
+
+    def add(self, key: str, value) -> None:
+        self.series.setdefault(key, []).append(np.array(value, dtype=float))
+
+    def tick(self, plan: Plan, commands: dict[str, Command], after: Snapshot) -> None:
+        if after.box is not None:
+            self.add("box/t_s", after.t_s)
+            self.add("box/state", after.box)
+        for k, i in enumerate(after.ids):
+            ref, cmd = plan.ref(i), commands.get(i)
+            if ref is None or cmd is None:  # a drone its failsafe flies: no reference, no agent command
+                continue
+            self.add(f"{i}/t_s", after.t_s)
+            self.add(f"{i}/state", after.states[k])
+            self.add(f"{i}/ref_m", ref.pos_m)
+            self.add(f"{i}/rotor_forces_n", cmd.rotor_forces_n)
+            self.add(f"{i}/rope_force_n", after.rope_force_n[k])
+            self.add(f"{i}/force_estimate_n", cmd.force_estimate_n)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.stack(v) for k, v in self.series.items()}

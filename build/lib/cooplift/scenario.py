@@ -1,0 +1,373 @@
+"""Scenario files: TOML in, frozen validated config out (CONTRACT.md, "Scenario file").
+
+Every config type is a frozen msgspec Struct: decoding checks types, unknown keys and simple bounds and names the
+failing field; `__post_init__` checks the rules that need more than one field. Units are SI, world frame ENU, z up.
+Errors surface as one `ScenarioError` line: ``FILE: FIELD: reason``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+# Every number has a physical range, so no overflow can reach the math (the bounds are generous: from a Crazyflie
+# to a heavy-lift frame, from elastic cord to steel line, metres to kilometres).
+Coord = Annotated[float, msgspec.Meta(ge=-1e4, le=1e4)]  # m, world ENU
+Vec3 = tuple[Coord, Coord, Coord]
+Mass = Annotated[float, msgspec.Meta(gt=0, le=1000.0)]  # kg
+Weight = Annotated[float, msgspec.Meta(ge=1e-6, le=1e6)]  # an MPC weight (dimensionless per unit of its quantity)
+DroneId = Annotated[str, msgspec.Meta(pattern=r"^[a-z0-9_-]{1,32}$")]
+LIFT_MARGIN = 1.2  # the team's total rotor thrust must be at least this times the weight it carries
+RK4_OMEGA_DT_MAX = 1.0  # the fastest rope mode times physics_dt; RK4 goes unstable at 2.8 (2 sqrt 2), stay well inside
+INERTIA_RATIO = (0.05, 10.0)  # a quadrotor's J_ii / (m arm^2): ~0.3-1 for real frames; outside, the numbers are wrong
+START_GAP_M = 0.2  # drones stand at least this far apart (and 2 rotor spans), joiners included
+_STEP_RATIO_TOL = 1e-9
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; str() is the one-line message for the user."""
+
+
+def _floats(value):
+    """Every float in a value, however deeply nested in tuples."""
+    if isinstance(value, tuple):
+        for v in value:
+            yield from _floats(v)
+    elif isinstance(value, float):
+        yield value
+
+
+def _finite(obj: msgspec.Struct) -> None:
+    """Reject inf/nan in any float field, vectors and lists of vectors included."""
+    for name in obj.__struct_fields__:
+        for v in _floats(getattr(obj, name)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name}: must be finite numbers (got {v})")
+
+
+class _Config(msgspec.Struct, frozen=True, forbid_unknown_fields=True, kw_only=True):
+    def __post_init__(self) -> None:
+        _finite(self)
+
+
+class SimConfig(_Config):
+    # s: controller, observer and planner period; beyond 0.25 s the MPC cannot hold the paper's 10 deg/s rate limit
+    # over a tick and every solve hits its iteration cap
+    control_dt: Annotated[float, msgspec.Meta(gt=0, le=0.25)] = 0.1
+    physics_dt: Annotated[float, msgspec.Meta(ge=1e-5, le=0.01)] = 0.001  # s: substep; control_dt a whole multiple
+    duration: Annotated[float, msgspec.Meta(gt=0, le=86400.0)] = 120.0  # s: the mission fails if not done by then
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)] = 0  # nothing random yet: the run is deterministic
+    gravity: Annotated[float, msgspec.Meta(ge=0.1, le=100.0)] = 9.81  # m/s^2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.duration < self.control_dt:
+            raise ValueError(f"duration: {self.duration} s is shorter than one tick (control_dt = {self.control_dt} s)")
+        ratio = self.control_dt / self.physics_dt
+        if ratio < 1 - _STEP_RATIO_TOL or abs(ratio - round(ratio)) > _STEP_RATIO_TOL * ratio:
+            raise ValueError(f"control_dt: must be a whole multiple of physics_dt "
+                             f"({self.control_dt} / {self.physics_dt} = {ratio:g})")
+
+    @property
+    def substeps(self) -> int:
+        """Physics substeps per control tick."""
+        return round(self.control_dt / self.physics_dt)
+
+
+Inertia = Annotated[float, msgspec.Meta(gt=0, le=1e3)]  # kg m^2
+
+
+class Vehicle(_Config):
+    mass: Mass = 0.032  # kg
+    inertia: tuple[Inertia, Inertia, Inertia] = (16e-6, 16e-6, 29e-6)  # kg m^2, diagonal of J (body FLU)
+    arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] = 0.033  # m: rotor offset along body x and y (paper's l)
+    kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] = 0.01  # m: yaw moment per unit rotor thrust
+    max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] = 0.15  # N per rotor
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        ref = self.mass * self.arm**2
+        lo, hi = INERTIA_RATIO
+        for axis, j in zip("xyz", self.inertia, strict=True):
+            if not lo * ref <= j <= hi * ref:
+                raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a "
+                                 f"quadrotor's is {lo:g}-{hi:g} x ({lo * ref:.3g}-{hi * ref:.3g} kg m^2 for this "
+                                 f"mass and arm)")
+
+    @property
+    def span_m(self) -> float:
+        """Rotor to rotor across the diagonal: two drones whose centres are closer than this have collided."""
+        return 2.0 * math.sqrt(2.0) * self.arm
+
+
+class Payload(_Config):
+    mass: Mass = 0.01  # kg, point mass
+    start: Vec3 = (0.0, 0.0, 0.0)  # m, world ENU
+    rope_length: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 1.0  # m, unstretched l0
+    rope_stiffness: Annotated[float, msgspec.Meta(gt=0, le=1e7)] = 0.11  # N/m
+    rope_damping: Annotated[float, msgspec.Meta(ge=0, le=1e5)] = 0.0222  # N s/m, along the rope
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.start[2] < 0:
+            raise ValueError("start: z must be >= 0 (the ground is z = 0)")
+
+
+class ControllerConfig(_Config):
+    horizon: Annotated[int, msgspec.Meta(ge=2, le=60)] = 25  # steps of control_dt (the QP's size grows with it)
+    backend: Annotated[str, msgspec.Meta(pattern=r"^(daqp|osqp|lqr)$")] = "daqp"  # lqr: limits ignored (baseline)
+    discretization: Annotated[str, msgspec.Meta(pattern=r"^(zoh|euler)$")] = "zoh"
+    # |roll|, |pitch| limit: the hover model is a small-angle one, and past 60 deg a drone counts as lost
+    max_tilt_deg: Annotated[float, msgspec.Meta(gt=0, le=45.0)] = 15.0
+    max_rate_deg_s: Annotated[float, msgspec.Meta(gt=0, le=720.0)] = 10.0  # |roll, pitch rate| limit (paper's 10)
+    q_pos: Weight = 4.0  # state weights (diagonal of Q, per unit of the state)
+    q_vel: Weight = 2.0
+    q_angle: Weight = 1.0
+    q_rate: Weight = 0.1
+    r_force: Weight = 100.0  # input weight (diagonal of R, per N^2)
+    observer_poles: tuple[Positive, ...] = tuple((93.0 + i) / 130.0 for i in range(15))  # discrete, inside unit disc
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if len(self.observer_poles) != 15:
+            raise ValueError(f"observer_poles: needs 15 poles (12 states + 3 forces), got {len(self.observer_poles)}")
+        if any(p >= 1.0 for p in self.observer_poles):
+            raise ValueError("observer_poles: every pole must be inside the unit circle (< 1)")
+        if len(set(self.observer_poles)) != len(self.observer_poles):
+            raise ValueError("observer_poles: poles must be distinct")
+
+
+RESERVED_IDS = ("box",)  # names the report and the trace use for other bodies
+
+
+def _check_id(drone_id: str) -> None:
+    if drone_id in RESERVED_IDS:
+        raise ValueError(f"id: {drone_id!r} is reserved (the payload's name in reports and traces)")
+
+
+class DroneSpec(_Config):
+    id: DroneId
+    start: Vec3  # m, world ENU; z = 0 on the ground
+    # per-drone overrides of [vehicle]; None keeps the default
+    mass: Mass | None = None
+    inertia: tuple[Inertia, Inertia, Inertia] | None = None
+    arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] | None = None
+    kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] | None = None
+    max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_id(self.id)
+        if self.start[2] < 0:
+            raise ValueError("start: z must be >= 0 (the ground is z = 0)")
+
+    def vehicle(self, default: Vehicle) -> Vehicle:
+        """This drone's vehicle: the scenario default with this entry's overrides."""
+        overrides = {k: getattr(self, k) for k in Vehicle.__struct_fields__ if getattr(self, k) is not None}
+        return msgspec.structs.replace(default, **overrides)
+
+
+class Plan(_Config):
+    waypoints: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)]  # m: where the BOX goes, in order
+    tolerance: Annotated[float, msgspec.Meta(gt=0, le=10.0)] = 0.15  # m: a waypoint is reached this close
+    land: bool = True  # lower the box under the last waypoint, then land the drones
+    speed: Annotated[float, msgspec.Meta(gt=0, le=10.0)] = 0.3  # m/s: how fast the references move
+    settle_s: Annotated[float, msgspec.Meta(ge=0, le=600.0)] = 1.0  # s settled at a waypoint before advancing
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.waypoints:
+            raise ValueError("waypoints: needs at least one waypoint")
+        for i, w in enumerate(self.waypoints):
+            if w[2] <= 0:
+                raise ValueError(f"waypoints: waypoint {i} has z = {w[2]}; box waypoints must be above the ground")
+
+
+class JoinEvent(_Config):
+    id: DroneId
+    start: Vec3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_id(self.id)
+        if self.start[2] < 0:
+            raise ValueError("start: z must be >= 0 (the ground is z = 0)")
+
+
+class Event(_Config):
+    at: NonNegative  # s, simulation time
+    join: JoinEvent
+
+
+class Scenario(_Config):
+    name: Annotated[str, msgspec.Meta(min_length=1)]
+    drones: tuple[DroneSpec, ...]
+    plan: Plan
+    sim: SimConfig = SimConfig()
+    vehicle: Vehicle = Vehicle()
+    payload: Payload | None = None
+    controller: ControllerConfig = ControllerConfig()
+    events: tuple[Event, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.drones:
+            raise ValueError("drones: needs at least one drone")
+        seen: set[str] = set()
+        for i, d in enumerate(self.drones):
+            if d.id in seen:
+                raise ValueError(f"drones[{i}].id: duplicate id {d.id!r}")
+            seen.add(d.id)
+        last = 0.0
+        for i, e in enumerate(self.events):
+            if e.join.id in seen:
+                raise ValueError(f"events[{i}].join.id: {e.join.id!r} is already in the team")
+            seen.add(e.join.id)
+            if e.at < last:
+                raise ValueError(f"events[{i}].at: {e.at} s is earlier than the event before (keep time order)")
+            if e.at >= self.sim.duration:
+                raise ValueError(f"events[{i}].at: {e.at} s is not before sim.duration = {self.sim.duration} s")
+            last = e.at
+        vehicles = self._resolved_vehicles()
+        for i, (d, v) in enumerate(zip(self.drones, vehicles, strict=True)):
+            own = 4 * v.max_rotor_force / (v.mass * self.sim.gravity)
+            if own < LIFT_MARGIN:
+                field = (f"drones[{i}].max_rotor_force" if d.max_rotor_force is not None else
+                         f"drones[{i}].mass" if d.mass is not None else "vehicle.max_rotor_force")
+                raise ValueError(f"{field}: {d.id}'s rotors give {own:.3f}x its own weight; each drone "
+                                 f"needs >= {LIFT_MARGIN}x (max_rotor_force >= "
+                                 f"{LIFT_MARGIN * v.mass * self.sim.gravity / 4:.4g} N for {v.mass:g} kg)")
+        self._check_starts(vehicles)
+        if self.payload is not None:
+            self._check_rope_integration(min(v.mass for v in vehicles))
+        margin = self.thrust_margin
+        if margin < LIFT_MARGIN:
+            raise ValueError(
+                f"drones: the team's total thrust is {margin:.3f}x the weight of drones plus payload; "
+                f"needs >= {LIFT_MARGIN}x"
+            )
+        if self.payload is not None:
+            for i, d in enumerate(self.drones):
+                gap = math.dist(d.start, self.payload.start)
+                if gap > self.payload.rope_length:
+                    raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from the payload, beyond "
+                                     f"rope_length = {self.payload.rope_length:g} m (its rope would be taut at t = 0)")
+
+    def _resolved_vehicles(self) -> list[Vehicle]:
+        out = []
+        for i, d in enumerate(self.drones):
+            try:
+                out.append(d.vehicle(self.vehicle))
+            except ValueError as exc:  # an override that makes the vehicle unphysical names the drone
+                raise ValueError(f"drones[{i}].{exc}") from None
+        return out
+
+    def _check_starts(self, vehicles: list[Vehicle]) -> None:
+        """Drones (joiners included) stand at least START_GAP_M and two rotor spans apart."""
+        gap = max(START_GAP_M, 2 * max(v.span_m for v in [*vehicles, self.vehicle]))
+        places = [(f"drones[{i}].start", d.id, d.start) for i, d in enumerate(self.drones)]
+        places += [(f"events[{i}].join.start", e.join.id, e.join.start) for i, e in enumerate(self.events)]
+        for k, (field, who, p) in enumerate(places):
+            for _, other, q in places[:k]:
+                if math.dist(p, q) < gap:
+                    raise ValueError(f"{field}: {who} starts {math.dist(p, q):.3f} m from {other}; drones must "
+                                     f"stand at least {gap:.2f} m apart")
+
+    def _check_rope_integration(self, lightest_drone_kg: float) -> None:
+        """RK4 must resolve the fastest rope mode at physics_dt: a box held by every drone the scenario reaches,
+        each rope pulling box and drone apart (stiffness: omega = sqrt(k (n / m_box + 1 / m_drone)); damping:
+        the rate c (n / m_box + 1 / m_drone))."""
+        p, dt = self.payload, self.sim.physics_dt
+        inv_mass = (len(self.drones) + len(self.events)) / p.mass + 1.0 / lightest_drone_kg
+        omega = math.sqrt(p.rope_stiffness * inv_mass)
+        rate = p.rope_damping * inv_mass
+        fastest = max(omega, rate)
+        if fastest * dt > RK4_OMEGA_DT_MAX:
+            cause = (f"rope_stiffness = {p.rope_stiffness:g} N/m gives a rope mode of {omega:.0f} rad/s"
+                     if omega >= rate else f"rope_damping = {p.rope_damping:g} N s/m gives a rope rate of "
+                                          f"{rate:.0f} 1/s")
+            raise ValueError(f"sim.physics_dt: {dt:g} s is too coarse for these ropes: {cause} with a "
+                             f"{p.mass:g} kg box; RK4 needs physics_dt <= {RK4_OMEGA_DT_MAX / fastest:.2g} s "
+                             f"(or softer ropes, or a heavier box)")
+
+    def vehicles(self) -> dict[str, Vehicle]:
+        """Each initial drone's resolved vehicle, by id."""
+        return {d.id: d.vehicle(self.vehicle) for d in self.drones}
+
+    @property
+    def thrust_margin(self) -> float:
+        """Total max rotor thrust of the initial team over the weight of drones plus payload (dimensionless)."""
+        vehicles = [d.vehicle(self.vehicle) for d in self.drones]
+        thrust_n = sum(4 * v.max_rotor_force for v in vehicles)
+        mass_kg = sum(v.mass for v in vehicles) + (self.payload.mass if self.payload else 0.0)
+        return thrust_n / (mass_kg * self.sim.gravity)
+
+
+_AT = re.compile(r"^(?P<reason>.*) - at `\$(?P<path>[^`]*)`$", re.DOTALL)
+_UNKNOWN = re.compile(r"^Object contains unknown field `(?P<key>[^`]*)`$")
+_MISSING = re.compile(r"^Object missing required field `(?P<key>[^`]*)`$")
+_FIELD_REASON = re.compile(r"^(?P<key>[A-Za-z_][\w\[\].]*): (?P<reason>.*)$", re.DOTALL)
+
+
+def _one_line(message: str) -> tuple[str, str]:
+    """Turn a msgspec validation message into (field path, reason)."""
+    m = _AT.match(message)
+    path, reason = (m["path"].lstrip("."), m["reason"]) if m else ("", message)
+    for pattern, text in ((_UNKNOWN, "unknown key"), (_MISSING, "required key is missing")):
+        k = pattern.match(reason)
+        if k:
+            return (f"{path}.{k['key']}" if path else k["key"]), text
+    k = _FIELD_REASON.match(reason)
+    if k:
+        return (f"{path}.{k['key']}" if path else k["key"]), k["reason"]
+    return path or "(top level)", reason[:1].lower() + reason[1:]
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Decode and validate scenario TOML text; raise ScenarioError with a one-line message naming the field."""
+    try:
+        return msgspec.toml.decode(text.encode(), type=Scenario, strict=True)
+    except msgspec.ValidationError as exc:
+        field, reason = _one_line(str(exc))
+        raise ScenarioError(f"{source}: {field}: {reason}".replace("\n", " ")) from None
+    except msgspec.DecodeError as exc:
+        raise ScenarioError(f"{source}: invalid TOML: {exc}".replace("\n", " ")) from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: invalid TOML: nested too deeply") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, decode and validate a scenario file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ScenarioError(f"{path}: cannot read file: {reason}") from None
+    return parse_scenario(text, str(path))
+
+
+def summary(s: Scenario) -> str:
+    """A short human summary of team, payload and thrust margin."""
+    lines = [f"scenario {s.name!r}: {len(s.drones)} drones, {len(s.plan.waypoints)} box waypoints, "
+             f"control {s.sim.control_dt * 1e3:g} ms / physics {s.sim.physics_dt * 1e3:g} ms, "
+             f"duration {s.sim.duration:g} s"]
+    for d in s.drones:
+        v = d.vehicle(s.vehicle)
+        lines.append(f"  drone {d.id}: {v.mass * 1e3:g} g, max thrust {4 * v.max_rotor_force:.2f} N, "
+                     f"start ({d.start[0]:g}, {d.start[1]:g}, {d.start[2]:g}) m")
+    for e in s.events:
+        lines.append(f"  at {e.at:g} s: {e.join.id} joins from ({', '.join(f'{c:g}' for c in e.join.start)}) m")
+    if s.payload:
+        p = s.payload
+        lines.append(f"  payload: {p.mass * 1e3:g} g on ropes l0 {p.rope_length:g} m, k {p.rope_stiffness:g} N/m, "
+                     f"c {p.rope_damping:g} N s/m")
+    else:
+        lines.append("  payload: none (drones only)")
+    lines.append(f"  thrust margin: {s.thrust_margin:.2f}x the weight carried (needs >= {LIFT_MARGIN}x)")
+    return "\n".join(lines)

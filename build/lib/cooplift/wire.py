@@ -1,0 +1,372 @@
+"""The wire protocol: every message the roles exchange, its key, and how it is checked. The only module that knows it.
+
+Messages are frozen msgspec Structs encoded as MessagePack (float64 travels exactly, so a distributed lockstep run
+flies the very numbers of the local one). Every message carries the protocol `version`; per-tick messages carry the
+`tick` they belong to. Decoding validates types, shapes and magnitudes (a non-finite or absurd number is refused:
+MAX_ABS bounds every physical quantity) and returns a reason instead of raising into the math; what needs context
+(known ids, tick order) is checked by `Gate`, which also counts what it rejected.
+
+Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Zenoh network):
+    sim/world            Snapshot per tick              simhost -> planner, recorder, viewer
+    drone/<id>/state     DroneState per tick            simhost (or a bridge) -> that drone's agent
+    drone/<id>/ref       Reference per tick             planner -> that drone's agent
+    drone/<id>/cmd       Command per tick               agent -> simhost (or a bridge)
+    planner/plan         Plan per tick (all refs, phase, events, hooks)   planner -> simhost
+    planner/goal         queryable: Goal -> GoalReply   user -> planner
+    sim/join             queryable: JoinRequest -> JoinReply   agent -> simhost
+    sim/scenario         queryable: -> the Scenario     any role -> simhost
+    sim/progress         Progress, a few per wall second, and on every wait for a joiner
+    alive/sim, alive/planner, alive/agent/<id>/<token>   liveliness tokens
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from enum import StrEnum
+from typing import Annotated, TypeVar
+
+import msgspec
+
+from cooplift.scenario import ControllerConfig, DroneId, Vehicle
+
+VERSION = 1
+MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
+MAX_DRONES = 1024
+RUN_PATTERN = r"^[a-z0-9_-]{1,32}$"
+
+Vec3 = tuple[float, float, float]
+State13 = Annotated[tuple[float, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
+Box6 = Annotated[tuple[float, ...], msgspec.Meta(min_length=6, max_length=6)]
+Rotors4 = Annotated[tuple[float, ...], msgspec.Meta(min_length=4, max_length=4)]
+Tick = Annotated[int, msgspec.Meta(ge=0)]
+Count = Annotated[int, msgspec.Meta(ge=0)]
+Millis = Annotated[float, msgspec.Meta(ge=0)]
+
+
+class Phase(StrEnum):
+    GATHER = "gather"
+    LIFTOFF = "liftoff"
+    CRUISE = "cruise"
+    SETDOWN = "setdown"
+    LANDING = "landing"
+    DONE = "done"
+
+
+class EventKind(StrEnum):
+    JOIN = "join"  # simhost admitted a drone
+    LEAVE = "leave"  # a drone's agent vanished: its rope is released and its autopilot lands it
+    PHASE = "phase"
+    LIFTOFF = "liftoff"  # the box left the ground
+    WAYPOINT = "waypoint"
+    HOOKED = "hooked"  # the planner hooks a drone's rope to the box (simhost carries it out)
+    PARKED = "parked"  # a late joiner held on the ground
+    BOX_LANDED = "box_landed"
+    LANDED = "landed"
+
+
+def _bounded(name: str, values) -> None:
+    """Every number within MAX_ABS (NaN fails the comparison too)."""
+    for v in values:
+        if not -MAX_ABS <= v <= MAX_ABS:
+            raise ValueError(f"{name}: {v} is not a finite number within {MAX_ABS:g}")
+
+
+def _flat(rows):
+    for row in rows:
+        yield from row
+
+
+class _Msg(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    version: int = VERSION
+
+    def check(self) -> None:
+        """Raise ValueError naming the field if the message is not fit for the math (run on every decode; the
+        messages a process builds itself are trusted)."""
+        if self.version != VERSION:
+            raise ValueError(f"version: {self.version} is not the protocol version {VERSION}")
+
+
+class Event(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True, forbid_unknown_fields=True):
+    """Something that happened at sim time t [s]; the optional fields depend on the kind."""
+
+    t: float
+    kind: EventKind
+    id: str | None = None
+    phase: Phase | None = None
+    index: int | None = None  # waypoint index
+    error_m: float | None = None  # box distance to the waypoint when it was reached
+    reason: str | None = None  # why a drone left
+
+
+class DroneState(_Msg, frozen=True):
+    """One drone's own state at the start of a tick (what its agent may know)."""
+
+    tick: Tick
+    t_s: float
+    id: DroneId
+    state: State13  # pos [m], vel [m/s] world ENU, quat (w, x, y, z) body FLU -> ENU, body rates [rad/s]
+
+    def check(self) -> None:
+        super().check()
+        _bounded("state", self.state)
+        if abs(math.fsum(q * q for q in self.state[6:10]) - 1.0) > 1e-6:
+            raise ValueError("state: quaternion must have unit norm")
+
+
+class Reference(_Msg, frozen=True):
+    """Where the planner wants one drone at this tick."""
+
+    tick: Tick
+    t_s: float
+    id: DroneId
+    pos_m: Vec3  # world ENU
+    vel_m_s: Vec3 = (0.0, 0.0, 0.0)  # the reference's own velocity (feed-forward)
+    yaw_rad: float = 0.0
+
+    def check(self) -> None:
+        super().check()
+        _bounded("pos_m", self.pos_m + self.vel_m_s + (self.yaw_rad,))
+
+
+class Command(_Msg, frozen=True):
+    """A drone's rotor forces for one tick, with the diagnostics the report and the viewer need."""
+
+    tick: Tick
+    id: DroneId
+    rotor_forces_n: Rotors4  # F1..F4 [N], applied over the tick
+    force_estimate_n: Vec3 = (0.0, 0.0, 0.0)  # observer's external-force estimate [N; world ENU]
+    solve_ms: Millis = 0.0
+    step_ms: Millis = 0.0
+    fallback: bool = False
+    soft_violation: Annotated[float, msgspec.Meta(ge=0)] = 0.0  # largest softened-limit slack [rad or rad/s]
+    status: Annotated[str, msgspec.Meta(max_length=64)] = ""
+    plan_pos_m: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)] = ()  # predicted positions x_0..x_N
+    rejected: Count = 0  # messages this agent has rejected so far (the report sums every process's count)
+
+    def check(self) -> None:
+        super().check()
+        _bounded("rotor_forces_n", self.rotor_forces_n + self.force_estimate_n + (self.solve_ms, self.step_ms,
+                                                                                  self.soft_violation))
+        _bounded("plan_pos_m", _flat(self.plan_pos_m))
+
+
+class Snapshot(_Msg, frozen=True):
+    """The world at the start of a tick. Arrays are in `ids` order; rope forces are the means over the tick that
+    ended here (zero at tick 0)."""
+
+    tick: Tick
+    t_s: float
+    ids: Annotated[tuple[DroneId, ...], msgspec.Meta(max_length=MAX_DRONES)]
+    states: tuple[State13, ...]
+    hooked: tuple[bool, ...]
+    failsafe: tuple[bool, ...]  # its agent is gone: the simulated autopilot holds and lands it
+    rope_force_n: tuple[Vec3, ...]
+    box: Box6 | None = None  # pos [m], vel [m/s] world ENU; None when there is no payload
+    events: tuple[Event, ...] = ()  # join and leave, applied before this tick
+    deadline_misses: Count = 0  # so far in the run
+    rejected_messages: Count = 0
+
+    def check(self) -> None:
+        super().check()
+        n = len(self.ids)
+        if len(set(self.ids)) != n:
+            raise ValueError("ids: duplicate drone ids")
+        for name in ("states", "hooked", "failsafe", "rope_force_n"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name}: {len(getattr(self, name))} rows for {n} drones")
+        _bounded("states", _flat(self.states))
+        _bounded("rope_force_n", _flat(self.rope_force_n))
+        _bounded("box", self.box or ())
+
+    @property
+    def team(self) -> list[str]:
+        """The drones flown by agents (not by a failsafe)."""
+        return [i for i, f in zip(self.ids, self.failsafe, strict=True) if not f]
+
+
+class Plan(_Msg, frozen=True):
+    """The planner's answer to a snapshot: every drone's reference, the phase and what happened (hooks included)."""
+
+    tick: Tick
+    t_s: float
+    phase: Phase
+    waypoint: Count  # index of the waypoint being approached; waypoints_total once all are reached
+    waypoints_total: Count
+    refs: tuple[Reference, ...]
+    events: tuple[Event, ...] = ()
+    steady: bool = True  # no formation change is in progress
+    done: bool = False
+    rejected: Count = 0  # messages the planner has rejected so far
+
+    def check(self) -> None:
+        super().check()
+        for r in self.refs:
+            r.check()
+            if r.tick != self.tick:
+                raise ValueError(f"refs: the reference of {r.id!r} is for tick {r.tick}, not {self.tick}")
+        if len({r.id for r in self.refs}) != len(self.refs):
+            raise ValueError("refs: two references for one drone")
+        _bounded("events", (e.error_m for e in self.events if e.error_m is not None))
+
+    def ref(self, drone_id: str) -> Reference | None:
+        return next((r for r in self.refs if r.id == drone_id), None)
+
+
+class JoinRequest(_Msg, frozen=True):
+    id: DroneId
+    start: Vec3 | None = None  # on the ground [m; world ENU]; None for a drone of the scenario's initial team
+    pid: int | None = None  # the agent's process, for the report
+    host: Annotated[str, msgspec.Meta(max_length=255)] = ""
+    token: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{0,64}$")] = ""  # its alive/agent/<id>/<token>
+
+    def check(self) -> None:
+        super().check()
+        _bounded("start", self.start or ())
+
+
+class JoinReply(_Msg, frozen=True):
+    ok: bool
+    reason: str | None = None  # why a join was refused
+    run: str = ""
+    id: str = ""
+    tick: Tick = 0  # the first tick the drone is in the world
+    t_s: float = 0.0
+    vehicle: Vehicle | None = None  # what the agent needs to build its controller
+    controller: ControllerConfig | None = None
+    gravity: float = 9.81
+    control_dt: float = 0.1
+
+
+class Goal(_Msg, frozen=True):
+    """New box waypoints [m; world ENU]: they replace the ones not reached yet."""
+
+    waypoints: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)]
+
+    def check(self) -> None:
+        super().check()
+        _bounded("waypoints", _flat(self.waypoints))
+
+
+class GoalReply(_Msg, frozen=True):
+    ok: bool
+    reason: str | None = None
+
+
+class Progress(_Msg, frozen=True):
+    tick: Tick
+    t_s: float
+    phase: Phase
+    waypoint: Count
+    waypoints_total: Count
+    drones: Count
+    awaiting: tuple[str, ...] = ()  # scheduled joiners the clock is waiting for
+    ended: bool = False
+    failure: str | None = None
+
+
+M = TypeVar("M", bound=msgspec.Struct)
+_DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return _ENCODER.encode(msg)
+
+
+def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
+    """(message, None) or (None, reason): never raises on bad bytes."""
+    dec = _DECODERS.get(kind)
+    if dec is None:
+        dec = _DECODERS[kind] = msgspec.msgpack.Decoder(kind)
+    try:
+        msg = dec.decode(payload)
+        msg.check()
+        return msg, None
+    except (msgspec.ValidationError, msgspec.DecodeError, ValueError) as exc:
+        return None, f"{kind.__name__}: {exc}"[:300]
+    except Exception as exc:  # a hostile payload must not reach the caller as an exception
+        return None, f"{kind.__name__}: {type(exc).__name__}: {exc}"[:300]
+
+
+class Gate:
+    """Context checks on decoded messages and the count of everything rejected (the report's rejected_messages).
+
+    `log` gets one line for each of the first few rejections of every message type, not a flood."""
+
+    def __init__(self, log=None) -> None:
+        self.rejected = 0
+        self.reasons: dict[str, int] = {}
+        self._log = log
+
+    def reject(self, key: str, reason: str) -> None:
+        self.rejected += 1
+        head = reason.split(":", 1)[0]
+        self.reasons[head] = self.reasons.get(head, 0) + 1
+        if self._log is not None and self.reasons[head] <= 5:  # the first few of each kind, not a flood
+            self._log(f"rejected message on {key}: {reason}")
+
+    def accept(self, kind: type[M], key: str, payload: bytes, *, tick: int | None = None,
+               drone_id: str | None = None, ids=None) -> M | None:
+        """Decode and check: the expected tick (when given), the expected drone id, ids known to the receiver."""
+        msg, reason = decode(kind, payload)
+        if msg is not None:
+            reason = _context(msg, tick, drone_id, ids)
+        if reason is not None:
+            self.reject(key, reason)
+            return None
+        return msg
+
+
+def _context(msg, tick, drone_id, ids) -> str | None:
+    t = getattr(msg, "tick", None)
+    if tick is not None and t != tick:
+        return f"{type(msg).__name__}: tick {t} is not the current tick {tick}"
+    i = getattr(msg, "id", None)
+    if drone_id is not None and i != drone_id:
+        return f"{type(msg).__name__}: id {i!r} on the key of {drone_id!r}"
+    if ids is not None and isinstance(msg, Plan):
+        unknown = [r.id for r in msg.refs if r.id not in ids]
+        if unknown:
+            return f"Plan: references for unknown drones {unknown}"
+    return None
+
+
+# --- keys -------------------------------------------------------------------------------------------------------
+def check_run(run: str) -> str | None:
+    """Why a run id is unusable (None if fine)."""
+    return None if re.match(RUN_PATTERN, run) else f"run id {run!r} must match {RUN_PATTERN}"
+
+
+class Keys:
+    """The key expressions of one run (run may be '*' to find a run)."""
+
+    def __init__(self, run: str) -> None:
+        self.run = run
+        self.prefix = f"cooplift/{run}"
+        self.world = f"{self.prefix}/sim/world"
+        self.join = f"{self.prefix}/sim/join"
+        self.scenario = f"{self.prefix}/sim/scenario"
+        self.progress = f"{self.prefix}/sim/progress"
+        self.plan = f"{self.prefix}/planner/plan"
+        self.goal = f"{self.prefix}/planner/goal"
+        self.alive_sim = f"{self.prefix}/alive/sim"
+        self.alive_planner = f"{self.prefix}/alive/planner"
+        self.alive_agents = f"{self.prefix}/alive/agent/**"
+
+    def state(self, drone_id: str) -> str:
+        return f"{self.prefix}/drone/{drone_id}/state"
+
+    def ref(self, drone_id: str) -> str:
+        return f"{self.prefix}/drone/{drone_id}/ref"
+
+    def cmd(self, drone_id: str) -> str:
+        return f"{self.prefix}/drone/{drone_id}/cmd"
+
+    def alive_agent(self, drone_id: str, token: str) -> str:
+        """An agent's liveliness token: per process, so a refused second agent with the same id cannot end it."""
+        return f"{self.prefix}/alive/agent/{drone_id}/{token}"
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        return key.split("/")[1]

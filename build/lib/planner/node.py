@@ -1,0 +1,55 @@
+"""The planner's role step: a world Snapshot in, a Plan out (every drone's Reference, the phase, the events).
+
+It turns the simhost's join and leave events into team changes of the pure Planner and sees only the team (drones
+whose failsafe has taken over are not its business)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cooplift.scenario import Scenario
+from cooplift.state import POS, VEL
+from cooplift.wire import EventKind, Goal, GoalReply, Plan, Reference, Snapshot
+from planner.planner import Observation, Planner
+
+
+def box_start(s: Scenario) -> tuple[float, float, float]:
+    """The box's start, or without a payload the formation's virtual box under the drones' centroid."""
+    if s.payload is not None:
+        return s.payload.start
+    c = np.mean([d.start for d in s.drones], axis=0)
+    return float(c[0]), float(c[1]), 0.0
+
+
+class PlannerNode:
+    def __init__(self, scenario: Scenario) -> None:
+        self.s = scenario
+        self.planner = Planner(scenario.plan, scenario.payload, scenario.sim.gravity, scenario.sim.control_dt,
+                               box_start(scenario), {d.id: np.array(d.start) for d in scenario.drones})
+        self.rejected = 0  # messages the process around it has rejected (reported in every Plan)
+
+    def step(self, snap: Snapshot) -> Plan:
+        p = self.planner
+        for e in snap.events:
+            if e.kind == EventKind.JOIN and e.id in snap.ids:
+                pos = np.array(snap.states[snap.ids.index(e.id)][POS])
+                try:
+                    p.join(e.id, pos)
+                except ValueError:  # the simhost admitted what the planner cannot fly: it stays on the ground
+                    p.parked[e.id] = pos
+            elif e.kind == EventKind.LEAVE and e.id in p.ids:
+                p.leave(e.id)
+        team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
+        box = snap.box
+        obs = Observation(snap.t_s, {i: np.array(x[POS]) for i, x in team}, {i: np.array(x[VEL]) for i, x in team},
+                          None if box is None else np.array(box[0:3]), None if box is None else np.array(box[3:6]))
+        step = p.step(obs)
+        refs = tuple(Reference(tick=snap.tick, t_s=snap.t_s, id=i, pos_m=tuple(r.tolist()),
+                               vel_m_s=tuple(step.vels_m_s[i].tolist())) for i, r in step.refs_m.items())
+        return Plan(tick=snap.tick, t_s=snap.t_s, phase=step.phase, waypoint=step.waypoint,
+                    waypoints_total=len(p.waypoints), refs=refs, events=tuple(step.events), steady=step.steady,
+                    done=step.done, rejected=self.rejected)
+
+    def goal(self, goal: Goal) -> GoalReply:
+        reason = self.planner.set_goal(goal.waypoints)
+        return GoalReply(ok=reason is None, reason=reason)

@@ -1,0 +1,311 @@
+"""The motion planner (pure): box waypoints in, one reference position per drone out, every control tick.
+
+It moves a reference point for the box along the waypoints with bounded speed and acceleration; every drone's
+reference is its formation slot around that point. It sees drone positions and the box (to advance, to hook joiners
+and to correct heights) but never tells a drone about the others or the box: a drone gets only its reference.
+
+Phases: gather (drones rise to slack slots around the box on the ground) -> liftoff (the ropes take the load over
+LOAD_S, then the box reference rises to the first waypoint) -> cruise (the other waypoints) -> setdown (the box to the
+ground under the last waypoint, then the ropes are let slack) -> landing (drones land clear of the box) -> done.
+A waypoint is reached when the box reference is there, the box is within tolerance and the team has been settled
+for settle_s. Loads change slowly on purpose: each drone's observer sees its rope only as an unknown force, and a
+force that ramps over seconds is one it can follow.
+
+A join re-forms the team in two steps while the box reference is brought to rest: N+1 slots are assigned by
+minimum squared travel; the carrying drones hold where they are while the joiner flies to the slack version of its
+slot and hooks there (rope slack, so nothing jerks); then every drone moves to its N+1 loaded slot in one
+synchronised straight-line move over LOAD_S, the joiner taking up its share as the others give theirs, and the
+cruise resumes once the team has settled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+
+from cooplift.geometry import SLACK_M, Formation, formation, slack_offset, virtual_payload
+from cooplift.scenario import Payload, Plan
+from cooplift.wire import Event, EventKind, Phase
+from planner.formation import Shaper, assign, smoothstep
+
+ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
+LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
+SETTLE_RADIUS_M = 0.03  # every drone this close to its reference ...
+SETTLE_BOX_SPEED_M_S = 0.03  # ... and the box this slow: the team is settled
+HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot
+SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
+LANDED_Z_M = 0.02
+LANDING_RADIUS_M = 0.6  # drones land at least this far from the box
+HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
+HEIGHT_LIMIT_M = 0.3
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the planner sees at one tick (world ENU)."""
+
+    t_s: float
+    drone_pos_m: dict[str, np.ndarray]
+    drone_vel_m_s: dict[str, np.ndarray]
+    box_pos_m: np.ndarray | None  # None when there is no payload
+    box_vel_m_s: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    refs_m: dict[str, np.ndarray]  # reference position per drone [m; world ENU]
+    vels_m_s: dict[str, np.ndarray]  # the references' velocities [m/s; world ENU]
+    phase: Phase
+    waypoint: int  # index of the waypoint being approached; len(waypoints) once all are reached
+    events: list[Event] = field(default_factory=list)  # phase, liftoff, waypoint, hooked, parked, box_landed, landed
+    done: bool = False
+    steady: bool = True  # no formation change (join, load take-up or release) is in progress
+
+
+class Planner:
+    def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
+                 drone_starts_m: dict[str, np.ndarray]) -> None:
+        self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
+        self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
+        self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
+        self.phase = Phase.GATHER
+        self.wp = 0
+        self.ids: list[str] = list(drone_starts_m)
+        self.pending: set[str] = set()  # joined but not hooked yet
+        self.parked: dict[str, np.ndarray] = {}  # joined too late to take part: held on the ground
+        self.formation: Formation | None = None
+        self._slot: dict[str, np.ndarray] = {}  # loaded slot offset of each drone (relative to the box reference)
+        self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
+        self._off_from: dict[str, np.ndarray] = {}
+        self._off_to: dict[str, np.ndarray] = {}
+        self._t0, self._duration, self._t = 0.0, 0.0, 0.0
+        self._settled_since: float | None = None
+        self._z_corr = 0.0
+        self._box_left_ground = payload is None
+        self._released = False
+        self._await_settle = False  # after a team change: hold the box until the team has settled
+        self._hold_at: np.ndarray | None = None  # where the box reference is brought to rest while holding
+        self._events: list[Event] = []
+        self._queued: list[Event] = []  # reported with the next step
+        self._reform(loaded=set())
+
+    # --- team changes ---------------------------------------------------------------------------------------
+    def join(self, drone_id: str, pos_m) -> None:
+        """A drone joins (on the ground at pos_m): re-form around the box with one more slot. Once the box is
+        being set down the team no longer changes: a late joiner stays parked where it is."""
+        if drone_id in self.ids or drone_id in self.parked:
+            raise ValueError(f"drone {drone_id!r} is already in the team")
+        if self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE):
+            self.parked[drone_id] = np.asarray(pos_m, dtype=float)
+            self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
+            return
+        formation(len(self.ids) + 1, self._geometry(len(self.ids) + 1), self.gravity)  # raises before any change
+        self.ids.append(drone_id)
+        self.pending.add(drone_id)
+        self._refs[drone_id] = np.asarray(pos_m, dtype=float)
+        if self.phase == Phase.GATHER or (self.phase == Phase.LIFTOFF and not self._box_left_ground):
+            self._reform(loaded=set())  # the box is on the ground: all re-form at slack slots, synchronised
+            return
+        self._assign_slots()
+        now = self._current_offsets()
+        self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
+
+    def set_goal(self, waypoints) -> str | None:
+        """New box waypoints replacing those not reached yet; the reason if refused (nothing changes then)."""
+        if self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE):
+            return f"too late for new waypoints: the mission is in {self.phase}"
+        new = [np.asarray(w, dtype=float) for w in waypoints]
+        if not new:
+            return "a goal needs at least one waypoint"
+        low = [k for k, w in enumerate(new) if w[2] <= 0]
+        if low:
+            return f"waypoint {low[0]} has z = {new[low[0]][2]:g}; box waypoints must be above the ground"
+        self.waypoints = self.waypoints[:self.wp] + new
+        self._settled_since = None
+        return None
+
+    def leave(self, drone_id: str) -> None:
+        """A drone leaves: the others re-form around the box, taking up its share over LOAD_S while the box is
+        held, and the plan resumes once they have settled."""
+        self.ids.remove(drone_id)
+        self.pending.discard(drone_id)
+        self._refs.pop(drone_id, None)
+        if self.ids:
+            carrying = self.phase not in (Phase.GATHER, Phase.LANDING, Phase.DONE) and self._box_left_ground
+            self._reform(set(self.ids) - self.pending if carrying else set(), min_s=LOAD_S)
+            self._await_settle = True
+
+    def _geometry(self, n: int) -> Payload:
+        """The payload whose formation n drones fly (without a box: a virtual one, sized for the ring)."""
+        return self.payload if self.payload is not None else virtual_payload(n, self.gravity)
+
+    @property
+    def geometry_payload(self) -> Payload:
+        return self._geometry(len(self.ids))
+
+    def _assign_slots(self) -> None:
+        """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
+        self.formation = formation(len(self.ids), self.geometry_payload, self.gravity)
+        goals = self.formation.offsets()
+        now = self._current_offsets()
+        slot = assign(np.array([now[i] for i in self.ids]), goals)
+        self._slot = {i: goals[slot[k]] for k, i in enumerate(self.ids)}
+
+    def _reform(self, loaded: set[str], min_s: float = 1.0) -> None:
+        """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
+        self._assign_slots()
+        self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids}, min_s)
+
+    def _slack(self, offset: np.ndarray) -> np.ndarray:
+        return slack_offset(offset, self.geometry_payload.rope_length, SLACK_M)
+
+    def _current_offsets(self) -> dict[str, np.ndarray]:
+        lift = np.array([0.0, 0.0, self._z_corr])
+        return {i: self._refs[i] - self.box.pos - lift for i in self.ids}
+
+    def _move_to(self, targets: dict[str, np.ndarray], min_s: float = 1.0) -> None:
+        """Synchronised straight-line moves of every drone's offset to its target (one smoothstep for all)."""
+        self._off_from = self._current_offsets()
+        self._off_to = {i: targets.get(i, self._off_from[i]) for i in self.ids}
+        travel = max(np.linalg.norm(self._off_to[i] - self._off_from[i]) for i in self.ids)
+        self._t0, self._duration = self._t, max(1.5 * travel / self.plan.speed, min_s)  # smoothstep: 1.5x mean
+        self._settled_since = None
+
+    def _offset(self, drone_id: str) -> np.ndarray:
+        s = smoothstep((self._t - self._t0) / self._duration)
+        return self._off_from[drone_id] + s * (self._off_to[drone_id] - self._off_from[drone_id])
+
+    def _offset_rate(self, drone_id: str) -> np.ndarray:
+        s = min(max((self._t - self._t0) / self._duration, 0.0), 1.0)
+        return 6.0 * s * (1.0 - s) / self._duration * (self._off_to[drone_id] - self._off_from[drone_id])
+
+    @property
+    def moving(self) -> bool:
+        """A formation move is in progress."""
+        return self._t < self._t0 + self._duration
+
+    # --- one tick -------------------------------------------------------------------------------------------
+    def step(self, obs: Observation) -> PlanStep:
+        self._t = obs.t_s
+        self._events, self._queued = [msgspec.structs.replace(e, t=obs.t_s) for e in self._queued], []
+        holding = bool(self.pending) or self.moving or self._await_settle
+        if holding and self._hold_at is None:
+            self._hold_at = self.box.stopping_point(self.dt)  # brake smoothly, along the way it was going
+        elif not holding:
+            self._hold_at = None
+        self.box.step(self._box_target(), self.dt)
+        box_obs, box_speed = self._observed_box(obs)
+        if self.phase == Phase.CRUISE and not holding and self.box.at_rest and self.payload is not None:
+            err = self.box.pos[2] - box_obs[2]
+            self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
+                                         HEIGHT_LIMIT_M))
+        lift = np.array([0.0, 0.0, self._z_corr])
+        self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
+        hooked = self._hook(obs, box_obs)
+        settled = self._settled(obs, box_speed)
+        if self._await_settle and settled and not self.moving:
+            self._await_settle = False
+        self._advance(obs, box_obs, settled and not holding and not hooked)
+        vels = {i: self.box.vel + self._offset_rate(i) for i in self.ids}
+        refs = {i: r.copy() for i, r in self._refs.items()}
+        for i, p in self.parked.items():
+            refs[i], vels[i] = p.copy(), np.zeros(3)
+        return PlanStep(refs, vels, self.phase, self.wp, self._events,
+                        self.phase == Phase.DONE, not (self.pending or self.moving))
+
+    def _box_target(self) -> np.ndarray:
+        if self._hold_at is not None:
+            return self._hold_at
+        if self.phase in (Phase.GATHER, Phase.LANDING, Phase.DONE) or self._released:
+            return self.box.pos
+        if self.phase in (Phase.LIFTOFF, Phase.CRUISE):
+            return self.waypoints[self.wp]
+        last = self.waypoints[-1]
+        return np.array([last[0], last[1], -SETDOWN_DEPTH_M])  # setdown
+
+    def _observed_box(self, obs: Observation) -> tuple[np.ndarray, float]:
+        """The box as seen, or without a payload the formation's centre as the drones fly it."""
+        if obs.box_pos_m is not None:
+            return obs.box_pos_m, float(np.linalg.norm(obs.box_vel_m_s))
+        centre = np.mean([obs.drone_pos_m[i] - (self._refs[i] - self.box.pos) for i in self.ids], axis=0)
+        speed = float(np.mean([np.linalg.norm(obs.drone_vel_m_s[i]) for i in self.ids]))
+        return centre, speed
+
+    def _hook(self, obs: Observation, box_obs: np.ndarray) -> bool:
+        """Hook pending joiners that wait at their slack slot with the rope slack; then (unless still gathering,
+        when all wait at slack slots anyway) the whole team moves to its loaded slots over LOAD_S, and the box
+        waits until it has settled."""
+        if self.moving:
+            return False
+        reach = self.geometry_payload.rope_length
+        ready = [i for i in sorted(self.pending)
+                 if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < HOOK_RADIUS_M
+                 and (self.payload is None or np.linalg.norm(obs.drone_pos_m[i] - box_obs) <= reach)]
+        for i in ready:
+            self.pending.discard(i)
+            self._events.append(Event(t=self._t, kind=EventKind.HOOKED, id=i))
+        if ready and not self.pending and self.phase != Phase.GATHER:  # while gathering all are at slack slots already
+            self._assign_slots()  # from where the drones are now, so the synchronised paths do not cross
+            self._move_to({i: self._slot[i] for i in self.ids}, min_s=LOAD_S)
+            self._await_settle = True
+        return bool(ready)
+
+    def _settled(self, obs: Observation, box_speed: float) -> bool:
+        near = all(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < SETTLE_RADIUS_M for i in self.ids)
+        if not (near and box_speed < SETTLE_BOX_SPEED_M_S):
+            self._settled_since = None
+            return False
+        if self._settled_since is None:
+            self._settled_since = self._t
+        return self._t - self._settled_since >= self.plan.settle_s
+
+    def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
+        if not self._box_left_ground and box_obs[2] > 0.02:
+            self._box_left_ground = True
+            self._events.append(Event(t=self._t, kind=EventKind.LIFTOFF))
+        if self.phase == Phase.GATHER:
+            if settled:
+                self._set_phase(Phase.LIFTOFF)
+                self._move_to(self._slot, min_s=LOAD_S)  # the ropes take the load
+        elif self.phase in (Phase.LIFTOFF, Phase.CRUISE):
+            target = self.waypoints[self.wp]
+            error = float(np.linalg.norm(box_obs - target))
+            if settled and self.box.at_rest and np.allclose(self.box.pos, target) and error <= self.plan.tolerance:
+                self._events.append(Event(t=self._t, kind=EventKind.WAYPOINT, index=self.wp, error_m=error))
+                self.wp += 1
+                if self.wp == len(self.waypoints):
+                    self._set_phase(Phase.SETDOWN if self.plan.land else Phase.DONE)
+                elif self.phase == Phase.LIFTOFF:
+                    self._set_phase(Phase.CRUISE)
+        elif self.phase == Phase.SETDOWN:
+            on_ground = box_obs[2] <= 0.01 if self.payload is not None else True
+            if not self._released and settled and self.box.at_rest and on_ground:
+                self._events.append(Event(t=self._t, kind=EventKind.BOX_LANDED))
+                self._released = True
+                self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=LOAD_S)
+            elif self._released and settled:
+                self._start_landing()
+        elif self.phase == Phase.LANDING:
+            down = all(obs.drone_pos_m[i][2] < LANDED_Z_M and np.linalg.norm(obs.drone_vel_m_s[i]) < 0.1
+                       for i in self.ids)
+            if not self.moving and down:
+                self._events.append(Event(t=self._t, kind=EventKind.LANDED))
+                self._set_phase(Phase.DONE)
+
+    def _start_landing(self) -> None:
+        """Land every drone radially outward of its slot, at least LANDING_RADIUS_M from the box, on the ground."""
+        self._set_phase(Phase.LANDING)
+        targets = {}
+        for i, off in self._current_offsets().items():
+            r = float(np.linalg.norm(off[:2]))
+            direction = off[:2] / r if r > 1e-6 else np.array([1.0, 0.0])  # a lone drone above: land beside it
+            radial = direction * max(r, LANDING_RADIUS_M)
+            targets[i] = np.array([radial[0], radial[1], -self.box.pos[2] - self._z_corr])
+        self._move_to(targets)
+
+    def _set_phase(self, phase: Phase) -> None:
+        self.phase = phase
+        self._settled_since = None
+        self._events.append(Event(t=self._t, kind=EventKind.PHASE, phase=phase))

@@ -1,0 +1,87 @@
+"""The planner process: snapshots in, references (one key per drone), the plan and its events out; `planner/goal`
+takes new box waypoints at run time. Transport only: the work is PlannerNode's."""
+
+from __future__ import annotations
+
+import queue
+import sys
+
+import msgspec
+
+from cooplift import wire
+from cooplift.scenario import Scenario
+from cooplift.wire import Goal, GoalReply, Keys, Snapshot
+from cooplift.zconfig import ZenohOptions, ZenohSetupError, find_sim, open_session, watch_sim
+from planner.node import PlannerNode
+
+
+def _log(msg: str) -> None:
+    print(f"[planner] {msg}", file=sys.stderr, flush=True)
+
+
+def fetch_scenario(z, keys: Keys, timeout_s: float = 10.0) -> Scenario:
+    """The scenario the simhost is flying (its sim/scenario queryable)."""
+    for reply in z.get(keys.scenario, timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=Scenario)
+            except msgspec.ValidationError as exc:
+                raise ZenohSetupError(f"the simhost's scenario does not decode: {exc}") from None
+    raise ZenohSetupError("the simhost did not send its scenario")
+
+
+def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s: float = 30.0) -> int:
+    """Plan until the simhost goes away. Returns the exit code."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    with open_session(opts) as z:
+        run = find_sim(z, opts.run, start_timeout_s)
+        keys = Keys(run)
+        scenario = scenario or fetch_scenario(z, keys)
+        node = PlannerNode(scenario)
+        gate = wire.Gate(_log)
+        pub_plan = z.declare_publisher(keys.plan)
+        pub_ref: dict[str, object] = {}
+        keep = [
+            watch_sim(z, run, lambda: inbox.put(("gone", None))),
+            z.declare_subscriber(keys.world, lambda s: inbox.put(("world", s.payload.to_bytes()))),
+            z.declare_queryable(keys.goal, lambda q: inbox.put(("goal", q))),
+            z.liveliness().declare_token(keys.alive_planner),
+        ]
+        last_tick, last_out = -1, []
+        while True:
+            kind, item = inbox.get()
+            if kind == "gone":
+                break
+            if kind == "goal":
+                _goal(item, node, gate, keys)
+                continue
+            snap = gate.accept(Snapshot, keys.world, item)
+            if snap is None:
+                continue
+            if snap.tick < last_tick:
+                gate.reject(keys.world, f"Snapshot: tick {snap.tick} is before tick {last_tick}")
+                continue
+            if snap.tick > last_tick:  # a repeated tick (the simhost started it again) gets the same answer
+                last_tick = snap.tick
+                node.rejected = gate.rejected
+                plan = node.step(snap)
+                last_out = [(keys.ref(r.id), wire.encode(r)) for r in plan.refs] + [(keys.plan, wire.encode(plan))]
+            for key, payload in last_out:  # each drone's reference first: its agent is waiting for it
+                pub = pub_plan if key == keys.plan else pub_ref.get(key)
+                if pub is None:
+                    pub = pub_ref[key] = z.declare_publisher(key)
+                pub.put(payload)
+        del keep
+    return 0
+
+
+def _goal(query, node: PlannerNode, gate: wire.Gate, keys: Keys) -> None:
+    payload = query.payload.to_bytes() if query.payload is not None else b""
+    goal = gate.accept(Goal, keys.goal, payload)
+    reply = GoalReply(ok=False, reason="malformed goal") if goal is None else node.goal(goal)
+    if reply.ok:
+        _log(f"new goal: {len(goal.waypoints)} waypoints")
+    try:
+        query.reply(keys.goal, wire.encode(reply))
+    finally:
+        query.drop()

@@ -1,0 +1,283 @@
+"""The simulation host's step (pure: no clock, no transport): the world, join admission, hooks, the failsafe of a
+drone whose agent vanished, the failure checks and the recorder, all driven by wire messages.
+
+One tick k, in this order (the local runner and the simhost process both follow it):
+    admit(JoinRequest) / leave(id)   between ticks; the change shows in the next snapshot's events
+    snapshot() -> Snapshot k         and states() -> each drone's DroneState k
+    plan(Plan k)                     the planner's events recorded, its hooks carried out; done ends the run
+    step({id: Command k})            the world advances; a drone without a command holds its last one
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from cooplift.geometry import carried, team_problem
+from cooplift.recorder import Recorder, Trace, tilt_deg
+from cooplift.scenario import START_GAP_M, Scenario
+from cooplift.state import POS, QUAT, RATE, VEL
+from cooplift.wire import (
+    Command,
+    DroneState,
+    Event,
+    EventKind,
+    JoinReply,
+    JoinRequest,
+    Phase,
+    Plan,
+    Snapshot,
+)
+from simhost.failsafe import Failsafe
+from simhost.world import World
+
+LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission fails
+MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails
+DIVERGED = (1e4, 1e3, 1e4)  # |position| [m], |velocity| [m/s], |body rate| [rad/s] beyond which the state diverged
+ENDED_PHASES = (Phase.SETDOWN, Phase.LANDING, Phase.DONE)
+
+
+class SimHost:
+    """The world of one run and everything that changes it between and at ticks.
+
+    failsafe_factory(vehicle, gravity, control_dt, controller_config) builds the position controller of a drone's
+    simulated autopilot, used when its agent is lost; without one such a drone's rotors stop."""
+
+    def __init__(self, scenario: Scenario, run: str = "local", failsafe_factory: Callable | None = None,
+                 trace: bool = False) -> None:
+        self.s, self.run = scenario, run
+        self.world = World.from_scenario(scenario)
+        self.rec = Recorder(scenario)
+        self.trace = Trace() if trace else None
+        self.make_failsafe = failsafe_factory
+        self.initial = {d.id: d for d in scenario.drones}
+        self.joined: set[str] = set()  # drones an agent has claimed
+        self.pids: dict[str, int] = {}
+        self.failsafes: dict[str, Failsafe] = {}
+        self.scheduled = list(scenario.events)  # joins the scenario asks for, in time order
+        self.n_ticks = round(scenario.sim.duration / scenario.sim.control_dt)
+        self.deadline_misses = 0
+        self.rejected_messages = 0  # the count from every process, kept current by the runner
+        self.phase, self.waypoint = Phase.GATHER, 0
+        self.outcome: tuple[bool, str | None] | None = None  # (ok, failure) once the run has ended
+        self._events: list[Event] = []  # join and leave of this tick
+        self._snap: Snapshot | None = None  # this tick's, built on demand
+        self._rope: dict[str, tuple] = {}  # each drone's rope force, mean over the last tick [N; world ENU]
+        self._plan: Plan | None = None
+        self._held: dict[str, np.ndarray] = {}  # each drone's last rotor forces
+        self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
+
+    # --- between ticks --------------------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.world.t_s
+
+    @property
+    def team(self) -> list[str]:
+        """The drones flown by agents."""
+        return [i for i in self.world.ids if i not in self.failsafes]
+
+    @property
+    def last_plan(self) -> Plan | None:
+        return self._plan
+
+    def due_joins(self) -> list[str]:
+        """Scheduled joiners whose time has come and who have not joined yet."""
+        return [e.join.id for e in self.scheduled if e.at <= self.world.t_s + 1e-9]
+
+    def admit(self, req: JoinRequest) -> JoinReply:
+        """Admit a drone or refuse it with a reason (the running mission is not affected by a refusal)."""
+        reason = self._refusal(req)
+        if reason is not None:
+            return JoinReply(ok=False, reason=reason, run=self.run, id=req.id)
+        if req.id in self.initial:
+            vehicle = self.initial[req.id].vehicle(self.s.vehicle)
+        else:
+            vehicle = self.s.vehicle
+            start = req.start
+            event = next((e for e in self.scheduled if e.join.id == req.id), None)
+            if start is None:  # a scheduled joiner started without --start takes the scenario's position
+                start = event.join.start
+            self.world.add_drone(req.id, vehicle, start, hooked=False)
+            self._events.append(Event(t=self.world.t_s, kind=EventKind.JOIN, id=req.id))
+            self._snap = None
+            if event is not None:
+                self.scheduled.remove(event)
+        self.joined.add(req.id)
+        if req.pid is not None:
+            self.pids[req.id] = req.pid
+        return JoinReply(ok=True, run=self.run, id=req.id, tick=self.world.tick, t_s=self.world.t_s,
+                         vehicle=vehicle, controller=self.s.controller, gravity=self.s.sim.gravity,
+                         control_dt=self.s.sim.control_dt)
+
+    def _refusal(self, req: JoinRequest) -> str | None:
+        if self.outcome is not None:
+            return "the mission has ended"
+        if req.id == "box":
+            return "id 'box' is reserved for the payload"
+        if req.id in self.joined or req.id in self.failsafes:
+            pid = self.pids.get(req.id)
+            return f"id {req.id!r} is taken" + (f" (flown by agent pid {pid})" if pid else "")
+        if req.id in self.initial:
+            return None
+        if req.id in self.world.ids:
+            return f"id {req.id!r} is taken"
+        scheduled = any(e.join.id == req.id for e in self.scheduled)
+        if req.start is None and not scheduled:
+            return f"drone {req.id!r} is not in the scenario: give its start position (--start X,Y,Z)"
+        if req.start is not None and req.start[2] < 0:
+            return f"start z = {req.start[2]} is below the ground"
+        n = len(self.team) + 1
+        problem = team_problem(n, carried(self.s, n), self.s.sim.gravity)
+        if problem:
+            return f"a team of {n} cannot fly in formation: {problem[1]}"
+        start = req.start if req.start is not None else next(e.join.start for e in self.scheduled
+                                                             if e.join.id == req.id)
+        gap = max(START_GAP_M, 2 * max(v.span_m for v in [*self.world.vehicles.values(), self.s.vehicle]))
+        for i in self.world.ids:
+            d = float(np.linalg.norm(np.asarray(start) - self.world.state(i)[POS]))
+            if d < gap:
+                return f"start {tuple(start)} is {d:.2f} m from {i}; a drone must appear at least {gap:.2f} m away"
+        return None
+
+    def leave(self, drone_id: str, reason: str) -> None:
+        """A drone's agent is gone: the hook releases its rope and its autopilot's failsafe holds, then lands it."""
+        if drone_id not in self.world.ids or drone_id in self.failsafes:
+            return
+        w = self.world
+        if w.payload is not None and w.is_hooked(drone_id):
+            w.release(drone_id)
+        vehicle = w.vehicles[drone_id]
+        team = [i for i in self.team if i != drone_id]
+        centre = w.box[:3] if w.payload is not None else (
+            np.mean([w.state(i)[POS] for i in team], axis=0) if team else w.state(drone_id)[POS])
+        controller = None if self.make_failsafe is None else self.make_failsafe(
+            vehicle, self.s.sim.gravity, self.s.sim.control_dt, self.s.controller)
+        self.failsafes[drone_id] = Failsafe(controller, w.state(drone_id)[POS], centre, w.t_s)
+        self.joined.discard(drone_id)
+        self._events.append(Event(t=w.t_s, kind=EventKind.LEAVE, id=drone_id, reason=reason))
+        self._snap = None
+
+    # --- one tick -------------------------------------------------------------------------------------------
+    def snapshot(self) -> Snapshot:
+        """The world at the start of this tick, with the join and leave events applied before it."""
+        if self._snap is None:
+            w = self.world
+            self._snap = Snapshot(
+                tick=w.tick, t_s=w.t_s, ids=tuple(w.ids), states=tuple(map(tuple, w.states.tolist())),
+                hooked=tuple(w.is_hooked(i) for i in w.ids), failsafe=tuple(i in self.failsafes for i in w.ids),
+                rope_force_n=tuple(self._rope.get(i, (0.0, 0.0, 0.0)) for i in w.ids),
+                box=tuple(w.box.tolist()) if w.payload is not None else None, events=tuple(self._events),
+                deadline_misses=self.deadline_misses, rejected_messages=self.rejected_messages)
+        return self._snap
+
+    def states(self) -> list[DroneState]:
+        """Each team drone's own state message for this tick."""
+        s = self.snapshot()
+        return [DroneState(tick=s.tick, t_s=s.t_s, id=i, state=x)
+                for i, x, f in zip(s.ids, s.states, s.failsafe, strict=True) if not f]
+
+    def plan(self, plan: Plan) -> bool:
+        """Take the planner's answer for this tick: record its events, hook the ropes it hooks. True if the plan
+        is done (the run has then ended)."""
+        self._plan = plan
+        self.phase, self.waypoint = plan.phase, plan.waypoint
+        self.rec.snapshot(self.snapshot())
+        self.rec.plan(plan)
+        for e in plan.events:
+            if e.kind == EventKind.HOOKED and self.world.payload is not None and e.id in self.world.ids:
+                self.world.hook(e.id)
+        if plan.done:
+            ok = len(self.rec.waypoint_errors) == plan.waypoints_total
+            self.outcome = (ok, None if ok else "the plan ended before every waypoint was reached")
+        return plan.done
+
+    def step(self, commands: dict[str, Command]) -> Snapshot:
+        """Advance one tick with these commands (a team drone without one holds its last: a deadline miss)."""
+        w, before = self.world, self.snapshot()
+        forces = np.zeros((len(w.ids), 4))
+        t = w.t_s
+        for k, i in enumerate(w.ids):
+            if i in self.failsafes:
+                fs = self.failsafes[i]
+                forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
+            elif i in commands:
+                forces[k] = self._held[i] = np.asarray(commands[i].rotor_forces_n)
+                self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
+            else:
+                self.deadline_misses += 1
+                forces[k] = self._held.get(i, 0.0)
+        result = w.step(forces)
+        self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
+        self._events, self._snap = [], None
+        failure = self._check() or self._failed_controller(commands)
+        after = self.snapshot()
+        self.rec.tick(before, self._plan, commands, after)
+        if self.trace is not None:
+            self.trace.tick(self._plan, commands, after)
+        if failure:
+            self.outcome = (False, failure)
+        elif w.tick >= self.n_ticks:
+            self.outcome = (False, self._timeout())
+        return after
+
+    def interrupt(self, why: str = "interrupted") -> None:
+        if self.outcome is None:
+            self.outcome = (False, f"{why} at t = {self.world.t_s:.1f} s")
+
+    def _check(self) -> str | None:
+        """The physical failures, the integrator's first: a blown-up state is not a drone's fault."""
+        w = self.world
+        x = w.states
+        limits = np.array(DIVERGED)
+        worst = np.column_stack([np.abs(x[:, POS]).max(axis=1), np.abs(x[:, VEL]).max(axis=1),
+                                 np.abs(x[:, RATE]).max(axis=1)]) if len(x) else np.zeros((0, 3))
+        bad = ~np.all(np.isfinite(x), axis=1) | np.any(worst > limits, axis=1)
+        if bad.any() or not np.all(np.isfinite(w.box)) or np.abs(w.box).max() > DIVERGED[0]:
+            who = f"drone {w.ids[int(np.argmax(bad))]}" if bad.any() else "the box"
+            return (f"the simulation diverged at t = {w.t_s:.1f} s ({who}'s state is non-finite or beyond "
+                    f"{DIVERGED[0]:g} m, {DIVERGED[1]:g} m/s): the RK4 integrator at physics_dt = {w.physics_dt:g} s "
+                    f"cannot follow it; a smaller physics_dt, softer ropes or a heavier box")
+        for k, i in enumerate(w.ids):
+            tilt = tilt_deg(x[k, QUAT])
+            if tilt > LOST_TILT_DEG:
+                return f"drone {i} lost control at t = {w.t_s:.1f} s (tilt {tilt:.0f} deg)"
+        return self._collision()
+
+    def _collision(self) -> str | None:
+        """Two drones closer than a rotor span (either in the air) have collided."""
+        w = self.world
+        if len(w.ids) < 2:
+            return None
+        pos = w.states[:, POS]
+        span = np.array([w.vehicles[i].span_m for i in w.ids])
+        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+        airborne = pos[:, 2] > 0.02
+        hit = (d < np.maximum(span[:, None], span[None, :])) & (airborne[:, None] | airborne[None, :])
+        np.fill_diagonal(hit, False)
+        if not hit.any():
+            return None
+        a, b = np.argwhere(hit)[0]
+        return f"collision {w.ids[a]}-{w.ids[b]} at t = {w.t_s:.1f} s (centres {d[a, b]:.3f} m apart)"
+
+    def _failed_controller(self, commands: dict[str, Command]) -> str | None:
+        for i, n in self._fallbacks.items():
+            if n >= MAX_FALLBACKS and i in commands:
+                return (f"controller of {i} failed: {n} consecutive solver failures at t = {self.world.t_s:.1f} s "
+                        f"(last status: {commands[i].status or 'unknown'})")
+        return None
+
+    def _timeout(self) -> str:
+        n = self.rec.waypoints_total
+        if self.waypoint < n:
+            return (f"timeout: waypoint {min(self.waypoint + 1, n)} of {n} not reached within sim.duration = "
+                    f"{self.s.sim.duration:g} s (phase {self.phase})")
+        return f"timeout: the mission did not finish {self.phase} within sim.duration = {self.s.sim.duration:g} s"
+
+    def report(self, wall_s: float, *, mode: str, clock: str) -> dict:
+        ok, failure = self.outcome if self.outcome is not None else (False, "the run did not end")
+        self._snap = None  # the counts as they are now
+        return self.rec.report(self.snapshot(), ok, failure, wall_s, mode=mode, clock=clock,
+                               pids=self.pids if mode == "distributed" else None)
+

@@ -1,0 +1,215 @@
+"""Nonlinear physics of drones + box + ropes + ground: pure, batched over drones, compiled with numba.
+
+Bodies
+    drone i: rigid body, state layout in cooplift.state (pos, vel world ENU; quaternion body FLU -> world; body rates)
+        m v' = R e_z sum(F) + f_rope + f_ext - m g e_z                    (paper eq. 1, with the 1/m it omits)
+        q'   = q (x) (0, w) / 2
+        J w' = M - w x J w,  M = sum S_i x (0, 0, F_i) + (0, 0, kappa sum (-1)^(i-1) F_i)   (eq. 3; body frame)
+    box: point mass, m_b v_b' = sum f_rope_on_box - m_b g e_z
+    rope i (drone centre to box): tension-only spring-damper along the rope,
+        T = max(0, k (L - l0) + c (v_drone - v_box) . e) when L > l0, else 0;  e = (p_drone - p_box) / L
+        force on box +T e, on drone -T e (equal and opposite)
+    ground z = 0 (drones and box): a body at or below the ground whose free vertical acceleration is not upward rests:
+        it is held in place (position z = 0, zero velocity and body rates) until the pull exceeds its weight.
+Integrator: classical RK4 on the smooth dynamics per substep, quaternion renormalised, then the ground projection.
+The kernels loop over substeps inside one compiled call so that per-call overhead is paid once per control tick.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from cooplift.state import DRONE_DIM, POS0, QUAT0, RATE0, VEL0
+
+_GROUND_EPS_M = 1e-12  # a body this close to z = 0 counts as touching
+
+
+@njit(cache=True, inline="always")
+def _thrust_dir(q0, q1, q2, q3):
+    """Third column of R(q): the body z axis in world ENU."""
+    return 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q2 * q3 - q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)
+
+
+@njit(cache=True)
+def rope_forces(drones, box, hooked, l0, k, c, out_force):
+    """Rope force on each drone [N; world ENU] into out_force (N, 3); returns the total force on the box (fx, fy, fz).
+
+    drones (N, 13) states, box (6,) state, hooked (N,) bool; l0 [m], k [N/m], c [N s/m].
+    """
+    fb0, fb1, fb2 = 0.0, 0.0, 0.0
+    for i in range(drones.shape[0]):
+        out_force[i, 0] = 0.0
+        out_force[i, 1] = 0.0
+        out_force[i, 2] = 0.0
+        if not hooked[i]:
+            continue
+        dx = drones[i, POS0] - box[0]
+        dy = drones[i, POS0 + 1] - box[1]
+        dz = drones[i, POS0 + 2] - box[2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if length <= l0:
+            continue  # slack: exactly zero
+        ex, ey, ez = dx / length, dy / length, dz / length
+        rate = ((drones[i, VEL0] - box[3]) * ex + (drones[i, VEL0 + 1] - box[4]) * ey
+                + (drones[i, VEL0 + 2] - box[5]) * ez)
+        tension = k * (length - l0) + c * rate
+        if tension <= 0.0:
+            continue  # a rope cannot push
+        out_force[i, 0] = -tension * ex
+        out_force[i, 1] = -tension * ey
+        out_force[i, 2] = -tension * ez
+        fb0 += tension * ex
+        fb1 += tension * ey
+        fb2 += tension * ez
+    return fb0, fb1, fb2
+
+
+@njit(cache=True)
+def drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n, g, out):
+    """Time derivative (13,) of one drone state x (13,) under rotor forces (4,) and an external force (3,) [N]."""
+    _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n[0], force_n[1], force_n[2], g, out)
+
+
+@njit(cache=True, inline="always")
+def _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, fx, fy, fz, g, out):
+    q0, q1, q2, q3 = x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3]
+    wx, wy, wz = x[RATE0], x[RATE0 + 1], x[RATE0 + 2]
+    f1, f2, f3, f4 = rotor_n[0], rotor_n[1], rotor_n[2], rotor_n[3]
+    thrust = f1 + f2 + f3 + f4
+    bx, by, bz = _thrust_dir(q0, q1, q2, q3)
+    for j in range(3):
+        out[POS0 + j] = x[VEL0 + j]
+    out[VEL0] = (thrust * bx + fx) / mass
+    out[VEL0 + 1] = (thrust * by + fy) / mass
+    out[VEL0 + 2] = (thrust * bz + fz) / mass - g
+    out[QUAT0] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
+    out[QUAT0 + 1] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
+    out[QUAT0 + 2] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
+    out[QUAT0 + 3] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
+    mx = arm * (f1 - f2 - f3 + f4)
+    my = arm * (-f1 - f2 + f3 + f4)
+    mz = kappa * (f1 - f2 + f3 - f4)
+    jx, jy, jz = inertia[0], inertia[1], inertia[2]
+    out[RATE0] = (mx - (wy * jz * wz - wz * jy * wy)) / jx
+    out[RATE0 + 1] = (my - (wz * jx * wx - wx * jz * wz)) / jy
+    out[RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
+
+
+@njit(cache=True)
+def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                       l0, k, c, g, d_out, b_out, rope_out):
+    """Derivative of every body; ground contact holds resting bodies. rope_out (N, 3) receives the rope forces."""
+    n = drones.shape[0]
+    fb0, fb1, fb2 = 0.0, 0.0, 0.0
+    if has_box:
+        fb0, fb1, fb2 = rope_forces(drones, box, hooked, l0, k, c, rope_out)
+    else:
+        rope_out[:, :] = 0.0
+    for i in range(n):
+        _drone_derivative(drones[i], rotor_n[i], mass[i], inertia[i], arm[i], kappa[i],
+                          rope_out[i, 0] + ext_n[i, 0], rope_out[i, 1] + ext_n[i, 1], rope_out[i, 2] + ext_n[i, 2],
+                          g, d_out[i])
+        if drones[i, POS0 + 2] <= _GROUND_EPS_M and d_out[i, VEL0 + 2] <= 0.0 and drones[i, VEL0 + 2] <= 0.0:
+            d_out[i, :] = 0.0  # resting on the ground: the normal force and friction hold the drone
+    if has_box:
+        for j in range(3):
+            b_out[j] = box[3 + j]
+        b_out[3] = fb0 / box_mass
+        b_out[4] = fb1 / box_mass
+        b_out[5] = fb2 / box_mass - g
+        if box[2] <= _GROUND_EPS_M and b_out[5] <= 0.0 and box[5] <= 0.0:
+            b_out[:] = 0.0
+
+
+@njit(cache=True)
+def _ground(drones, box, has_box, d_dot, b_dot):
+    """Project onto z >= 0: no penetration, no sinking velocity; bodies that rest are held still."""
+    for i in range(drones.shape[0]):
+        if drones[i, POS0 + 2] <= _GROUND_EPS_M:
+            drones[i, POS0 + 2] = 0.0
+            if drones[i, VEL0 + 2] < 0.0:
+                drones[i, VEL0 + 2] = 0.0
+            if d_dot[i, VEL0 + 2] <= 0.0:  # not lifting off: at rest on the ground
+                for j in range(3):
+                    drones[i, VEL0 + j] = 0.0
+                    drones[i, RATE0 + j] = 0.0
+    if has_box and box[2] <= _GROUND_EPS_M:
+        box[2] = 0.0
+        if box[5] < 0.0:
+            box[5] = 0.0
+        if b_dot[5] <= 0.0:
+            box[3] = 0.0
+            box[4] = 0.0
+            box[5] = 0.0
+
+
+@njit(cache=True, inline="always")
+def _axpy(x, a, d, out):
+    """out = x + a d, elementwise over arrays of the same shape, without temporaries."""
+    xf, df, of = x.reshape(-1), d.reshape(-1), out.reshape(-1)
+    for j in range(xf.size):
+        of[j] = xf[j] + a * df[j]
+
+
+@njit(cache=True, inline="always")
+def _rk4_combine(x, h, k1, k2, k3, k4):
+    """x += h/6 (k1 + 2 k2 + 2 k3 + k4) in place."""
+    xf, f1, f2, f3, f4 = x.reshape(-1), k1.reshape(-1), k2.reshape(-1), k3.reshape(-1), k4.reshape(-1)
+    for j in range(xf.size):
+        xf[j] += (h / 6.0) * (f1[j] + 2.0 * f2[j] + 2.0 * f3[j] + f4[j])
+
+
+@njit(cache=True)
+def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                l0, k, c, g, dt, substeps, rope_mean_out, rope_end_out):
+    """Advance every body in place by `substeps` RK4 substeps of dt [s].
+
+    drones (N, 13), box (6,), rotor_n (N, 4) [N], ext_n (N, 3) [N; world ENU], per-drone params (N,) / (N, 3),
+    hooked (N,) bool. rope_mean_out (N, 3) receives the rope force on each drone averaged over the interval,
+    rope_end_out (N, 3) the rope force at its end [N; world ENU].
+    """
+    n = drones.shape[0]
+    k1 = np.empty((n, DRONE_DIM))
+    k2 = np.empty_like(k1)
+    k3 = np.empty_like(k1)
+    k4 = np.empty_like(k1)
+    tmp = np.empty_like(k1)
+    b1 = np.zeros(6)
+    b2 = np.zeros(6)
+    b3 = np.zeros(6)
+    b4 = np.zeros(6)
+    btmp = box.copy()
+    rope = np.zeros((n, 3))
+    rope_mean_out[:, :] = 0.0
+    h = dt
+    for _ in range(substeps):
+        _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                           l0, k, c, g, k1, b1, rope)
+        rope_mean_out += rope
+        _axpy(drones, 0.5 * h, k1, tmp)
+        _axpy(box, 0.5 * h, b1, btmp)
+        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                           l0, k, c, g, k2, b2, rope)
+        _axpy(drones, 0.5 * h, k2, tmp)
+        _axpy(box, 0.5 * h, b2, btmp)
+        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                           l0, k, c, g, k3, b3, rope)
+        _axpy(drones, h, k3, tmp)
+        _axpy(box, h, b3, btmp)
+        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+                           l0, k, c, g, k4, b4, rope)
+        _rk4_combine(drones, h, k1, k2, k3, k4)
+        if has_box:
+            _rk4_combine(box, h, b1, b2, b3, b4)
+        for i in range(n):
+            norm = np.sqrt(drones[i, QUAT0] ** 2 + drones[i, QUAT0 + 1] ** 2 + drones[i, QUAT0 + 2] ** 2
+                           + drones[i, QUAT0 + 3] ** 2)
+            for j in range(4):
+                drones[i, QUAT0 + j] /= norm
+        _ground(drones, box, has_box, k1, b1)
+    rope_mean_out /= substeps
+    if has_box:
+        rope_forces(drones, box, hooked, l0, k, c, rope_end_out)
+    else:
+        rope_end_out[:, :] = 0.0

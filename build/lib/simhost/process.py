@@ -1,0 +1,324 @@
+"""The simhost process: the clock, the world and the join desk, on Zenoh. Transport only: the work is SimHost's.
+
+Every Zenoh callback only puts what arrived into one inbox; the main thread takes it out at the point of the tick
+where it belongs (joins and leaves between ticks, commands and the plan within one), so the order of a tick is the
+same as in the local runner and a lockstep run flies the same numbers.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import msgspec
+import numpy as np
+
+from cooplift import wire
+from cooplift.scenario import Scenario
+from cooplift.wire import Command, JoinReply, JoinRequest, Keys, Plan, Progress
+from cooplift.zconfig import ZenohOptions, open_session
+from simhost.host import SimHost
+
+PROGRESS_EVERY_S = 0.25
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    zenoh: ZenohOptions
+    clock: str = "lockstep"  # or "realtime"
+    speed: float = 1.0  # realtime: simulated seconds per wall second
+    deadline_s: float = 2.0  # lockstep: a tick waits this long for the plan and every command, then steps anyway
+    start_timeout_s: float = 120.0  # the planner and the initial team must be up within this
+    join_timeout_s: float = 60.0  # lockstep: a scheduled joiner must ask within this
+    trace: bool = False
+
+
+def _log(msg: str) -> None:
+    print(f"[sim] {msg}", file=sys.stderr, flush=True)
+
+
+class SimProcess:
+    def __init__(self, scenario: Scenario, opts: SimOptions, failsafe_factory: Callable | None = None) -> None:
+        self.s, self.opts = scenario, opts
+        self.keys = Keys(opts.zenoh.run)
+        self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.gate = wire.Gate(_log)
+        self.joins: list[tuple[object, JoinRequest]] = []  # requests waiting for the next tick boundary
+        self.leaves: list[str] = []
+        self.tokens: dict[str, str] = {}  # drone id -> the liveliness token of its agent
+        self.dead_tokens: set[str] = set()
+        self.planner_alive = False
+        self.planner_lost = False
+        self.last_plan: Plan | None = None
+        self.agent_rejected: dict[str, int] = {}
+        self.timing: dict[str, list[float]] = {"tick_ms": [], "physics_ms": [], "slowest_agent_ms": [],
+                                                "messaging_ms": []}
+        self.late_commands = 0
+        self._progress_at = 0.0
+        self.wall_s = 0.0
+
+    # --- Zenoh side: callbacks only enqueue -------------------------------------------------------------------
+    def _declare(self, z) -> list:
+        k, put = self.keys, self.inbox.put
+        scenario_bytes = msgspec.msgpack.encode(self.s)
+
+        def on_scenario(query) -> None:
+            query.reply(k.scenario, scenario_bytes)
+
+        self.pub_world = z.declare_publisher(k.world)
+        self.pub_progress = z.declare_publisher(k.progress)
+        self.pub_state: dict[str, object] = {}
+        self.z = z
+        return [
+            z.liveliness().declare_token(k.alive_sim),
+            z.declare_queryable(k.join, lambda q: put(("join", q))),
+            z.declare_queryable(k.scenario, on_scenario),
+            z.declare_subscriber(f"{k.prefix}/drone/*/cmd", lambda s: put(("cmd", str(s.key_expr),
+                                                                           s.payload.to_bytes()))),
+            z.declare_subscriber(k.plan, lambda s: put(("plan", s.payload.to_bytes()))),
+            z.liveliness().declare_subscriber(f"{k.prefix}/alive/**", lambda s: put(
+                ("alive", str(s.key_expr), s.kind == _put_kind())), history=True),
+        ]
+
+    def _publish(self) -> wire.Snapshot:
+        snap = self.host.snapshot()
+        self.pub_world.put(wire.encode(snap))
+        for msg in self.host.states():
+            pub = self.pub_state.get(msg.id)
+            if pub is None:
+                pub = self.pub_state[msg.id] = self.z.declare_publisher(self.keys.state(msg.id))
+            pub.put(wire.encode(msg))
+        return snap
+
+    def _progress(self, force: bool = False, awaiting: tuple[str, ...] = ()) -> None:
+        now = time.perf_counter()
+        if not force and now - self._progress_at < PROGRESS_EVERY_S:
+            return
+        self._progress_at = now
+        h = self.host
+        ended = h.outcome is not None
+        self.pub_progress.put(wire.encode(Progress(
+            tick=h.world.tick, t_s=h.t_s, phase=h.phase, waypoint=h.waypoint, waypoints_total=h.rec.waypoints_total,
+            drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome[1] if ended else None)))
+
+    # --- the inbox ----------------------------------------------------------------------------------------------
+    def _take(self, timeout: float, tick: int | None = None, cmds: dict | None = None) -> str | None:
+        """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count only
+        within a tick (tick given)."""
+        try:
+            item = self.inbox.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return None
+        kind = item[0]
+        if kind == "join":
+            self._join_request(item[1])
+        elif kind == "alive":
+            self._liveliness(item[1], item[2])
+        elif kind == "cmd":
+            self._command(item[1], item[2], tick, cmds)
+        elif kind == "plan":
+            self._plan(item[1], tick)
+        return kind
+
+    def _join_request(self, query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        req = self.gate.accept(JoinRequest, self.keys.join, payload)
+        if req is None:
+            self._reply(query, JoinReply(ok=False, reason="malformed join request", run=self.keys.run))
+        else:
+            self.joins.append((query, req))
+
+    def _reply(self, query, reply: JoinReply) -> None:
+        try:
+            query.reply(self.keys.join, wire.encode(reply))
+        finally:
+            query.drop()
+
+    def _liveliness(self, key: str, alive: bool) -> None:
+        rest = key[len(self.keys.prefix) + len("/alive/"):]
+        if rest == "planner":
+            self.planner_alive = alive
+            self.planner_lost |= not alive
+        elif rest.startswith("agent/") and not alive:  # alive/agent/<id>/<token>
+            parts = rest.split("/")
+            if len(parts) != 3:
+                return
+            _, drone_id, token = parts
+            self.dead_tokens.add(token)
+            if self.tokens.get(drone_id) == token and drone_id not in self.leaves:
+                self.leaves.append(drone_id)
+
+    def _command(self, key: str, payload: bytes, tick: int | None, cmds: dict | None) -> None:
+        drone_id = key.split("/")[-2]
+        cmd = self.gate.accept(Command, key, payload, drone_id=drone_id)
+        if cmd is None:
+            return
+        self.agent_rejected[drone_id] = cmd.rejected
+        if tick is None or cmd.tick < tick:
+            self.late_commands += 1  # a command that missed its tick: dropped, not replayed
+        elif cmd.tick > tick or drone_id not in self.host.joined:
+            self.gate.reject(key, f"Command: tick {cmd.tick} or drone {drone_id!r} is not expected now")
+        else:
+            cmds[drone_id] = cmd
+
+    def _plan(self, payload: bytes, tick: int | None) -> None:
+        plan = self.gate.accept(Plan, self.keys.plan, payload, ids=set(self.host.world.ids))
+        if plan is None:
+            return
+        if tick is not None and plan.tick == tick:
+            self.last_plan = plan
+        elif tick is None or plan.tick > tick:
+            self.gate.reject(self.keys.plan, f"Plan: tick {plan.tick} is not expected now")
+
+    # --- between ticks ----------------------------------------------------------------------------------------
+    def _boundary(self) -> None:
+        """Apply what waited for the tick boundary: leaves, then joins."""
+        h = self.host
+        for drone_id in self.leaves:
+            if drone_id in h.joined:
+                _log(f"{drone_id}: agent lost at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
+                h.leave(drone_id, "agent lost")
+        self.leaves = []
+        for query, req in self.joins:
+            if not req.token:  # without one its leaving could not be seen
+                reply = JoinReply(ok=False, reason="a join needs the agent's liveliness token", run=h.run)
+            elif req.token in self.dead_tokens:
+                reply = JoinReply(ok=False, reason="the agent's liveliness token is already gone", run=h.run)
+            else:
+                reply = h.admit(req)
+            if reply.ok:
+                self.tokens[req.id] = req.token
+                _log(f"{req.id}: joined at t = {h.t_s:.1f} s (pid {req.pid})")
+            else:
+                _log(f"{req.id}: join refused: {reply.reason}")
+            self._reply(query, reply)
+        self.joins = []
+        h.rejected_messages = (self.gate.rejected + sum(self.agent_rejected.values())
+                               + (self.last_plan.rejected if self.last_plan else 0))
+
+    def _wait(self, done: Callable[[], bool], timeout_s: float, awaiting: tuple[str, ...] = ()) -> bool:
+        """Handle the inbox (boundary work included) until done() or timeout; False on timeout."""
+        end = time.perf_counter() + timeout_s
+        while not done():
+            self._boundary()
+            if done():
+                break
+            self._progress(force=True, awaiting=awaiting)
+            left = end - time.perf_counter()
+            if left <= 0:
+                return False
+            self._take(min(left, PROGRESS_EVERY_S))
+        self._boundary()
+        return True
+
+    # --- the run ----------------------------------------------------------------------------------------------
+    def _warm(self) -> None:
+        """Build one controller per distinct vehicle before the agents start: what it computes once (and caches
+        on disk, like the observer gain) the agents then only load."""
+        if self.host.make_failsafe is None:
+            return
+        s = self.s
+        for vehicle in {*s.vehicles().values(), s.vehicle}:
+            self.host.make_failsafe(vehicle, s.sim.gravity, s.sim.control_dt, s.controller)
+
+    def run(self) -> dict:
+        h, opts = self.host, self.opts
+        self._warm()
+        with open_session(opts.zenoh, router=True) as z:
+            _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
+            _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")
+            initial = set(h.initial)
+            if not self._wait(lambda: self.planner_alive and initial <= h.joined, opts.start_timeout_s):
+                missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"])
+                h.outcome = (False, f"not started: {', '.join(missing)} did not come up within "
+                                    f"{opts.start_timeout_s:g} s")
+                return self._end()
+            t0 = time.perf_counter()
+            try:
+                while h.outcome is None:
+                    self._tick(t0)
+            except KeyboardInterrupt as exc:
+                h.interrupt(getattr(exc, "why", "interrupted"))
+            except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
+                _log(f"internal error: {type(exc).__name__}: {exc}")
+                h.interrupt(f"internal error in the simhost ({type(exc).__name__}: {exc})")
+            self.wall_s = time.perf_counter() - t0
+            return self._end()
+
+    def _tick(self, t0: float) -> None:
+        h, opts = self.host, self.opts
+        realtime = opts.clock == "realtime"
+        self._boundary()
+        due = tuple(h.due_joins()) if not realtime else ()
+        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
+            h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
+                                f"{opts.join_timeout_s:g} s")
+            return
+        if self.planner_lost:
+            h.interrupt("the planner vanished")
+            return
+        tick_start = time.perf_counter()
+        snap = self._publish()
+        k, need, cmds = snap.tick, set(h.team), {}
+        self.last_plan = None
+        deadline = (t0 + (k + 1) * h.s.sim.control_dt / opts.speed) if realtime else tick_start + opts.deadline_s
+        while (self.last_plan is None or not need <= cmds.keys()) and not self.planner_lost:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            self._take(left, k, cmds)
+            need -= set(self.leaves)  # an agent that vanished is not waited for
+        if self.planner_lost:
+            h.interrupt("the planner vanished")
+            return
+        plan = self.last_plan
+        if plan is None:  # the planner missed the deadline: hold its last references, no events
+            h.deadline_misses += 1
+            if h.last_plan is None:
+                return  # nothing to hold yet: this tick starts again
+            plan = msgspec.structs.replace(h.last_plan, tick=k, t_s=snap.t_s, events=())
+        if h.plan(plan):
+            return
+        t_phys = time.perf_counter()
+        h.step(cmds)
+        t_end = time.perf_counter()
+        self._timing(tick_start, t_phys, t_end, cmds)
+        self._progress()
+        if realtime:  # pace the clock: until the next tick is due, only serve the inbox
+            while h.outcome is None and (left := t0 + (k + 1) * h.s.sim.control_dt / opts.speed
+                                         - time.perf_counter()) > 0:
+                self._take(left)
+
+    def _timing(self, start: float, phys: float, end: float, cmds: dict) -> None:
+        slowest = max((c.step_ms for c in cmds.values()), default=0.0)
+        t = self.timing
+        t["tick_ms"].append((end - start) * 1e3)
+        t["physics_ms"].append((end - phys) * 1e3)
+        t["slowest_agent_ms"].append(slowest)
+        t["messaging_ms"].append(max((phys - start) * 1e3 - slowest, 0.0))
+
+    def _end(self) -> dict:
+        h = self.host
+        self._boundary()
+        for query, _ in self.joins:
+            self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))
+        report = h.report(self.wall_s, mode="distributed", clock=self.opts.clock)
+        report["late_commands"] = self.late_commands
+        report["timing"] = {k: _p50(v) for k, v in self.timing.items()}
+        self._progress(force=True)
+        return report
+
+
+def _p50(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
+def _put_kind():
+    import zenoh
+
+    return zenoh.SampleKind.PUT
+

@@ -1,0 +1,144 @@
+"""The World: every body of a run, stepped one control tick at a time (pure: no clocks, no I/O).
+
+Drones are kept in id order in contiguous arrays so that one compiled call steps them all; adding or removing a
+drone between ticks rebuilds those arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cooplift.scenario import Payload, Scenario, Vehicle
+from cooplift.state import BOX_DIM, DRONE_DIM, drone_at_rest
+from simhost.physics import step_system
+
+
+@dataclass(frozen=True)
+class TickResult:
+    """What one control tick of the world reports (arrays are in World.ids order)."""
+
+    t_s: float  # simulation time at the end of the tick
+    rope_force_mean_n: np.ndarray  # (N, 3) rope force on each drone averaged over the tick [N; world ENU]
+    rope_force_n: np.ndarray  # (N, 3) rope force on each drone at the end of the tick [N; world ENU]
+
+
+class World:
+    """Drones + optional box + ropes + ground, advanced by `step` one control tick at a time."""
+
+    def __init__(self, control_dt: float, physics_dt: float, gravity: float = 9.81,
+                 payload: Payload | None = None) -> None:
+        self.control_dt = control_dt
+        self.physics_dt = physics_dt
+        self.substeps = round(control_dt / physics_dt)
+        self.gravity = gravity
+        self.payload = payload
+        self.t_s = 0.0
+        self.tick = 0
+        self.ids: list[str] = []
+        self.vehicles: dict[str, Vehicle] = {}
+        self.states = np.zeros((0, DRONE_DIM))
+        self.box = np.zeros(BOX_DIM)
+        if payload is not None:
+            self.box[0:3] = payload.start
+        self._hooked: dict[str, bool] = {}
+        self._pack()
+
+    @classmethod
+    def from_scenario(cls, s: Scenario) -> World:
+        """A world with the scenario's payload and initial drones on their start poses, all hooked."""
+        world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload)
+        for d in s.drones:
+            world.add_drone(d.id, d.vehicle(s.vehicle), d.start, hooked=s.payload is not None)
+        return world
+
+    # --- team changes (between ticks) -------------------------------------------------------------------------
+    def add_drone(self, drone_id: str, vehicle: Vehicle, start_m, hooked: bool = False,
+                  state: np.ndarray | None = None) -> None:
+        """Add a drone at rest at start_m [m; world ENU] (or with a full (13,) state)."""
+        if drone_id in self.vehicles:
+            raise ValueError(f"drone {drone_id!r} is already in the world")
+        x = drone_at_rest(start_m) if state is None else np.asarray(state, dtype=float).copy()
+        if x.shape != (DRONE_DIM,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"drone {drone_id!r}: state must be {DRONE_DIM} finite numbers")
+        self.ids.append(drone_id)
+        self.vehicles[drone_id] = vehicle
+        self._hooked[drone_id] = bool(hooked) and self.payload is not None
+        self.states = np.vstack([self.states, x[None, :]])
+        self._pack()
+
+    def remove_drone(self, drone_id: str) -> np.ndarray:
+        """Remove a drone; returns its last state."""
+        i = self.index(drone_id)
+        x = self.states[i].copy()
+        self.ids.pop(i)
+        del self.vehicles[drone_id]
+        del self._hooked[drone_id]
+        self.states = np.delete(self.states, i, axis=0)
+        self._pack()
+        return x
+
+    def hook(self, drone_id: str) -> None:
+        """Attach the drone's rope to the box."""
+        if self.payload is None:
+            raise ValueError("this world has no payload to hook to")
+        self.index(drone_id)
+        self._hooked[drone_id] = True
+        self._pack()
+
+    def release(self, drone_id: str) -> None:
+        """Let go of the drone's rope (its cargo hook opens)."""
+        self.index(drone_id)
+        self._hooked[drone_id] = False
+        self._pack()
+
+    def index(self, drone_id: str) -> int:
+        try:
+            return self.ids.index(drone_id)
+        except ValueError:
+            raise KeyError(f"no drone {drone_id!r} in the world") from None
+
+    def is_hooked(self, drone_id: str) -> bool:
+        return self._hooked[drone_id]
+
+    def _pack(self) -> None:
+        vs = [self.vehicles[i] for i in self.ids]
+        self._mass = np.array([v.mass for v in vs], dtype=float)
+        self._inertia = np.array([v.inertia for v in vs], dtype=float).reshape(-1, 3)
+        self._arm = np.array([v.arm for v in vs], dtype=float)
+        self._kappa = np.array([v.kappa for v in vs], dtype=float)
+        self._fmax = np.array([v.max_rotor_force for v in vs], dtype=float)
+        self._hook_mask = np.array([self._hooked[i] for i in self.ids], dtype=np.bool_)
+        self.states = np.ascontiguousarray(self.states, dtype=float).reshape(-1, DRONE_DIM)
+
+    # --- stepping -------------------------------------------------------------------------------------------
+    def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None) -> TickResult:
+        """Advance one control tick. rotor_forces_n (N, 4) [N] in `ids` order, clipped to each drone's [0, max]
+        (actuator saturation); external_force_n (N, 3) [N; world ENU], constant over the tick."""
+        n = len(self.ids)
+        u = np.asarray(rotor_forces_n, dtype=float).reshape(n, 4)
+        if not np.all(np.isfinite(u)):
+            raise ValueError("rotor forces must be finite")
+        u = np.clip(u, 0.0, self._fmax[:, None])
+        ext = np.zeros((n, 3)) if external_force_n is None else np.asarray(external_force_n, dtype=float)
+        ext = np.ascontiguousarray(ext.reshape(n, 3))
+        p = self.payload
+        rope_mean = np.zeros((n, 3))
+        rope_end = np.zeros((n, 3))
+        step_system(self.states, self.box, np.ascontiguousarray(u), ext, self._mass, self._inertia, self._arm,
+                    self._kappa, p is not None, p.mass if p else 1.0, self._hook_mask,
+                    p.rope_length if p else 1.0, p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0,
+                    self.gravity, self.physics_dt, self.substeps, rope_mean, rope_end)
+        self.tick += 1
+        self.t_s = self.tick * self.control_dt
+        return TickResult(self.t_s, rope_mean, rope_end)
+
+    # --- views ----------------------------------------------------------------------------------------------
+    def state(self, drone_id: str) -> np.ndarray:
+        """(13,) copy of a drone's state."""
+        return self.states[self.index(drone_id)].copy()
+
+    def hover_forces_n(self) -> np.ndarray:
+        """(N, 4) rotor forces that balance each drone's own weight."""
+        return np.repeat((self._mass * self.gravity / 4.0)[:, None], 4, axis=1)
