@@ -42,6 +42,9 @@ W_VREF = slice(W_UINF.stop, W_UINF.stop + 3)
 W_DIM = W_VREF.stop + 1
 SLACK_LINEAR = 1e5  # w1: exact-penalty weight per unit of violation [cost / rad or rad/s]
 SLACK_QUADRATIC = 1e2  # w2: keeps the Hessian positive definite
+# DAQP's active-set iterations per solve: our missions need at most 14, closed-loop steps a few dozen; the default
+# (10000) let an ill-posed problem spend seconds on one tick, where the cap makes it fail fast and fall back
+DAQP_ITER_LIMIT = 500
 
 
 @dataclass(frozen=True)
@@ -175,6 +178,7 @@ class DaqpBackend:
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
         self.Gamma, self.M = Gamma, M
         self.model = daqp.Model()
+        self.model.settings = {"iter_limit": DAQP_ITER_LIMIT}
         self._set_up = False
         self.nu = nu
 
