@@ -205,12 +205,13 @@ def test_ctrl_c_stops_the_run_and_still_reports():
     assert report["sim_time_s"] == pytest.approx(5.0) and _no_nan(report)
 
 
-@pytest.mark.parametrize("flag,target", [("--out", "afile"), ("--report", "adir")])
+@pytest.mark.parametrize("flag,target", [("--out", "afile"), ("--report", "adir"), ("--out", ""), ("--report", "")])
 def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "afile").write_text("x")
     (tmp_path / "adir").mkdir()
-    assert main(["run", str(SCENARIOS / "paper.toml"), "--local", "--quiet", flag, str(tmp_path / target)]) == 2
+    path = str(tmp_path / target) if target else ""
+    assert main(["run", str(SCENARIOS / "paper.toml"), "--local", "--quiet", flag, path]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag in err[0]
     assert not (tmp_path / "runs").exists()
