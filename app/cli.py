@@ -191,10 +191,11 @@ def _outputs(out: str | None, report_path: str | None, trace: bool) -> tuple[Pat
 def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
          clock: str = "lockstep", speed: float = 1.0, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0) -> int:
-    from app.display import fly_distributed, fly_local, point_latest, print_summary, save_trace
+    from app.display import point_latest, print_summary, save_trace
 
+    endpoint = None
     if not local:
-        from app.launcher import Launch, endpoint_problem
+        from app.launcher import endpoint_problem
         from cooplift.zconfig import DEFAULT_ENDPOINT
 
         endpoint = listen or DEFAULT_ENDPOINT
@@ -202,26 +203,15 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         if problem:
             raise _BadInput(f"--listen: {problem}")
     folder, path = _outputs(out, report_path, trace)
-    arrays = None
-    if local:
-        if speed != 1.0:
-            print("cooplift: note: --speed paces the distributed clock; --local realtime runs at 1x", file=sys.stderr)
-        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace)
-        arrays = mission.host.trace.arrays() if trace else None
-    else:
-        logs = (folder / "logs") if folder is not None else path.with_name(path.stem + "-logs")
-        trace_path = folder / "trace.npz" if trace else None
-        launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
-                        deadline_ms=deadline_ms, trace_path=trace_path, **({"run": run} if run else {}))
-        report, why = fly_distributed(launch, quiet=quiet)
-        if report is None:
-            print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
-            return EXIT_FAILED
-        if trace_path is not None and trace_path.is_file():
-            import numpy as np
-
-            with np.load(trace_path) as npz:
-                arrays = {k: npz[k] for k in npz.files}
+    try:
+        report, arrays = _flight(scenario, scenario_path, folder, path, clock=clock, speed=speed, quiet=quiet,
+                                 trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms)
+    except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
+        if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+        raise
+    if report is None:
+        return EXIT_FAILED
     path = _keep_report(report, path, folder)  # first: whatever follows, the measured report is kept
     if folder is not None and not out:
         point_latest(folder)
@@ -233,6 +223,37 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         except (OSError, ValueError, KeyboardInterrupt) as exc:
             print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
     return _exit_code(report)
+
+
+def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str, speed: float,
+            quiet: bool, trace: bool, endpoint: str | None, run: str | None,
+            deadline_ms: float) -> tuple[dict | None, dict | None]:
+    """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
+    trace arrays when asked)."""
+    from app.display import fly_distributed, fly_local
+
+    if endpoint is None:
+        if speed != 1.0:
+            print("cooplift: note: --speed paces the distributed clock; --local realtime runs at 1x", file=sys.stderr)
+        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace)
+        return report, mission.host.trace.arrays() if trace else None
+    from app.launcher import Launch
+
+    logs = (folder / "logs") if folder is not None else path.with_name(path.stem + "-logs")
+    trace_path = folder / "trace.npz" if trace else None
+    launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
+                    deadline_ms=deadline_ms, trace_path=trace_path, **({"run": run} if run else {}))
+    report, why = fly_distributed(launch, quiet=quiet)
+    if report is None:
+        print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
+        return None, None
+    arrays = None
+    if trace_path is not None and trace_path.is_file():
+        import numpy as np
+
+        with np.load(trace_path) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    return report, arrays
 
 
 def _exit_code(report: dict) -> int:

@@ -353,3 +353,15 @@ def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path,
     assert len(kept) == 1 and json.loads(kept[0].read_text())["ok"] and not asked.exists()
     err = capsys.readouterr().err
     assert f"cannot write {asked}: No space left on device" in err and str(kept[0]) in err
+
+
+def test_a_run_stopped_before_it_flies_leaves_no_empty_folder(tmp_path, monkeypatch):
+    from app import display
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(display, "fly_local", stopped)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet"]) == 130
+    assert not any(p.is_dir() for p in (tmp_path / "runs").glob("*"))
