@@ -14,7 +14,7 @@ from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
-NOT_BUILT = ("bridge", "view")
+NOT_BUILT = ("bridge",)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -123,6 +123,10 @@ def _parser() -> argparse.ArgumentParser:
     agent.add_argument("--start", type=_vec3, help="X,Y,Z [m] where the drone stands (a drone not in the scenario)")
     _zenoh_flags(agent, "*")
 
+    view = sub.add_parser("view", help="record a running mission for the rerun viewer")
+    view.add_argument("--rrd", required=True, help="write the recording here (.rrd; open it with `rerun FILE`)")
+    _zenoh_flags(view, "*")
+
     goal = sub.add_parser("goal", help="new box waypoints for the running mission")
     goal.add_argument("waypoints", nargs="+", type=_vec3, metavar="X,Y,Z")
     _zenoh_flags(goal, "*")
@@ -190,8 +194,10 @@ def _outputs(out: str | None, report_path: str | None, trace: bool) -> tuple[Pat
 
 def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
          clock: str = "lockstep", speed: float = 1.0, quiet: bool = False, trace: bool = False,
-         listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0) -> int:
-    from app.display import point_latest, print_summary, save_trace
+         listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
+         rrd: str | None = None, rrd_in_folder: bool = False) -> int:
+    """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder)."""
+    from app.display import output_problem, point_latest, print_summary, save_trace
 
     endpoint = None
     if not local:
@@ -202,10 +208,15 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         problem = endpoint_problem(endpoint)
         if problem:
             raise _BadInput(f"--listen: {problem}")
-    folder, path = _outputs(out, report_path, trace)
+    if rrd is not None:
+        problem = "an empty path" if rrd == "" else output_problem(Path(rrd), "file")
+        if problem:
+            raise _BadInput(f"--rrd: {problem}")
+    folder, path = _outputs(out, report_path, trace or rrd_in_folder)
+    rrd_path = folder / "recording.rrd" if rrd_in_folder else (Path(rrd) if rrd else None)
     try:
         report, arrays = _flight(scenario, scenario_path, folder, path, clock=clock, speed=speed, quiet=quiet,
-                                 trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms)
+                                 trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms, rrd=rrd_path)
     except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
         if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
@@ -216,6 +227,8 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
     if folder is not None and not out:
         point_latest(folder)
     print_summary(report, path)
+    if rrd_path is not None and rrd_path.is_file():
+        print(f"recording: {rrd_path}   open it with: rerun {rrd_path}")
     if arrays is not None:
         try:
             save_trace(arrays, report, folder, scenario.plan.waypoints)
@@ -226,8 +239,8 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
 
 
 def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str, speed: float,
-            quiet: bool, trace: bool, endpoint: str | None, run: str | None,
-            deadline_ms: float) -> tuple[dict | None, dict | None]:
+            quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
+            rrd: Path | None = None) -> tuple[dict | None, dict | None]:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked)."""
     from app.display import fly_distributed, fly_local
@@ -235,14 +248,14 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     if endpoint is None:
         if speed != 1.0:
             print("cooplift: note: --speed paces the distributed clock; --local realtime runs at 1x", file=sys.stderr)
-        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace)
+        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace, rrd=rrd)
         return report, mission.host.trace.arrays() if trace else None
     from app.launcher import Launch
 
     logs = (folder / "logs") if folder is not None else path.with_name(path.stem + "-logs")
     trace_path = folder / "trace.npz" if trace else None
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
-                    deadline_ms=deadline_ms, trace_path=trace_path, **({"run": run} if run else {}))
+                    deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, **({"run": run} if run else {}))
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
         print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
@@ -301,16 +314,15 @@ def _demo(args: argparse.Namespace) -> int:
     print(summary(scenario))
     print("Flying in one process." if args.local else
           "Flying: a simhost, a planner and one agent process per drone over Zenoh on loopback.")
-    return _fly(scenario, DEFAULT_SCENARIO, args.out, None, local=args.local, trace=True, listen=args.listen)
+    return _fly(scenario, DEFAULT_SCENARIO, args.out, None, local=args.local, trace=True, listen=args.listen,
+                rrd_in_folder=True)
 
 
 def _run(args: argparse.Namespace) -> int:
     scenario = _load(args.scenario)  # validate before anything starts
-    if args.rrd:
-        return _bad("--rrd: rerun recordings are not built yet")
     return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
                 speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
-                deadline_ms=args.deadline_ms)
+                deadline_ms=args.deadline_ms, rrd=args.rrd)
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -361,6 +373,17 @@ def _agent(args: argparse.Namespace) -> int:
         return _bad(f"join refused: {exc}")
 
 
+def _view(args: argparse.Namespace) -> int:
+    from app.display import make_folder, output_problem
+    from viewer.process import serve
+
+    rrd = Path(args.rrd)
+    problem = output_problem(rrd, "file") or make_folder(rrd.parent)
+    if problem:
+        return _bad(f"--rrd: {problem}")
+    return serve(_zenoh(args), rrd)
+
+
 def _goal(args: argparse.Namespace) -> int:
     from cooplift.wire import Goal, GoalReply, Keys
     from cooplift.zconfig import ask, find_sim, open_session
@@ -409,7 +432,7 @@ def _bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal}
+ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal, "view": _view}
 
 
 class Interrupted(KeyboardInterrupt):

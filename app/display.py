@@ -90,12 +90,12 @@ def progress_display(scenario: Scenario, quiet: bool):
 
 
 def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
-              trace: bool = False):
+              trace: bool = False, rrd: Path | None = None):
     """Fly the scenario in one process with a progress display; returns the report and the LocalMission (whose
     trace is kept when asked)."""
     from app.local import LocalMission
 
-    mission = LocalMission(scenario, trace=trace)
+    mission = LocalMission(scenario, trace=trace, rrd=None if rrd is None else str(rrd))
     wall0 = time.perf_counter()
     with progress_display(scenario, quiet) as update:
 

@@ -59,6 +59,7 @@ class Launch:
     run: str = field(default_factory=lambda: datetime.now().strftime("run-%Y%m%d-%H%M%S-") + str(os.getpid()))
     deadline_ms: float = 2000.0
     trace_path: Path | None = None
+    rrd_path: Path | None = None  # a `cooplift view` process records the run here
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -85,6 +86,9 @@ class Launch:
 
     def start_planner(self) -> Child:
         return self._spawn("planner", "planner", "--scenario", str(self.scenario_path), *self._zenoh_args())
+
+    def start_view(self) -> Child:
+        return self._spawn("view", "view", "--rrd", str(self.rrd_path), *self._zenoh_args())
 
     def start_agent(self, drone_id: str, start=None) -> Child:
         args = ["agent", "--id", drone_id, *self._zenoh_args()]
@@ -134,7 +138,9 @@ def endpoint_problem(endpoint: str) -> str | None:
     host, _, port = endpoint[4:].rpartition(":")
     try:
         with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the router will: TIME_WAIT is no obstacle
             s.bind((host.strip("[]"), int(port)))
+            s.listen()
     except (OSError, ValueError) as exc:
         return f"cannot listen on {endpoint}: {getattr(exc, 'strerror', None) or exc} (is another run using it?)"
     return None
@@ -154,9 +160,16 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 z.declare_subscriber(keys.progress, lambda s: progress.put(("progress", s.payload.to_bytes()))),
                 z.liveliness().declare_subscriber(keys.alive_sim, lambda s: progress.put(("sim", None)),
                                                   history=True),
+                z.liveliness().declare_subscriber(f"{keys.prefix}/alive/view/**",
+                                                  lambda s: progress.put(("view", None)), history=True),
             ]
             if not _wait_for(progress, "sim", sim.proc, 60.0):
                 return None, _died("the simhost", sim)
+            view = None
+            if launch.rrd_path is not None:  # recording from tick 0: up before the team, so before the clock
+                view = launch.start_view()
+                if not _wait_for(progress, "view", view.proc, 60.0):
+                    return None, _died("the recorder (cooplift view)", view)
             launch.start_planner()
             for d in launch.scenario.drones:
                 launch.start_agent(d.id)
@@ -177,6 +190,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                         launch.start_agent(drone_id, joiners.pop(drone_id))
                 if on_progress is not None:
                     on_progress(msg)
+            if view is not None:  # it writes the end of the recording once the simhost is gone
+                _wait(view.proc, 30.0)
     except KeyboardInterrupt as exc:
         interrupted = getattr(exc, "why", "interrupted")
     except ZenohSetupError as exc:

@@ -19,15 +19,22 @@ class LocalMission:
     """simhost + planner + one agent per drone in one process; `run` flies the scenario and returns the report."""
 
     def __init__(self, scenario: Scenario, source: str = "<scenario>",
-                 controller_factory: Callable[..., DroneController] = Controller, trace: bool = False) -> None:
+                 controller_factory: Callable[..., DroneController] = Controller, trace: bool = False,
+                 rrd: str | None = None) -> None:
         """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller;
-        trace keeps per-tick time series in self.host.trace (see cooplift.recorder.Trace)."""
+        trace keeps per-tick time series in self.host.trace (see cooplift.recorder.Trace); rrd records the run
+        for the rerun viewer (viewer.log)."""
         check_formations(scenario, source)
         self.s = scenario
         self.make_controller = controller_factory
         self.host = SimHost(scenario, failsafe_factory=controller_factory, trace=trace)
         self.planner = PlannerNode(scenario)
         self.agents: dict[str, AgentNode] = {}
+        self.log = None
+        if rrd is not None:
+            from viewer.log import RunLog
+
+            self.log = RunLog.to_file(scenario, rrd)
         for d in scenario.drones:
             self._join(JoinRequest(id=d.id))
 
@@ -49,6 +56,8 @@ class LocalMission:
                 if host.plan(plan):
                     break
                 commands = {s.id: self.agents[s.id].step(s, plan.ref(s.id)) for s in host.states()}
+                if self.log is not None:
+                    self.log.tick(host.snapshot(), plan, commands)
                 host.step(commands)
                 if on_tick and host.outcome is None:
                     on_tick(self, host.t_s)
@@ -56,7 +65,11 @@ class LocalMission:
             host.interrupt(getattr(exc, "why", "interrupted"))
         except Exception as exc:  # a bug, in our code or a user's controller: the report of what flew is kept
             host.interrupt(f"internal error ({type(exc).__name__}: {exc})")
-        return host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
+        report = host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
+        if self.log is not None:  # the last snapshot too: where everything ended
+            self.log.tick(host.snapshot(), None, {})
+            self.log.close()
+        return report
 
     @property
     def phase(self) -> str:

@@ -160,8 +160,13 @@ def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     report = json.loads((latest / "report.json").read_text())
     assert report["ok"] and report["scenario"] == "paper-lift" and report["mode"] == "distributed"
     assert (latest / "logs" / "agent-d4.log").is_file()
+    from tests.test_viewer import rows_per_entity, verify  # recorded by a `cooplift view` process
+
+    verify(latest / "recording.rrd")
+    rows = rows_per_entity(latest / "recording.rrd")
+    assert rows["/world/drones/d1"] == round(report["sim_time_s"] / 0.1) + 1 and rows["/world/drones/d4"] > 0
     out = capsys.readouterr().out
-    assert "waypoints 5/5" in out and "report:" in out
+    assert "waypoints 5/5" in out and "report:" in out and "open it with: rerun" in out
 
 
 def test_the_readme_example_scenario_flies(tmp_path):

@@ -1,0 +1,194 @@
+"""The rerun log of a run, fed by wire messages only (snapshots, plans, commands), so a local run, the simhost and a
+`cooplift view` process on any machine record the same thing. The timeline `sim_time` is simulation time.
+
+Entities (world ENU, z up, metres):
+    world/waypoints               the box waypoints (static)
+    world/box                     the box
+    world/drones/<id>             each drone's pose (Transform3D); .../body its arms and four rotors
+    world/ropes                   every hooked rope, coloured by tension (yellow light to red at twice the share),
+                                  labelled with its drone
+    world/trails/<id>             where each drone has been (the last 60 s)
+    world/refs                    every drone's reference now (labelled)
+    world/plans                   every drone's MPC predicted path (labelled)
+    plots/<id>/force/{x,y,z}/{estimate,rope}   the observer's force estimate against the true rope force [N]
+    plots/<id>/rotors/{1..4}      rotor forces [N]
+    plots/<id>/solve_ms           QP solve time
+    plots/<id>/tension_n          rope tension
+    plots/box/height_m            box height
+    events                        phase, waypoint, join, hook, leave, ... as text
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from cooplift.scenario import Scenario
+from cooplift.wire import Command, Plan, Snapshot
+
+TIMELINE = "sim_time"
+TRAIL_POINTS = 120  # the trail keeps this many points, one every TRAIL_EVERY ticks (60 s at the paper's 0.1 s)
+TRAIL_EVERY = 5
+FLUSH_TICKS = 50  # time series are sent in columns of this many ticks (one call each, not one per sample)
+SLACK_GREY = (150, 150, 150)
+
+
+def tension_colour(tension_n: float, full_n: float) -> tuple[int, int, int]:
+    """Slack: grey; taut: yellow (light load) to red (twice the static share or more)."""
+    if tension_n <= 1e-9:
+        return SLACK_GREY
+    s = min(tension_n / (2.0 * full_n), 1.0) if full_n > 0 else 1.0
+    return 255, int(220 * (1.0 - s)), 0
+
+
+def blueprint() -> rrb.Blueprint:
+    """The 3D view beside the plots."""
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(origin="/world", name="lift"),
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/plots", contents="/plots/*/force/**", name="force estimate vs rope"),
+            rrb.TimeSeriesView(origin="/plots", contents=["/plots/*/tension_n", "/plots/box/**"],
+                               name="rope tensions, box height"),
+            rrb.TimeSeriesView(origin="/plots", contents=["/plots/*/rotors/**", "/plots/*/solve_ms"],
+                               name="rotors, solve time"),
+            rrb.TextLogView(origin="/events", name="events"),
+        ),
+        column_shares=[3, 2]))
+
+
+class RunLog:
+    """Logs one run to a rerun RecordingStream (a file, a viewer, or both)."""
+
+    def __init__(self, scenario: Scenario, rec: rr.RecordingStream) -> None:
+        self.s, self.rec = scenario, rec
+        self.trails: dict[str, deque] = {}
+        self.arm: dict[str, float] = {}
+        self.series: dict[str, tuple[list[float], list[float]]] = {}  # entity -> (times, values), not yet sent
+        self._ticks = 0
+        p = scenario.payload
+        n = max(len(scenario.drones), 1)
+        self.share_n = (p.mass * scenario.sim.gravity / n) if p is not None else 0.0
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/waypoints", rr.Points3D(scenario.plan.waypoints, radii=0.03, colors=(60, 200, 60),
+                                               labels=[str(k + 1) for k in range(len(scenario.plan.waypoints))]),
+                static=True)
+        rec.log("world/box", rr.Boxes3D(half_sizes=[(0.05, 0.05, 0.05)], colors=(200, 140, 60)), static=True)
+        rec.log("world/ground", rr.Boxes3D(centers=[(0.0, 0.0, -0.005)], half_sizes=[(5.0, 5.0, 0.005)],
+                                           colors=(90, 90, 90, 60)), static=True)
+
+    @classmethod
+    def to_file(cls, scenario: Scenario, path: str | Path, recording_id: str | None = None) -> RunLog:
+        rec = rr.RecordingStream("cooplift", recording_id=recording_id)
+        rec.save(str(path), default_blueprint=blueprint())
+        return cls(scenario, rec)
+
+    def _body(self, drone_id: str, arm_m: float) -> None:
+        """A drone's arms and rotors in its own frame (static)."""
+        rotors = [(arm_m, arm_m, 0.0), (arm_m, -arm_m, 0.0), (-arm_m, -arm_m, 0.0), (-arm_m, arm_m, 0.0)]
+        base = f"world/drones/{drone_id}"
+        self.rec.log(f"{base}/body", rr.LineStrips3D([[rotors[0], rotors[2]], [rotors[1], rotors[3]]],
+                                                     radii=arm_m * 0.08, colors=(40, 120, 230)), static=True)
+        self.rec.log(f"{base}/rotors", rr.Points3D(rotors, radii=arm_m * 0.45, colors=(230, 230, 240),
+                                                   labels=["1", "2", "3", "4"]), static=True)
+
+    def tick(self, snap: Snapshot, plan: Plan | None, commands: dict[str, Command]) -> None:
+        """One tick: the world at its start, the plan and the commands made from it."""
+        rec = self.rec
+        rec.set_time(TIMELINE, duration=snap.t_s)
+        for e in snap.events + (plan.events if plan is not None else ()):
+            rec.log("events", rr.TextLog(_describe(e), level="INFO"))
+        box = None if snap.box is None else np.array(snap.box[:3])
+        if box is not None:
+            self._column("world/box", snap.t_s, centers=box)
+            self._scalar("plots/box/height_m", snap.t_s, box[2])
+        refs = {r.id: r for r in plan.refs} if plan is not None else {}
+        ropes, rope_colours, rope_ids, plans, plan_ids = [], [], [], [], []
+        for k, i in enumerate(snap.ids):
+            x = snap.states[k]
+            if i not in self.arm:
+                self.arm[i] = self._arm(i)
+                self._body(i, self.arm[i])
+                self.trails[i] = deque(maxlen=TRAIL_POINTS)
+            pos = x[0:3]
+            self._column(f"world/drones/{i}", snap.t_s, translation=pos, quaternion=(x[7], x[8], x[9], x[6]))
+            trail = self.trails[i]
+            if snap.tick % TRAIL_EVERY == 0:
+                trail.append(pos)
+                if len(trail) > 1:
+                    rec.log(f"world/trails/{i}", rr.LineStrips3D([list(trail)], radii=0.004,
+                                                                 colors=(120, 160, 255)))
+            rope = snap.rope_force_n[k]
+            tension = float(np.linalg.norm(rope))
+            if box is not None:
+                if snap.hooked[k]:
+                    ropes.append([pos, box])
+                    rope_colours.append(tension_colour(tension, self.share_n))
+                    rope_ids.append(i)
+                self._scalar(f"plots/{i}/tension_n", snap.t_s, tension)
+            cmd = commands.get(i)
+            if cmd is None:
+                continue
+            if cmd.plan_pos_m:
+                plans.append(cmd.plan_pos_m)
+                plan_ids.append(i)
+            for axis, est, true in zip("xyz", cmd.force_estimate_n, rope, strict=True):
+                self._scalar(f"plots/{i}/force/{axis}/estimate", snap.t_s, est)
+                self._scalar(f"plots/{i}/force/{axis}/rope", snap.t_s, true)
+            for r, f in enumerate(cmd.rotor_forces_n, start=1):
+                self._scalar(f"plots/{i}/rotors/{r}", snap.t_s, f)
+            self._scalar(f"plots/{i}/solve_ms", snap.t_s, cmd.solve_ms)
+        # one entity each for all ropes, references and plans: a call per tick, not per drone; labels name drones
+        if box is not None:
+            rec.log("world/ropes", rr.LineStrips3D(ropes, radii=0.004, colors=rope_colours, labels=rope_ids,
+                                                   show_labels=False))
+        if refs:
+            rec.log("world/refs", rr.Points3D([r.pos_m for r in refs.values()], radii=0.015, colors=(255, 80, 200),
+                                              labels=list(refs), show_labels=False))
+        if plans:
+            rec.log("world/plans", rr.LineStrips3D(plans, radii=0.003, colors=(255, 200, 0), labels=plan_ids,
+                                                   show_labels=False))
+        self._ticks += 1
+        if self._ticks % FLUSH_TICKS == 0:
+            self._send_series()
+
+    def _scalar(self, entity: str, t_s: float, value: float) -> None:
+        self._column(entity, t_s, scalars=value)
+
+    def _column(self, entity: str, t_s: float, **fields) -> None:
+        """One sample of an entity sent later in columns (poses: Transform3D; box: Boxes3D; else Scalars)."""
+        times, values = self.series.setdefault(entity, ([], {}))
+        times.append(t_s)
+        for name, v in fields.items():
+            values.setdefault(name, []).append(v)
+
+    def _send_series(self) -> None:
+        for entity, (times, values) in self.series.items():
+            if not times:
+                continue
+            if "translation" in values:
+                columns = rr.Transform3D.columns(**values)
+            elif "centers" in values:
+                columns = rr.Boxes3D.columns(**values)
+            else:
+                columns = rr.Scalars.columns(**values)
+            self.rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=times)], columns=columns)
+        self.series = {}
+
+    def _arm(self, drone_id: str) -> float:
+        d = next((d for d in self.s.drones if d.id == drone_id), None)
+        return (d.vehicle(self.s.vehicle) if d is not None else self.s.vehicle).arm
+
+    def close(self) -> None:
+        self._send_series()
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def _describe(e) -> str:
+    parts = [e.kind.value] + [f"{k} {getattr(e, k)}" for k in ("id", "phase", "index", "error_m", "reason")
+                              if getattr(e, k) is not None]
+    return f"t = {e.t:.1f} s: " + ", ".join(str(p) for p in parts)

@@ -1,0 +1,75 @@
+"""`cooplift view`: a rerun recording of a running mission, from any machine on its Zenoh network. It subscribes to
+the snapshots, the plans and the commands, logs tick k once snapshot k+1 shows the tick is over, and leaves without
+disturbing anyone (the simhost never waits for it). Transport only: the logging is viewer.log's."""
+
+from __future__ import annotations
+
+import queue
+import secrets
+import sys
+from pathlib import Path
+
+from cooplift import wire
+from cooplift.wire import Command, Keys, Plan, Snapshot
+from cooplift.zconfig import ZenohOptions, find_sim, open_session, watch_sim
+from planner.process import fetch_scenario
+from viewer.log import RunLog
+
+
+def _log(msg: str) -> None:
+    print(f"[view] {msg}", file=sys.stderr, flush=True)
+
+
+def alive_key(keys: Keys, token: str) -> str:
+    return f"{keys.prefix}/alive/view/{token}"
+
+
+def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
+    """Record until the simhost goes away. Returns the exit code."""
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    with open_session(opts) as z:
+        run = find_sim(z, opts.run, start_timeout_s)
+        keys = Keys(run)
+        scenario = fetch_scenario(z, keys)
+        log = RunLog.to_file(scenario, rrd, recording_id=run)
+        gate = wire.Gate(_log)
+        keep = [  # noqa: F841 (kept for the session's life)
+            watch_sim(z, run, lambda: inbox.put(("gone", None, None))),
+            z.declare_subscriber(keys.world, lambda s: inbox.put(("world", None, s.payload.to_bytes()))),
+            z.declare_subscriber(keys.plan, lambda s: inbox.put(("plan", None, s.payload.to_bytes()))),
+            z.declare_subscriber(f"{keys.prefix}/drone/*/cmd",
+                                 lambda s: inbox.put(("cmd", str(s.key_expr), s.payload.to_bytes()))),
+            z.liveliness().declare_token(alive_key(keys, secrets.token_hex(4))),
+        ]
+        _log(f"recording run {run!r} to {rrd}")
+        current: Snapshot | None = None
+        plans: dict[int, Plan] = {}
+        commands: dict[int, dict[str, Command]] = {}
+        try:
+            while True:
+                kind, key, payload = inbox.get()
+                if kind == "gone":
+                    break
+                if kind == "plan":
+                    plan = gate.accept(Plan, keys.plan, payload)
+                    if plan is not None:
+                        plans[plan.tick] = plan
+                elif kind == "cmd":
+                    cmd = gate.accept(Command, key, payload, drone_id=key.split("/")[-2])
+                    if cmd is not None:
+                        commands.setdefault(cmd.tick, {})[cmd.id] = cmd
+                else:
+                    snap = gate.accept(Snapshot, keys.world, payload)
+                    if snap is None or (current is not None and snap.tick <= current.tick):
+                        continue  # a repeated tick: the first one stands
+                    if current is not None:  # tick current.tick is over: everything for it has come
+                        log.tick(current, plans.pop(current.tick, None), commands.pop(current.tick, {}))
+                        plans = {t: p for t, p in plans.items() if t > current.tick}
+                        commands = {t: c for t, c in commands.items() if t > current.tick}
+                    current = snap
+        finally:
+            if current is not None:
+                log.tick(current, plans.get(current.tick), commands.get(current.tick, {}))
+            log.close()
+            _log(f"wrote {rrd}")
+    return 0
