@@ -237,10 +237,10 @@ class SimProcess:
                 h.outcome = (False, f"not started: {', '.join(missing)} did not come up within "
                                     f"{opts.start_timeout_s:g} s")
                 return self._end()
-            t0 = time.perf_counter()
+            t0 = self.t0 = time.perf_counter()
             try:
                 while h.outcome is None:
-                    self._tick(t0)
+                    self._tick()
             except KeyboardInterrupt as exc:
                 h.interrupt(getattr(exc, "why", "interrupted"))
             except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
@@ -249,7 +249,7 @@ class SimProcess:
             self.wall_s = time.perf_counter() - t0
             return self._end()
 
-    def _tick(self, t0: float) -> None:
+    def _tick(self) -> None:
         h, opts = self.host, self.opts
         realtime = opts.clock == "realtime"
         self._boundary()
@@ -265,7 +265,10 @@ class SimProcess:
         snap = self._publish()
         k, need, cmds = snap.tick, set(h.team), {}
         self.last_plan = None
-        deadline = (t0 + (k + 1) * h.s.sim.control_dt / opts.speed) if realtime else tick_start + opts.deadline_s
+        # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)
+        # gets the lockstep deadline and starts the clock, so a slow start is not counted as misses
+        paced = realtime and h.last_plan is not None
+        deadline = self._due(k + 1) if paced else tick_start + opts.deadline_s
         while (self.last_plan is None or not need <= cmds.keys()) and not self.planner_lost:
             left = deadline - time.perf_counter()
             if left <= 0:
@@ -289,9 +292,14 @@ class SimProcess:
         self._timing(tick_start, t_phys, t_end, cmds)
         self._progress()
         if realtime:  # pace the clock: until the next tick is due, only serve the inbox
-            while h.outcome is None and (left := t0 + (k + 1) * h.s.sim.control_dt / opts.speed
-                                         - time.perf_counter()) > 0:
+            if not paced:
+                self.t0 = time.perf_counter() - (k + 1) * h.s.sim.control_dt / opts.speed
+            while h.outcome is None and (left := self._due(k + 1) - time.perf_counter()) > 0:
                 self._take(left)
+
+    def _due(self, k: int) -> float:
+        """The wall-clock time tick k starts at (realtime)."""
+        return self.t0 + k * self.s.sim.control_dt / self.opts.speed
 
     def _timing(self, start: float, phys: float, end: float, cmds: dict) -> None:
         slowest = max((c.step_ms for c in cmds.values()), default=0.0)

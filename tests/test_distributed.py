@@ -206,17 +206,18 @@ def test_realtime_clock_counts_deadline_misses_and_takes_goals(launched, tmp_pat
     run = launched(path, "--clock", "realtime")
     run.wait_for(lambda p: p.t_s > 0.5)
     bad = cli("goal", "1,1,-1", "--connect", run.endpoint, "--run", run.run)
-    assert bad.returncode == 2 and "above the ground" in bad.stderr
+    assert bad.returncode == 2 and "above the ground" in bad.stderr, bad.stderr
     good = cli("goal", "0.5,0.5,1.0", "1,1,1", "--connect", run.endpoint, "--run", run.run)
-    assert good.returncode == 0 and "accepted" in good.stdout
+    assert good.returncode == 0 and "accepted" in good.stdout, good.stderr
     code, report = run.finish()
-    assert code == 1 and report["failure"].startswith("timeout")  # 20 s is too short for the whole mission
+    assert code == 1 and report["failure"].startswith("timeout"), report["failure"]  # 20 s: too short to finish
     assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(20.0)
-    assert report["wall_time_s"] >= 19.5
+    assert report["wall_time_s"] >= 19.5, report["wall_time_s"]
     assert report["waypoints_total"] == 2  # the goal replaced the scenario's five waypoints
     ticks = round(report["sim_time_s"] / 0.1)
     print(f"deadline misses in realtime: {report['deadline_misses']} of {3 * ticks} commands")
-    assert report["deadline_misses"] <= 0.02 * 3 * ticks
+    # 0 measured here; a loaded CI machine may miss a few, which the report must count
+    assert report["deadline_misses"] <= 0.02 * 3 * ticks, report["deadline_misses"]
 
 
 def test_sigint_to_the_launcher_stops_every_child_and_reports(launched):

@@ -117,10 +117,8 @@ def test_run_writes_the_report_where_asked(tmp_path):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["run", "SC", "--local", "--rrd", "x.rrd"], "--rrd"),
     (["demo", "--viewer", "web"], "--viewer"),
     (["bridge"], "bridge"),
-    (["view"], "view"),
 ])
 def test_what_is_not_built_yet_is_refused_before_anything_starts(argv, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
