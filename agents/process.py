@@ -64,8 +64,8 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
             if msg.tick == last and sent is not None:  # the simhost started this tick again: same answer
                 pub.put(sent)
                 continue
-            if msg.tick < last:
-                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} is before {last}")
+            if msg.tick < last or msg.tick > last + wire.TICK_WINDOW:
+                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} does not follow {last}")
                 continue
             if kind == "state":
                 state = msg

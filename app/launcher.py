@@ -152,6 +152,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     progress: queue.SimpleQueue = queue.SimpleQueue()
     joiners = {e.join.id: e.join.start for e in launch.scenario.events}
     interrupted = None  # why the launcher was stopped (Ctrl-C, SIGTERM, SIGHUP)
+    launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     try:
         sim = launch.start_sim()
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,))) as z:

@@ -97,7 +97,7 @@ class Recorder:
         """The planner's events of this tick."""
         self.waypoints_total = p.waypoints_total
         for e in p.events:
-            if e.kind == EventKind.HOOKED:
+            if e.kind == EventKind.HOOKED and e.id in self.drones:
                 self.drones[e.id].hooked_at_s = p.t_s
             elif e.kind == EventKind.WAYPOINT:
                 self.waypoint_errors.append(e.error_m)

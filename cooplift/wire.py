@@ -33,14 +33,17 @@ from cooplift.scenario import ControllerConfig, DroneId, Vehicle
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
 MAX_DRONES = 1024
+TICK_WINDOW = 1000  # a role accepts ticks at most this far ahead of the last it saw (a forged far-future tick
+                    # would otherwise lock it out of every real one)
 RUN_PATTERN = r"^[a-z0-9_-]{1,32}$"
 
 Vec3 = tuple[float, float, float]
 State13 = Annotated[tuple[float, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
 Box6 = Annotated[tuple[float, ...], msgspec.Meta(min_length=6, max_length=6)]
 Rotors4 = Annotated[tuple[float, ...], msgspec.Meta(min_length=4, max_length=4)]
-Tick = Annotated[int, msgspec.Meta(ge=0)]
-Count = Annotated[int, msgspec.Meta(ge=0)]
+Tick = Annotated[int, msgspec.Meta(ge=0, le=2**40)]
+Count = Annotated[int, msgspec.Meta(ge=0, le=2**31)]
+SimTime = Annotated[float, msgspec.Meta(ge=0.0, le=1e7)]  # s; NaN fails the bound too
 Millis = Annotated[float, msgspec.Meta(ge=0)]
 
 
@@ -90,7 +93,7 @@ class _Msg(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True
 class Event(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True, forbid_unknown_fields=True):
     """Something that happened at sim time t [s]; the optional fields depend on the kind."""
 
-    t: float
+    t: SimTime
     kind: EventKind
     id: str | None = None
     phase: Phase | None = None
@@ -103,7 +106,7 @@ class DroneState(_Msg, frozen=True):
     """One drone's own state at the start of a tick (what its agent may know)."""
 
     tick: Tick
-    t_s: float
+    t_s: SimTime
     id: DroneId
     state: State13  # pos [m], vel [m/s] world ENU, quat (w, x, y, z) body FLU -> ENU, body rates [rad/s]
 
@@ -118,7 +121,7 @@ class Reference(_Msg, frozen=True):
     """Where the planner wants one drone at this tick."""
 
     tick: Tick
-    t_s: float
+    t_s: SimTime
     id: DroneId
     pos_m: Vec3  # world ENU
     vel_m_s: Vec3 = (0.0, 0.0, 0.0)  # the reference's own velocity (feed-forward)
@@ -156,7 +159,7 @@ class Snapshot(_Msg, frozen=True):
     ended here (zero at tick 0)."""
 
     tick: Tick
-    t_s: float
+    t_s: SimTime
     ids: Annotated[tuple[DroneId, ...], msgspec.Meta(max_length=MAX_DRONES)]
     states: tuple[State13, ...]
     hooked: tuple[bool, ...]
@@ -189,7 +192,7 @@ class Plan(_Msg, frozen=True):
     """The planner's answer to a snapshot: every drone's reference, the phase and what happened (hooks included)."""
 
     tick: Tick
-    t_s: float
+    t_s: SimTime
     phase: Phase
     waypoint: Count  # index of the waypoint being approached; waypoints_total once all are reached
     waypoints_total: Count
@@ -208,6 +211,8 @@ class Plan(_Msg, frozen=True):
         if len({r.id for r in self.refs}) != len(self.refs):
             raise ValueError("refs: two references for one drone")
         _bounded("events", (e.error_m for e in self.events if e.error_m is not None))
+        if any(e.kind == EventKind.WAYPOINT and (e.error_m is None or e.index is None) for e in self.events):
+            raise ValueError("events: a waypoint event needs its index and error_m")
 
     def ref(self, drone_id: str) -> Reference | None:
         return next((r for r in self.refs if r.id == drone_id), None)
@@ -255,7 +260,7 @@ class GoalReply(_Msg, frozen=True):
 
 class Progress(_Msg, frozen=True):
     tick: Tick
-    t_s: float
+    t_s: SimTime
     phase: Phase
     waypoint: Count
     waypoints_total: Count
@@ -327,6 +332,7 @@ def _context(msg, tick, drone_id, ids) -> str | None:
         return f"{type(msg).__name__}: id {i!r} on the key of {drone_id!r}"
     if ids is not None and isinstance(msg, Plan):
         unknown = [r.id for r in msg.refs if r.id not in ids]
+        unknown += [e.id for e in msg.events if e.kind == EventKind.HOOKED and e.id not in ids]
         if unknown:
             return f"Plan: references for unknown drones {unknown}"
     return None

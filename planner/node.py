@@ -50,6 +50,12 @@ class PlannerNode:
                     waypoints_total=len(p.waypoints), refs=refs, events=tuple(step.events), steady=step.steady,
                     done=step.done, rejected=self.rejected)
 
+    def missing(self, snap: Snapshot) -> list[str]:
+        """Team drones the snapshot should hold (flown by agents) but does not, and that are not leaving in it."""
+        team = set(snap.team)
+        leaving = {e.id for e in snap.events if e.kind == EventKind.LEAVE}
+        return sorted(i for i in self.planner.ids if i not in team and i not in leaving)
+
     def goal(self, goal: Goal) -> GoalReply:
         reason = self.planner.set_goal(goal.waypoints)
         return GoalReply(ok=reason is None, reason=reason)

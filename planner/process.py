@@ -58,13 +58,21 @@ def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s:
             snap = gate.accept(Snapshot, keys.world, item)
             if snap is None:
                 continue
-            if snap.tick < last_tick:
-                gate.reject(keys.world, f"Snapshot: tick {snap.tick} is before tick {last_tick}")
+            if snap.tick < last_tick or (last_tick >= 0 and snap.tick > last_tick + wire.TICK_WINDOW):
+                gate.reject(keys.world, f"Snapshot: tick {snap.tick} does not follow tick {last_tick}")
+                continue
+            missing = node.missing(snap)
+            if missing:
+                gate.reject(keys.world, f"Snapshot: team drones {missing} are missing and did not leave")
                 continue
             if snap.tick > last_tick:  # a repeated tick (the simhost started it again) gets the same answer
-                last_tick = snap.tick
                 node.rejected = gate.rejected
-                plan = node.step(snap)
+                try:
+                    plan = node.step(snap)
+                except Exception as exc:  # noqa: BLE001 (a message the checks let through must not end the planner)
+                    gate.reject(keys.world, f"Snapshot: planner failed on it: {type(exc).__name__}: {exc}")
+                    continue
+                last_tick = snap.tick
                 last_out = [(keys.ref(r.id), wire.encode(r)) for r in plan.refs] + [(keys.plan, wire.encode(plan))]
             for key, payload in last_out:  # each drone's reference first: its agent is waiting for it
                 pub = pub_plan if key == keys.plan else pub_ref.get(key)

@@ -23,6 +23,7 @@ from cooplift.zconfig import ZenohOptions, open_session
 from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
+TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to be seen
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,12 @@ class SimProcess:
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.gate = wire.Gate(_log)
-        self.joins: list[tuple[object, JoinRequest]] = []  # requests waiting for the next tick boundary
+        self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
+        self.live_tokens: set[tuple[str, str]] = set()  # (drone id, token) of every agent token seen alive
+        self.applied_tick = -1  # the last tick whose plan events have been applied
+        self.late_events: list = []  # events of plans that missed their tick, applied with the next one
+        self.planner_rejected = 0
+        self.restarting = False  # the tick is starting again (no plan came): no boundary work in between
         self.leaves: list[str] = []
         self.tokens: dict[str, str] = {}  # drone id -> the liveliness token of its agent
         self.dead_tokens: set[str] = set()
@@ -101,6 +107,7 @@ class SimProcess:
         self._progress_at = now
         h = self.host
         ended = h.outcome is not None
+        awaiting = awaiting or tuple(h.due_joins())  # realtime too: the launcher starts a joiner when named here
         self.pub_progress.put(wire.encode(Progress(
             tick=h.world.tick, t_s=h.t_s, phase=h.phase, waypoint=h.waypoint, waypoints_total=h.rec.waypoints_total,
             drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome[1] if ended else None)))
@@ -130,7 +137,7 @@ class SimProcess:
         if req is None:
             self._reply(query, JoinReply(ok=False, reason="malformed join request", run=self.keys.run))
         else:
-            self.joins.append((query, req))
+            self.joins.append((query, req, time.perf_counter()))
 
     def _reply(self, query, reply: JoinReply) -> None:
         try:
@@ -143,11 +150,15 @@ class SimProcess:
         if rest == "planner":
             self.planner_alive = alive
             self.planner_lost |= not alive
-        elif rest.startswith("agent/") and not alive:  # alive/agent/<id>/<token>
+        elif rest.startswith("agent/"):  # alive/agent/<id>/<token>
             parts = rest.split("/")
             if len(parts) != 3:
                 return
             _, drone_id, token = parts
+            if alive:
+                self.live_tokens.add((drone_id, token))
+                return
+            self.live_tokens.discard((drone_id, token))
             self.dead_tokens.add(token)
             if self.tokens.get(drone_id) == token and drone_id not in self.leaves:
                 self.leaves.append(drone_id)
@@ -157,7 +168,8 @@ class SimProcess:
         cmd = self.gate.accept(Command, key, payload, drone_id=drone_id)
         if cmd is None:
             return
-        self.agent_rejected[drone_id] = cmd.rejected
+        if drone_id in self.host.joined:  # a stranger's count is not ours to report
+            self.agent_rejected[drone_id] = cmd.rejected
         if tick is None or cmd.tick < tick:
             self.late_commands += 1  # a command that missed its tick: dropped, not replayed
         elif cmd.tick > tick or drone_id not in self.host.joined:
@@ -171,8 +183,13 @@ class SimProcess:
             return
         if tick is not None and plan.tick == tick:
             self.last_plan = plan
-        elif tick is None or plan.tick > tick:
+            self.planner_rejected = plan.rejected
+        elif plan.tick > (tick if tick is not None else self.host.world.tick):
             self.gate.reject(self.keys.plan, f"Plan: tick {plan.tick} is not expected now")
+        elif plan.tick > self.applied_tick:  # late: its references are stale, its events (hooks) still count
+            self.late_events.extend(plan.events)
+            self.applied_tick = plan.tick
+            self.planner_rejected = plan.rejected
 
     # --- between ticks ----------------------------------------------------------------------------------------
     def _boundary(self) -> None:
@@ -183,11 +200,17 @@ class SimProcess:
                 _log(f"{drone_id}: agent lost at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
                 h.leave(drone_id, "agent lost")
         self.leaves = []
-        for query, req in self.joins:
+        waiting = []
+        for query, req, since in self.joins:
             if not req.token:  # without one its leaving could not be seen
                 reply = JoinReply(ok=False, reason="a join needs the agent's liveliness token", run=h.run)
             elif req.token in self.dead_tokens:
                 reply = JoinReply(ok=False, reason="the agent's liveliness token is already gone", run=h.run)
+            elif (req.id, req.token) not in self.live_tokens:
+                if time.perf_counter() - since < TOKEN_WAIT_S:
+                    waiting.append((query, req, since))  # its token may still be on its way
+                    continue
+                reply = JoinReply(ok=False, reason="the agent's liveliness token was never seen", run=h.run)
             else:
                 reply = h.admit(req)
             if reply.ok:
@@ -196,9 +219,9 @@ class SimProcess:
             else:
                 _log(f"{req.id}: join refused: {reply.reason}")
             self._reply(query, reply)
-        self.joins = []
-        h.rejected_messages = (self.gate.rejected + sum(self.agent_rejected.values())
-                               + (self.last_plan.rejected if self.last_plan else 0))
+        self.joins = waiting
+        h.rejected_messages = min(self.gate.rejected + sum(self.agent_rejected.values()) + self.planner_rejected,
+                                  2**31)
 
     def _wait(self, done: Callable[[], bool], timeout_s: float, awaiting: tuple[str, ...] = ()) -> bool:
         """Handle the inbox (boundary work included) until done() or timeout; False on timeout."""
@@ -252,8 +275,10 @@ class SimProcess:
     def _tick(self) -> None:
         h, opts = self.host, self.opts
         realtime = opts.clock == "realtime"
-        self._boundary()
-        due = tuple(h.due_joins()) if not realtime else ()
+        if not self.restarting:
+            self._boundary()
+        due = tuple(h.due_joins()) if not (realtime or self.restarting) else ()
+        self.restarting = False
         if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
             h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
                                 f"{opts.join_timeout_s:g} s")
@@ -282,8 +307,14 @@ class SimProcess:
         if plan is None:  # the planner missed the deadline: hold its last references, no events
             h.deadline_misses += 1
             if h.last_plan is None:
-                return  # nothing to hold yet: this tick starts again
+                self.restarting = True  # nothing to hold yet: this tick starts again, unchanged
+                return
             plan = msgspec.structs.replace(h.last_plan, tick=k, t_s=snap.t_s, events=())
+        else:
+            self.applied_tick = k
+        if self.late_events:  # a late plan's hooks and waypoints are carried out now, not lost
+            plan = msgspec.structs.replace(plan, events=tuple(self.late_events) + plan.events)
+            self.late_events = []
         if h.plan(plan):
             return
         t_phys = time.perf_counter()
@@ -312,7 +343,7 @@ class SimProcess:
     def _end(self) -> dict:
         h = self.host
         self._boundary()
-        for query, _ in self.joins:
+        for query, _, _ in self.joins:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))
         report = h.report(self.wall_s, mode="distributed", clock=self.opts.clock)
         report["late_commands"] = self.late_commands

@@ -201,3 +201,19 @@ def test_a_join_on_top_of_a_drone_is_refused_and_changes_nothing(write_toml):
     reply = host.admit(wire.JoinRequest(id="c", start=(0.01, 0.0, 0.0), token="t"))
     assert not reply.ok and "0.01 m from a" in reply.reason
     assert host.snapshot() == before and host.admit(wire.JoinRequest(id="c", start=(3.0, 0.0, 0.0))).ok
+
+
+def test_hostile_but_well_formed_fields_are_refused():
+    """What a stranger could put in a message that decodes: counts past any real one, times past any run, hooks of
+    drones that do not exist, a waypoint with no error."""
+    pack = msgspec.msgpack.encode
+    cmd = {"version": 1, "tick": 0, "id": "d1", "rotor_forces_n": [0.1] * 4, "rejected": 2**63}
+    assert wire.decode(Command, pack(cmd))[0] is None
+    state = {"version": 1, "tick": 0, "t_s": float("inf"), "id": "d1", "state": list(STATE)}
+    assert wire.decode(DroneState, pack(state))[0] is None
+    ref = Reference(tick=1, t_s=0.1, id="d1", pos_m=(0.0, 0.0, 1.0))
+    hook = Plan(tick=1, t_s=0.1, phase=Phase.CRUISE, waypoint=0, waypoints_total=1, refs=(ref,),
+                events=(wire.Event(t=0.1, kind=wire.EventKind.HOOKED, id="zz"),))
+    assert wire.Gate().accept(Plan, "k", wire.encode(hook), ids={"d1"}) is None
+    waypoint = msgspec.structs.replace(hook, events=(wire.Event(t=0.1, kind=wire.EventKind.WAYPOINT, index=0),))
+    assert wire.decode(Plan, wire.encode(waypoint))[0] is None

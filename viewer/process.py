@@ -52,16 +52,17 @@ def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
                     break
                 if kind == "plan":
                     plan = gate.accept(Plan, keys.plan, payload)
-                    if plan is not None:
+                    if plan is not None and (current is None or plan.tick <= current.tick + wire.TICK_WINDOW):
                         plans[plan.tick] = plan
                 elif kind == "cmd":
                     cmd = gate.accept(Command, key, payload, drone_id=key.split("/")[-2])
-                    if cmd is not None:
+                    if cmd is not None and (current is None or cmd.tick <= current.tick + wire.TICK_WINDOW):
                         commands.setdefault(cmd.tick, {})[cmd.id] = cmd
                 else:
                     snap = gate.accept(Snapshot, keys.world, payload)
-                    if snap is None or (current is not None and snap.tick <= current.tick):
-                        continue  # a repeated tick: the first one stands
+                    if snap is None or (current is not None and not
+                                        current.tick < snap.tick <= current.tick + wire.TICK_WINDOW):
+                        continue  # a repeated tick (the first one stands), or one from nowhere
                     if current is not None:  # tick current.tick is over: everything for it has come
                         log.tick(current, plans.pop(current.tick, None), commands.pop(current.tick, {}))
                         plans = {t: p for t, p in plans.items() if t > current.tick}
