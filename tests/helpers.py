@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import socket
+
 import numpy as np
 
 from agents.controller import Controller
@@ -40,3 +42,10 @@ def fly(target, seconds, start=(0.0, 0.0, 0.0), force_n=None, onset_s=0.0, cfg=N
     if record_w:
         result["ws"] = ws
     return result
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

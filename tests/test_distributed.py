@@ -23,16 +23,11 @@ from cooplift import wire
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
 from tests.conftest import ROOT
+from tests.helpers import free_port
 from tests.test_mission import assert_same_report
 
 SCENARIOS = ROOT / "scenarios"
 pytestmark = pytest.mark.timeout(240)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def processes_of(run: str) -> list[int]:

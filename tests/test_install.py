@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
 
 from tests.conftest import ROOT
+from tests.helpers import free_port
 
 
 @pytest.mark.timeout(600)
@@ -25,10 +25,8 @@ def test_a_plain_install_runs_the_demo_from_another_folder(tmp_path):
     where = subprocess.run([sys.executable, "-c", "import app; print(app.__file__)"], cwd=elsewhere, env=env,
                            capture_output=True, text=True, check=True).stdout
     assert where.startswith(str(site))  # the installed copy, not the checkout
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--listen", f"tcp/127.0.0.1:{port}", "--out", "run"],
+    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--listen", f"tcp/127.0.0.1:{free_port()}", "--out",
+                        "run"],
                        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((elsewhere / "run" / "report.json").read_text())["ok"]

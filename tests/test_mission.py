@@ -145,13 +145,10 @@ def test_report_is_a_plain_json_struct(paper_report):
 
 def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     """The demo as the user runs it: one process per drone over Zenoh (on a free port here)."""
-    import socket
+    from tests.helpers import free_port
 
     monkeypatch.chdir(tmp_path)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    assert main(["demo", "--listen", f"tcp/127.0.0.1:{port}"]) == 0
+    assert main(["demo", "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 0
     latest = tmp_path / "runs" / "latest"
     assert latest.is_symlink() and (latest / "report.json").is_file()
     assert (latest / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (latest / "trace.npz").is_file()
