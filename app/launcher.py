@@ -161,7 +161,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 z.declare_subscriber(keys.progress, lambda s: progress.put(("progress", s.payload.to_bytes()))),
                 z.liveliness().declare_subscriber(keys.alive_sim, lambda s: progress.put(("sim", None)),
                                                   history=True),
-                z.liveliness().declare_subscriber(f"{keys.prefix}/alive/view/**",
+                z.liveliness().declare_subscriber(keys.alive_views,
                                                   lambda s: progress.put(("view", None)), history=True),
             ]
             if not _wait_for(progress, "sim", sim.proc, 60.0):

@@ -16,7 +16,7 @@ Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Ze
     sim/join             queryable: JoinRequest -> JoinReply   agent -> simhost
     sim/scenario         queryable: -> the Scenario     any role -> simhost
     sim/progress         Progress, a few per wall second, and on every wait for a joiner
-    alive/sim, alive/planner, alive/agent/<id>/<token>   liveliness tokens
+    alive/sim, alive/planner, alive/agent/<id>/<token>, alive/view/<token>   liveliness tokens
 """
 
 from __future__ import annotations
@@ -358,7 +358,9 @@ class Keys:
         self.goal = f"{self.prefix}/planner/goal"
         self.alive_sim = f"{self.prefix}/alive/sim"
         self.alive_planner = f"{self.prefix}/alive/planner"
-        self.alive_agents = f"{self.prefix}/alive/agent/**"
+        self.alive_all = f"{self.prefix}/alive/**"
+        self.alive_views = f"{self.prefix}/alive/view/**"
+        self.all_cmds = f"{self.prefix}/drone/*/cmd"
 
     def state(self, drone_id: str) -> str:
         return f"{self.prefix}/drone/{drone_id}/state"
@@ -373,6 +375,20 @@ class Keys:
         """An agent's liveliness token: per process, so a refused second agent with the same id cannot end it."""
         return f"{self.prefix}/alive/agent/{drone_id}/{token}"
 
+    def alive_view(self, token: str) -> str:
+        return f"{self.prefix}/alive/view/{token}"
+
+    def liveliness_of(self, key: str) -> tuple[str, str | None, str | None]:
+        """(role, drone id, token) of a liveliness key of this run: ("planner", None, None),
+        ("agent", id, token), ...; ("", None, None) for anything else."""
+        parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/alive/") else []
+        if len(parts) == 2:
+            return parts[1], None, None
+        if len(parts) == 4 and parts[1] == "agent":
+            return "agent", parts[2], parts[3]
+        return "", None, None
+
     @staticmethod
-    def run_of(key: str) -> str:
-        return key.split("/")[1]
+    def drone_of(key: str) -> str:
+        """The drone id of a drone/<id>/... key."""
+        return key.split("/")[-2]

@@ -10,7 +10,7 @@ for anything else; the explicit flags are applied on top of it.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # CONTRACT.md: a run's simhost listens here unless told otherwise
 DEFAULT_RUN = "default"
@@ -29,7 +29,6 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     multicast: bool = False
     config_file: str | None = None
-    extra: dict = field(default_factory=dict)  # further config keys, dotted paths -> JSON values
 
 
 def config_dict(opts: ZenohOptions, router: bool) -> dict:
@@ -59,8 +58,6 @@ def open_session(opts: ZenohOptions, router: bool = False):
     try:
         conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
         for path, value in _flatten(config_dict(opts, router)).items():
-            conf.insert_json5(path, json.dumps(value))
-        for path, value in opts.extra.items():
             conf.insert_json5(path, json.dumps(value))
     except Exception as exc:  # zenoh raises ZError (and others) with its own text
         raise ZenohSetupError(f"zenoh config: {_first_line(exc)}") from None

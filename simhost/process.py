@@ -83,10 +83,10 @@ class SimProcess:
             z.liveliness().declare_token(k.alive_sim),
             z.declare_queryable(k.join, lambda q: put(("join", q))),
             z.declare_queryable(k.scenario, on_scenario),
-            z.declare_subscriber(f"{k.prefix}/drone/*/cmd", lambda s: put(("cmd", str(s.key_expr),
+            z.declare_subscriber(k.all_cmds, lambda s: put(("cmd", str(s.key_expr),
                                                                            s.payload.to_bytes()))),
             z.declare_subscriber(k.plan, lambda s: put(("plan", s.payload.to_bytes()))),
-            z.liveliness().declare_subscriber(f"{k.prefix}/alive/**", lambda s: put(
+            z.liveliness().declare_subscriber(k.alive_all, lambda s: put(
                 ("alive", str(s.key_expr), s.kind == _put_kind())), history=True),
         ]
 
@@ -100,14 +100,14 @@ class SimProcess:
             pub.put(wire.encode(msg))
         return snap
 
-    def _progress(self, force: bool = False, awaiting: tuple[str, ...] = ()) -> None:
+    def _progress(self, force: bool = False) -> None:
         now = time.perf_counter()
         if not force and now - self._progress_at < PROGRESS_EVERY_S:
             return
         self._progress_at = now
         h = self.host
         ended = h.outcome is not None
-        awaiting = awaiting or tuple(h.due_joins())  # realtime too: the launcher starts a joiner when named here
+        awaiting = tuple(h.due_joins())  # the launcher starts a scheduled joiner when it is named here
         self.pub_progress.put(wire.encode(Progress(
             tick=h.world.tick, t_s=h.t_s, phase=h.phase, waypoint=h.waypoint, waypoints_total=h.rec.waypoints_total,
             drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome[1] if ended else None)))
@@ -146,15 +146,11 @@ class SimProcess:
             query.drop()
 
     def _liveliness(self, key: str, alive: bool) -> None:
-        rest = key[len(self.keys.prefix) + len("/alive/"):]
-        if rest == "planner":
+        role, drone_id, token = self.keys.liveliness_of(key)
+        if role == "planner":
             self.planner_alive = alive
             self.planner_lost |= not alive
-        elif rest.startswith("agent/"):  # alive/agent/<id>/<token>
-            parts = rest.split("/")
-            if len(parts) != 3:
-                return
-            _, drone_id, token = parts
+        elif role == "agent":
             if alive:
                 self.live_tokens.add((drone_id, token))
                 return
@@ -164,7 +160,7 @@ class SimProcess:
                 self.leaves.append(drone_id)
 
     def _command(self, key: str, payload: bytes, tick: int | None, cmds: dict | None) -> None:
-        drone_id = key.split("/")[-2]
+        drone_id = Keys.drone_of(key)
         cmd = self.gate.accept(Command, key, payload, drone_id=drone_id)
         if cmd is None:
             return
@@ -223,14 +219,14 @@ class SimProcess:
         h.rejected_messages = min(self.gate.rejected + sum(self.agent_rejected.values()) + self.planner_rejected,
                                   2**31)
 
-    def _wait(self, done: Callable[[], bool], timeout_s: float, awaiting: tuple[str, ...] = ()) -> bool:
+    def _wait(self, done: Callable[[], bool], timeout_s: float) -> bool:
         """Handle the inbox (boundary work included) until done() or timeout; False on timeout."""
         end = time.perf_counter() + timeout_s
         while not done():
             self._boundary()
             if done():
                 break
-            self._progress(force=True, awaiting=awaiting)
+            self._progress(force=True)
             left = end - time.perf_counter()
             if left <= 0:
                 return False
@@ -279,7 +275,7 @@ class SimProcess:
             self._boundary()
         due = tuple(h.due_joins()) if not (realtime or self.restarting) else ()
         self.restarting = False
-        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s, awaiting=due):
+        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s):
             h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
                                 f"{opts.join_timeout_s:g} s")
             return

@@ -217,3 +217,11 @@ def test_hostile_but_well_formed_fields_are_refused():
     assert wire.Gate().accept(Plan, "k", wire.encode(hook), ids={"d1"}) is None
     waypoint = msgspec.structs.replace(hook, events=(wire.Event(t=0.1, kind=wire.EventKind.WAYPOINT, index=0),))
     assert wire.decode(Plan, wire.encode(waypoint))[0] is None
+
+
+def test_liveliness_keys_name_their_role_drone_and_token():
+    keys = wire.Keys("r1")
+    assert keys.liveliness_of(keys.alive_agent("d1", "ab12")) == ("agent", "d1", "ab12")
+    assert keys.liveliness_of(keys.alive_planner) == ("planner", None, None)
+    assert keys.liveliness_of("cooplift/other/alive/planner")[0] == ""  # another run's token is not ours
+    assert wire.Keys.drone_of(keys.cmd("d7")) == "d7"

@@ -20,10 +20,6 @@ def _log(msg: str) -> None:
     print(f"[view] {msg}", file=sys.stderr, flush=True)
 
 
-def alive_key(keys: Keys, token: str) -> str:
-    return f"{keys.prefix}/alive/view/{token}"
-
-
 def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
     """Record until the simhost goes away. Returns the exit code."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -37,9 +33,9 @@ def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
             watch_sim(z, run, lambda: inbox.put(("gone", None, None))),
             z.declare_subscriber(keys.world, lambda s: inbox.put(("world", None, s.payload.to_bytes()))),
             z.declare_subscriber(keys.plan, lambda s: inbox.put(("plan", None, s.payload.to_bytes()))),
-            z.declare_subscriber(f"{keys.prefix}/drone/*/cmd",
+            z.declare_subscriber(keys.all_cmds,
                                  lambda s: inbox.put(("cmd", str(s.key_expr), s.payload.to_bytes()))),
-            z.liveliness().declare_token(alive_key(keys, secrets.token_hex(4))),
+            z.liveliness().declare_token(keys.alive_view(secrets.token_hex(4))),
         ]
         _log(f"recording run {run!r} to {rrd}")
         current: Snapshot | None = None
@@ -55,7 +51,7 @@ def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
                     if plan is not None and (current is None or plan.tick <= current.tick + wire.TICK_WINDOW):
                         plans[plan.tick] = plan
                 elif kind == "cmd":
-                    cmd = gate.accept(Command, key, payload, drone_id=key.split("/")[-2])
+                    cmd = gate.accept(Command, key, payload, drone_id=Keys.drone_of(key))
                     if cmd is not None and (current is None or cmd.tick <= current.tick + wire.TICK_WINDOW):
                         commands.setdefault(cmd.tick, {})[cmd.id] = cmd
                 else:
