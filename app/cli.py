@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
@@ -69,9 +70,29 @@ def _zenoh_flags(p: argparse.ArgumentParser, run_default: str) -> None:
     z.add_argument("--multicast", action="store_true", help="turn Zenoh's multicast scouting on (off by default)")
 
 
+def _port(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a TCP port (1-65535)")
+    return int(text)
+
+
+def _viewer_flags(p: argparse.ArgumentParser) -> None:
+    from viewer.serve import GRPC_PORT, WEB_PORT
+
+    g = p.add_argument_group("viewer")
+    g.add_argument("--viewer", choices=["none", "spawn", "web"], default="none",
+                   help="spawn: the native rerun viewer (needs a display); web: the web viewer on 127.0.0.1, "
+                        "kept up after the run until Ctrl-C")
+    g.add_argument("--web-port", type=_port, default=WEB_PORT, help=f"--viewer web: the page's port ({WEB_PORT})")
+    g.add_argument("--grpc-port", type=_port, default=GRPC_PORT,
+                   help=f"the viewer's port the run streams to ({GRPC_PORT})")
+
+
 def _run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--speed", type=_positive, default=1.0, help="realtime: simulated seconds per wall second")
+    p.add_argument("--speed", type=_positive, default=None,
+                   help="simulated seconds per wall second: realtime paces at it (default 1); lockstep goes no faster "
+                        "(default: as fast as every command comes), still waiting for each")
     p.add_argument("--deadline-ms", type=_positive, default=2000.0,
                    help="lockstep: how long a tick waits for the plan and every command before stepping anyway")
 
@@ -82,7 +103,7 @@ def _parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the paper's lift with a fourth drone joining mid-flight, one process each")
     demo.add_argument("--out", help="run folder (default runs/<timestamp>)")
-    demo.add_argument("--viewer", choices=["none", "spawn", "web"], default="none")
+    _viewer_flags(demo)
     demo.add_argument("--local", action="store_true", help="one process, same math")
     demo.add_argument("--listen", metavar="ENDPOINT", help="the simhost's endpoint (default tcp/127.0.0.1:7447)")
 
@@ -95,6 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     _run_flags(run)
     run.add_argument("--report", help="report path (default OUT/report.json)")
     run.add_argument("--rrd", help="rerun recording path")
+    _viewer_flags(run)
     run.add_argument("--out", help="run folder (default runs/<timestamp>)")
     run.add_argument("--quiet", action="store_true", help="no progress display")
     run.add_argument("--trace", action="store_true",
@@ -123,8 +145,11 @@ def _parser() -> argparse.ArgumentParser:
     agent.add_argument("--start", type=_vec3, help="X,Y,Z [m] where the drone stands (a drone not in the scenario)")
     _zenoh_flags(agent, "*")
 
-    view = sub.add_parser("view", help="record a running mission for the rerun viewer")
-    view.add_argument("--rrd", required=True, help="write the recording here (.rrd; open it with `rerun FILE`)")
+    view = sub.add_parser("view", help="watch or record a running mission with the rerun viewer")
+    view.add_argument("--rrd", help="write the recording here (.rrd; open it with `rerun FILE`)")
+    view.add_argument("--stream", metavar="URL",
+                      help="stream to a rerun viewer already listening there, e.g. rerun+http://127.0.0.1:9876/proxy")
+    _viewer_flags(view)
     _zenoh_flags(view, "*")
 
     goal = sub.add_parser("goal", help="new box waypoints for the running mission")
@@ -192,12 +217,27 @@ def _outputs(out: str | None, report_path: str | None, trace: bool) -> tuple[Pat
     return folder, Path(report_path) if report_path else folder / "report.json"
 
 
+@dataclass(frozen=True)
+class ViewerChoice:
+    """--viewer none|spawn|web and its ports."""
+
+    kind: str = "none"
+    web_port: int = 9090
+    grpc_port: int = 9876
+
+    @classmethod
+    def of(cls, args: argparse.Namespace) -> ViewerChoice:
+        return cls(args.viewer, args.web_port, args.grpc_port)
+
+
 def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
-         clock: str = "lockstep", speed: float = 1.0, quiet: bool = False, trace: bool = False,
+         clock: str = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
-         rrd: str | None = None, rrd_in_folder: bool = False) -> int:
-    """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder)."""
-    from app.display import output_problem, point_latest, print_summary, save_trace
+         rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice()) -> int:
+    """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
+    the viewer watches it live."""
+    from app.display import output_problem
+    from viewer.serve import ViewerError, linger, start_viewer, viewer_problem
 
     endpoint = None
     if not local:
@@ -212,11 +252,39 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         problem = "an empty path" if rrd == "" else output_problem(Path(rrd), "file")
         if problem:
             raise _BadInput(f"--rrd: {problem}")
+    problem = viewer_problem(viewer.kind, viewer.web_port, viewer.grpc_port)
+    if problem:
+        raise _BadInput(problem)
     folder, path = _outputs(out, report_path, trace or rrd_in_folder)
     rrd_path = folder / "recording.rrd" if rrd_in_folder else (Path(rrd) if rrd else None)
+    stream, web = None, None
     try:
-        report, arrays = _flight(scenario, scenario_path, folder, path, clock=clock, speed=speed, quiet=quiet,
-                                 trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms, rrd=rrd_path)
+        if viewer.kind != "none":
+            try:
+                logs = _logs(folder, path)
+                logs.mkdir(parents=True, exist_ok=True)
+                stream, web = start_viewer(viewer.kind, viewer.web_port, viewer.grpc_port, logs / "viewer.log")
+            except ViewerError as exc:
+                raise _BadInput(str(exc)) from None
+            print(f"viewer: {web.page_url if web else 'the native rerun viewer'} (live)", flush=True)
+        code = _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path, stream,
+                                 clock=clock, speed=speed, quiet=quiet, trace=trace, endpoint=endpoint, run=run,
+                                 deadline_ms=deadline_ms)
+        if web is not None:
+            linger(web)
+        return code
+    finally:
+        if web is not None:
+            web.stop()
+
+
+def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, out: str | None,
+                      rrd_path: Path | None, stream: str | None, **flight) -> int:
+    """The flight, then its report, summary, recording and trace."""
+    from app.display import point_latest, print_summary, save_trace
+
+    try:
+        report, arrays = _flight(scenario, scenario_path, folder, path, rrd=rrd_path, stream=stream, **flight)
     except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
         if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
@@ -238,24 +306,25 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
     return _exit_code(report)
 
 
-def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str, speed: float,
+def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str,
+            speed: float | None,
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
-            rrd: Path | None = None) -> tuple[dict | None, dict | None]:
+            rrd: Path | None = None, stream: str | None = None) -> tuple[dict | None, dict | None]:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked)."""
     from app.display import fly_distributed, fly_local
 
     if endpoint is None:
-        if speed != 1.0:
-            print("cooplift: note: --speed paces the distributed clock; --local realtime runs at 1x", file=sys.stderr)
-        report, mission = fly_local(scenario, realtime=clock == "realtime", quiet=quiet, trace=trace, rrd=rrd)
+        report, mission = fly_local(scenario, realtime=clock == "realtime", speed=speed, quiet=quiet, trace=trace,
+                                    rrd=rrd, stream=stream)
         return report, mission.host.trace.arrays() if trace else None
     from app.launcher import Launch
 
-    logs = (folder / "logs") if folder is not None else path.with_name(path.stem + "-logs")
+    logs = _logs(folder, path)
     trace_path = folder / "trace.npz" if trace else None
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
-                    deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, **({"run": run} if run else {}))
+                    deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
+                    **({"run": run} if run else {}))
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
         print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
@@ -267,6 +336,11 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
         with np.load(trace_path) as npz:
             arrays = {k: npz[k] for k in npz.files}
     return report, arrays
+
+
+def _logs(folder: Path | None, report_path: Path) -> Path:
+    """Where the processes of a run write their logs."""
+    return (folder / "logs") if folder is not None else report_path.with_name(report_path.stem + "-logs")
 
 
 def _exit_code(report: dict) -> int:
@@ -309,20 +383,18 @@ def _keep_report(report: dict, path: Path, folder: Path | None) -> Path:
 
 def _demo(args: argparse.Namespace) -> int:
     scenario = _load(DEFAULT_SCENARIO)
-    if args.viewer != "none":
-        return _bad("--viewer: the rerun viewer is not built yet; use --viewer none")
     print(summary(scenario))
     print("Flying in one process." if args.local else
           "Flying: a simhost, a planner and one agent process per drone over Zenoh on loopback.")
     return _fly(scenario, DEFAULT_SCENARIO, args.out, None, local=args.local, trace=True, listen=args.listen,
-                rrd_in_folder=True)
+                rrd_in_folder=True, viewer=ViewerChoice.of(args))
 
 
 def _run(args: argparse.Namespace) -> int:
     scenario = _load(args.scenario)  # validate before anything starts
     return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
                 speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
-                deadline_ms=args.deadline_ms, rrd=args.rrd)
+                deadline_ms=args.deadline_ms, rrd=args.rrd, viewer=ViewerChoice.of(args))
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -374,14 +446,41 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
+    import re
+
     from app.display import make_folder, output_problem
     from viewer.process import serve
+    from viewer.serve import ViewerError, linger, start_viewer, viewer_problem
 
-    rrd = Path(args.rrd)
-    problem = output_problem(rrd, "file") or make_folder(rrd.parent)
+    rrd = Path(args.rrd) if args.rrd else None
+    if rrd is None and args.viewer == "none" and not args.stream:
+        return _bad("view: nothing to do: give --rrd PATH, --viewer spawn|web or --stream URL")
+    if args.stream and args.viewer != "none":
+        return _bad("--stream and --viewer: choose one (--stream sends to a viewer already running)")
+    if args.stream and not re.fullmatch(r"rerun(\+https?)?://[^/\s]+:\d{1,5}/proxy", args.stream):
+        return _bad(f"--stream: {args.stream!r} is not a rerun viewer's URL (rerun+http://HOST:PORT/proxy)")
+    problem = rrd is not None and (output_problem(rrd, "file") or make_folder(rrd.parent))
     if problem:
         return _bad(f"--rrd: {problem}")
-    return serve(_zenoh(args), rrd)
+    problem = viewer_problem(args.viewer, args.web_port, args.grpc_port)
+    if problem:
+        return _bad(problem)
+    opts = _zenoh(args)
+    stream, web = args.stream, None
+    try:
+        if args.viewer != "none":
+            try:
+                stream, web = start_viewer(args.viewer, args.web_port, args.grpc_port, None)
+            except ViewerError as exc:
+                return _bad(str(exc))
+            print(f"viewer: {web.page_url if web else 'the native rerun viewer'}", flush=True)
+        code = serve(opts, rrd, stream)
+        if web is not None:
+            linger(web)
+        return code
+    finally:
+        if web is not None:
+            web.stop()
 
 
 def _goal(args: argparse.Namespace) -> int:

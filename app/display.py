@@ -89,19 +89,21 @@ def progress_display(scenario: Scenario, quiet: bool):
         progress.update(task, status="ended")
 
 
-def fly_local(scenario: Scenario, realtime: bool = False, quiet: bool = False,
-              trace: bool = False, rrd: Path | None = None):
+def fly_local(scenario: Scenario, realtime: bool = False, speed: float | None = None, quiet: bool = False,
+              trace: bool = False, rrd: Path | None = None, stream: str | None = None):
     """Fly the scenario in one process with a progress display; returns the report and the LocalMission (whose
     trace is kept when asked)."""
     from app.local import LocalMission
 
-    mission = LocalMission(scenario, trace=trace, rrd=None if rrd is None else str(rrd))
+    mission = LocalMission(scenario, trace=trace, rrd=None if rrd is None else str(rrd), stream=stream)
     wall0 = time.perf_counter()
     with progress_display(scenario, quiet) as update:
 
+        pace = speed or (1.0 if realtime else None)  # simulated seconds per wall second, or as fast as it goes
+
         def on_tick(m, t: float) -> None:
-            if realtime:  # pace the simulation on the wall clock
-                ahead = t - (time.perf_counter() - wall0)
+            if pace:  # pace the simulation on the wall clock
+                ahead = t / pace - (time.perf_counter() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
             if round(t / scenario.sim.control_dt) % 5 == 0:

@@ -54,12 +54,13 @@ class Launch:
     report_path: Path  # the simhost writes the report here
     logs: Path  # one log file per child
     clock: str = "lockstep"
-    speed: float = 1.0
+    speed: float | None = None  # simulated seconds per wall second (realtime: default 1; lockstep: at most)
     endpoint: str = DEFAULT_ENDPOINT
     run: str = field(default_factory=lambda: datetime.now().strftime("run-%Y%m%d-%H%M%S-") + str(os.getpid()))
     deadline_ms: float = 2000.0
     trace_path: Path | None = None
-    rrd_path: Path | None = None  # a `cooplift view` process records the run here
+    rrd_path: Path | None = None  # a `cooplift view` process records the run here,
+    stream_url: str | None = None  # and/or streams it to the rerun viewer listening here
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -78,8 +79,9 @@ class Launch:
 
     def start_sim(self) -> Child:
         args = ["sim", str(self.scenario_path), "--run", self.run, "--listen", self.endpoint, "--clock", self.clock,
-                "--speed", repr(self.speed), "--deadline-ms", repr(self.deadline_ms), "--report",
-                str(self.report_path), "--quiet"]
+                "--deadline-ms", repr(self.deadline_ms), "--report", str(self.report_path), "--quiet"]
+        if self.speed is not None:
+            args += ["--speed", repr(self.speed)]
         if self.trace_path is not None:
             args += ["--trace", str(self.trace_path)]
         return self._spawn("sim", *args)
@@ -88,7 +90,9 @@ class Launch:
         return self._spawn("planner", "planner", "--scenario", str(self.scenario_path), *self._zenoh_args())
 
     def start_view(self) -> Child:
-        return self._spawn("view", "view", "--rrd", str(self.rrd_path), *self._zenoh_args())
+        args = (["--rrd", str(self.rrd_path)] if self.rrd_path else []) + \
+               (["--stream", self.stream_url] if self.stream_url else [])
+        return self._spawn("view", "view", *args, *self._zenoh_args())
 
     def start_agent(self, drone_id: str, start=None) -> Child:
         args = ["agent", "--id", drone_id, *self._zenoh_args()]
@@ -167,7 +171,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
             if not _wait_for(progress, "sim", sim.proc, 60.0):
                 return None, _died("the simhost", sim)
             view = None
-            if launch.rrd_path is not None:  # recording from tick 0: up before the team, so before the clock
+            if launch.rrd_path is not None or launch.stream_url:  # from tick 0: up before the team and the clock
                 view = launch.start_view()
                 if not _wait_for(progress, "view", view.proc, 60.0):
                     return None, _died("the recorder (cooplift view)", view)

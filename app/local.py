@@ -20,10 +20,10 @@ class LocalMission:
 
     def __init__(self, scenario: Scenario, source: str = "<scenario>",
                  controller_factory: Callable[..., DroneController] = Controller, trace: bool = False,
-                 rrd: str | None = None) -> None:
+                 rrd: str | None = None, stream: str | None = None) -> None:
         """controller_factory(vehicle, gravity, control_dt, controller_config) builds each drone's controller;
         trace keeps per-tick time series in self.host.trace (see cooplift.recorder.Trace); rrd records the run
-        for the rerun viewer (viewer.log)."""
+        for the rerun viewer (viewer.log) and stream sends it live to a viewer (rerun+http://HOST:PORT/proxy)."""
         check_formations(scenario, source)
         self.s = scenario
         self.make_controller = controller_factory
@@ -31,10 +31,10 @@ class LocalMission:
         self.planner = PlannerNode(scenario)
         self.agents: dict[str, AgentNode] = {}
         self.log = None
-        if rrd is not None:
+        if rrd is not None or stream:
             from viewer.log import RunLog
 
-            self.log = RunLog.to_file(scenario, rrd)
+            self.log = RunLog.open(scenario, rrd=rrd, stream=stream)
         for d in scenario.drones:
             self._join(JoinRequest(id=d.id))
 

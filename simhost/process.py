@@ -30,7 +30,8 @@ TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to
 class SimOptions:
     zenoh: ZenohOptions
     clock: str = "lockstep"  # or "realtime"
-    speed: float = 1.0  # realtime: simulated seconds per wall second
+    speed: float | None = None  # simulated seconds per wall second: realtime paces at it (None: 1), lockstep goes
+    # no faster (None: as fast as the commands come)
     deadline_s: float = 2.0  # lockstep: a tick waits this long for the plan and every command, then steps anyway
     start_timeout_s: float = 120.0  # the planner and the initial team must be up within this
     join_timeout_s: float = 60.0  # lockstep: a scheduled joiner must ask within this
@@ -320,13 +321,22 @@ class SimProcess:
         self._progress()
         if realtime:  # pace the clock: until the next tick is due, only serve the inbox
             if not paced:
-                self.t0 = time.perf_counter() - (k + 1) * h.s.sim.control_dt / opts.speed
-            while h.outcome is None and (left := self._due(k + 1) - time.perf_counter()) > 0:
-                self._take(left)
+                self.t0 = time.perf_counter() - (k + 1) * h.s.sim.control_dt / self.speed
+            self._serve_until(self._due(k + 1))
+        elif opts.speed:  # lockstep, no faster than --speed: each tick lasts at least control_dt / speed
+            self._serve_until(tick_start + h.s.sim.control_dt / opts.speed)
+
+    def _serve_until(self, wall_s: float) -> None:
+        while self.host.outcome is None and (left := wall_s - time.perf_counter()) > 0:
+            self._take(left)
 
     def _due(self, k: int) -> float:
         """The wall-clock time tick k starts at (realtime)."""
-        return self.t0 + k * self.s.sim.control_dt / self.opts.speed
+        return self.t0 + k * self.s.sim.control_dt / self.speed
+
+    @property
+    def speed(self) -> float:
+        return self.opts.speed or 1.0
 
     def _timing(self, start: float, phys: float, end: float, cmds: dict) -> None:
         slowest = max((c.step_ms for c in cmds.values()), default=0.0)

@@ -72,6 +72,16 @@ class Launched:
                 return msg
         raise AssertionError("the run never reached the awaited state")
 
+    def latest(self, timeout_s: float = 60.0) -> Progress:
+        """The newest progress message: what has queued up so far, or the next one."""
+        last = self.wait_for(lambda p: True, timeout_s)
+        while True:
+            try:
+                msg, _ = wire.decode(Progress, self.progress.get_nowait())
+            except queue.Empty:
+                return last
+            last = msg or last
+
     def finish(self, timeout_s: float = 180.0) -> tuple[int, dict]:
         _, err = self.proc.communicate(timeout=timeout_s)
         self.close()
@@ -139,6 +149,39 @@ def test_hot_join_from_another_terminal_and_a_taken_id(launched):
     assert report["drones"]["d4"]["pid"] == joiner.pid
     four = next(s for s in report["load_share_segments"] if len(s["team"]) == 4)["shares"]
     assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
+
+
+def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_path):
+    """`cooplift view` joins a lockstep run (paced at 10x so there is time) mid-flight and is stopped (Ctrl-C)
+    before the end: its recording is valid and starts late, and the report still equals the --local run's."""
+    from tests.test_viewer import rows_per_entity, verify
+
+    run = launched(SCENARIOS / "paper-three.toml", "--speed", "10")  # lockstep, but slow enough to join
+    run.wait_for(lambda p: p.t_s >= 10.0)
+    rrd = tmp_path / "late.rrd"
+    alive: queue.SimpleQueue = queue.SimpleQueue()
+    watch = run.session.liveliness().declare_subscriber(run.keys.alive_views, lambda s: alive.put(str(s.key_expr)))
+    view = subprocess.Popen([sys.executable, "-m", "app.cli", "view", "--rrd", str(rrd), "--connect", run.endpoint,
+                             "--run", run.run], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        alive.get(timeout=60)  # it is recording
+        since = run.latest().t_s
+        run.wait_for(lambda p: p.t_s >= since + 15.0)
+        view.send_signal(signal.SIGINT)
+        _, err = view.communicate(timeout=30)
+        assert view.returncode == 130 and "wrote" in err, err
+        code, report = run.finish()
+    finally:
+        watch.undeclare()
+        if view.poll() is None:
+            view.kill()
+            view.wait()
+    assert code == 0, report["failure"]
+    assert_same_report(report, json.loads((ROOT / "tests" / "golden" / "paper-three.json").read_text()))
+    verify(rrd)
+    frames = rows_per_entity(rrd)["/world/drones/d1"]
+    assert 0 < frames < round(report["sim_time_s"] / 0.1) - 100  # it joined after 10 s and left before the end
 
 
 def _garbage(drone_id: str) -> list[tuple[str, bytes]]:
@@ -260,6 +303,10 @@ def test_a_busy_port_is_refused_before_anything_starts(tmp_path):
     (["goal", "1,1,nan"], "X,Y,Z"),
     (["sim", "nope.toml"], "nope.toml"),
     (["run", "x.toml", "--run", "BAD RUN"], "--run"),
+    (["view"], "nothing to do"),
+    (["view", "--stream", "http://h:1/x"], "--stream"),
+    (["view", "--rrd", str(ROOT / "pyproject.toml" / "x.rrd")], "--rrd"),
+    (["view", "--web-port", "70000", "--viewer", "web"], "--web-port"),
 ])
 def test_role_commands_refuse_bad_arguments_in_one_line(args, needle):
     r = cli(*args)

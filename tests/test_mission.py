@@ -117,7 +117,6 @@ def test_run_writes_the_report_where_asked(tmp_path):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["demo", "--viewer", "web"], "--viewer"),
     (["bridge"], "bridge"),
 ])
 def test_what_is_not_built_yet_is_refused_before_anything_starts(argv, needle, tmp_path, capsys, monkeypatch):

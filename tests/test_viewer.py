@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -51,8 +53,8 @@ def test_a_local_run_records_every_entity_once_a_tick(paper_rrd):
     report = json.loads((folder / "report.json").read_text())
     ticks = round(report["sim_time_s"] / 0.1) + 1  # every tick's start, and where it ended
     for i in ("d1", "d2", "d3", "d4"):
-        for entity in (f"/world/drones/{i}", f"/plots/{i}/force/x/estimate", f"/plots/{i}/force/x/rope",
-                       f"/plots/{i}/rotors/1", f"/plots/{i}/solve_ms", f"/plots/{i}/tension_n",
+        for entity in (f"/world/drones/{i}", f"/plots/force/{i}/x/estimate", f"/plots/force/{i}/x/rope",
+                       f"/plots/rotors/{i}/1", f"/plots/solve_ms/{i}", f"/plots/tension_n/{i}",
                        f"/world/trails/{i}", f"/world/drones/{i}/rotors"):
             assert rows[entity] > 0, entity
     assert rows["/world/drones/d1"] == ticks
@@ -67,3 +69,109 @@ def test_a_bad_rrd_path_is_refused_before_the_flight(tmp_path, capsys):
     assert main(["run", str(ROOT / "scenarios" / "paper.toml"), "--local", "--quiet", "--rrd",
                  str(tmp_path / "adir"), "--out", str(tmp_path / "o")]) == 2
     assert "--rrd" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_viewer_spawn_without_a_display_is_refused_before_anything_starts(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["run", str(ROOT / "scenarios" / "paper.toml"), "--local", "--quiet", "--viewer", "spawn",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--viewer spawn: no display here" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_taken_viewer_port_is_refused_before_anything_starts(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert main(["run", str(ROOT / "scenarios" / "paper.toml"), "--local", "--quiet", "--viewer", "web",
+                     "--web-port", str(port), "--out", str(tmp_path / "o")]) == 2
+    assert f"--web-port {port}: cannot listen" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def _other_addresses() -> list[str]:
+    """Addresses of this machine that are not 127.0.0.1: another loopback one (a socket bound to 127.0.0.1 does not
+    answer there, one bound to all interfaces does) and every interface's IPv4 address."""
+    ip = shutil.which("ip")
+    out = subprocess.run([ip, "-4", "-o", "addr"], capture_output=True, text=True).stdout if ip else ""
+    found = re.findall(r"inet (\d+\.\d+\.\d+\.\d+)/", out)
+    return ["127.0.0.2"] + [a for a in found if not a.startswith("127.")]
+
+
+def _answers(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        s.settimeout(1.0)
+        return s.connect_ex((host, port)) == 0
+
+
+BLOCKED_FETCH = re.compile(r"net::ERR_NAME_NOT_RESOLVED https?://(?!127\.0\.0\.1)|TypeError: Failed to fetch")
+
+
+@pytest.mark.timeout(300)
+def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_path):
+    """`cooplift run --viewer web` (distributed): the page and the gRPC proxy listen on 127.0.0.1 and nowhere else;
+    headless chromium loads the viewer with the run's data and no console error but the blocked internet fetches;
+    the screenshot is not a blank page; after the mission the viewer stays up until Ctrl-C, and then the run exits
+    with the mission's code, leaving no viewer behind."""
+    import json
+    import os
+    import queue
+    import signal
+    import threading
+
+    from tests.browser import CHROMIUM, Chromium, pixel_spread
+    from tests.helpers import free_port
+
+    if CHROMIUM is None:
+        pytest.skip("Debian's chromium is not installed here (apt-get install chromium; .ci/run installs it)")
+    web, grpc, zport = free_port(), free_port(), free_port()
+    report = tmp_path / "report.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "run", str(ROOT / "scenarios" / "paper-three.toml"), "--quiet",
+         "--viewer", "web", "--web-port", str(web), "--grpc-port", str(grpc), "--listen", f"tcp/127.0.0.1:{zport}",
+         "--run", f"web{os.getpid()}", "--report", str(report)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines: queue.SimpleQueue = queue.SimpleQueue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+
+    def line_with(text: str, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        while True:
+            line = lines.get(timeout=max(end - time.monotonic(), 0.01))
+            if text in line:
+                return line
+
+    browser = None
+    try:
+        url = re.search(r"(http://127\.0\.0\.1:\d+/\S+)", line_with("viewer: http", 60)).group(1)
+        for port in (web, grpc):
+            assert _answers("127.0.0.1", port)
+            for other in _other_addresses():
+                assert not _answers(other, port), f"the viewer answers on {other}:{port}"
+        browser = Chromium()
+        page = browser.open_viewer(url + "&renderer=webgl&persist=0")
+        (tmp_path / "viewer.png").write_bytes(page.screenshot_png)
+        assert page.ready, f"the viewer never held data ({page.seconds:.0f} s); errors: {page.errors[:3]}"
+        unexpected = [e for e in page.errors if not BLOCKED_FETCH.search(e)]
+        assert unexpected == [], unexpected
+        assert pixel_spread(page.screenshot_png) > 10.0, f"a blank page: {tmp_path / 'viewer.png'}"
+        line_with("keeps serving the run", 180)  # the mission is over; the viewer lingers
+        assert _answers("127.0.0.1", web)
+        os.kill(proc.pid, signal.SIGINT)
+        assert proc.wait(30) == 0
+        assert json.loads(report.read_text())["ok"]
+        assert not _answers("127.0.0.1", web) and not _answers("127.0.0.1", grpc)
+    finally:
+        if browser is not None:
+            browser.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    leftover = subprocess.run(["pgrep", "-f", f"--web-viewer-port {web}"], capture_output=True, text=True).stdout
+    assert leftover.strip() == "", "a viewer server outlived its run"

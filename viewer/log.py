@@ -10,11 +10,12 @@ Entities (world ENU, z up, metres):
     world/trails/<id>             where each drone has been (the last 60 s)
     world/refs                    every drone's reference now (labelled)
     world/plans                   every drone's MPC predicted path (labelled)
-    plots/<id>/force/{x,y,z}/{estimate,rope}   the observer's force estimate against the true rope force [N]
-    plots/<id>/rotors/{1..4}      rotor forces [N]
-    plots/<id>/solve_ms           QP solve time
-    plots/<id>/tension_n          rope tension
+    plots/force/<id>/{x,y,z}/{estimate,rope}   the observer's force estimate against the true rope force [N]
+    plots/rotors/<id>/{1..4}      rotor forces [N]
+    plots/solve_ms/<id>           QP solve time
+    plots/tension_n/<id>          rope tension
     plots/box/height_m            box height
+(grouped by quantity, then drone: a view's contents are a path prefix, which holds every drone, joiners too)
     events                        phase, waypoint, join, hook, leave, ... as text
 """
 
@@ -45,16 +46,27 @@ def tension_colour(tension_n: float, full_n: float) -> tuple[int, int, int]:
     return 255, int(220 * (1.0 - s)), 0
 
 
+def ground_patch(scenario: Scenario, margin_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """The ground shown under the mission: every waypoint and start, plus a margin (centre, half sizes; x, y)."""
+    points = [w[:2] for w in scenario.plan.waypoints] + [d.start[:2] for d in scenario.drones]
+    points += [e.join.start[:2] for e in scenario.events]
+    if scenario.payload is not None:
+        points.append(scenario.payload.start[:2])
+    xy = np.array(points, dtype=float)
+    lo, hi = xy.min(axis=0) - margin_m, xy.max(axis=0) + margin_m
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
+
+
 def blueprint() -> rrb.Blueprint:
     """The 3D view beside the plots."""
     return rrb.Blueprint(rrb.Horizontal(
         rrb.Spatial3DView(origin="/world", name="lift"),
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/plots", contents="/plots/*/force/**", name="force estimate vs rope"),
-            rrb.TimeSeriesView(origin="/plots", contents=["/plots/*/tension_n", "/plots/box/**"],
-                               name="rope tensions, box height"),
-            rrb.TimeSeriesView(origin="/plots", contents=["/plots/*/rotors/**", "/plots/*/solve_ms"],
-                               name="rotors, solve time"),
+            rrb.TimeSeriesView(origin="/plots/force", name="force estimate vs rope [N]"),
+            rrb.TimeSeriesView(origin="/plots", contents=["/plots/tension_n/**", "/plots/box/**"],
+                               name="rope tensions [N], box height [m]"),
+            rrb.TimeSeriesView(origin="/plots/rotors", name="rotor forces [N]"),
+            rrb.TimeSeriesView(origin="/plots/solve_ms", name="QP solve time [ms]"),
             rrb.TextLogView(origin="/events", name="events"),
         ),
         column_shares=[3, 2]))
@@ -73,17 +85,23 @@ class RunLog:
         n = max(len(scenario.drones), 1)
         self.share_n = (p.mass * scenario.sim.gravity / n) if p is not None else 0.0
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        centre, half = ground_patch(scenario)
         rec.log("world/waypoints", rr.Points3D(scenario.plan.waypoints, radii=0.03, colors=(60, 200, 60),
                                                labels=[str(k + 1) for k in range(len(scenario.plan.waypoints))]),
                 static=True)
         rec.log("world/box", rr.Boxes3D(half_sizes=[(0.05, 0.05, 0.05)], colors=(200, 140, 60)), static=True)
-        rec.log("world/ground", rr.Boxes3D(centers=[(0.0, 0.0, -0.005)], half_sizes=[(5.0, 5.0, 0.005)],
+        rec.log("world/ground", rr.Boxes3D(centers=[(*centre, -0.005)], half_sizes=[(*half, 0.005)],
                                            colors=(90, 90, 90, 60)), static=True)
 
     @classmethod
-    def to_file(cls, scenario: Scenario, path: str | Path, recording_id: str | None = None) -> RunLog:
+    def open(cls, scenario: Scenario, rrd: str | Path | None = None, stream: str | None = None,
+             recording_id: str | None = None) -> RunLog:
+        """Log to an .rrd file, to a viewer's gRPC proxy (stream: rerun+http://HOST:PORT/proxy), or both."""
         rec = rr.RecordingStream("cooplift", recording_id=recording_id)
-        rec.save(str(path), default_blueprint=blueprint())
+        sinks = ([rr.FileSink(str(rrd))] if rrd is not None else []) + ([rr.GrpcSink(stream)] if stream else [])
+        if not sinks:
+            raise ValueError("a RunLog needs an .rrd path or a viewer to stream to")
+        rec.set_sinks(*sinks, default_blueprint=blueprint())
         return cls(scenario, rec)
 
     def _body(self, drone_id: str, arm_m: float) -> None:
@@ -128,7 +146,7 @@ class RunLog:
                     ropes.append([pos, box])
                     rope_colours.append(tension_colour(tension, self.share_n))
                     rope_ids.append(i)
-                self._scalar(f"plots/{i}/tension_n", snap.t_s, tension)
+                self._scalar(f"plots/tension_n/{i}", snap.t_s, tension)
             cmd = commands.get(i)
             if cmd is None:
                 continue
@@ -136,11 +154,11 @@ class RunLog:
                 plans.append(cmd.plan_pos_m)
                 plan_ids.append(i)
             for axis, est, true in zip("xyz", cmd.force_estimate_n, rope, strict=True):
-                self._scalar(f"plots/{i}/force/{axis}/estimate", snap.t_s, est)
-                self._scalar(f"plots/{i}/force/{axis}/rope", snap.t_s, true)
+                self._scalar(f"plots/force/{i}/{axis}/estimate", snap.t_s, est)
+                self._scalar(f"plots/force/{i}/{axis}/rope", snap.t_s, true)
             for r, f in enumerate(cmd.rotor_forces_n, start=1):
-                self._scalar(f"plots/{i}/rotors/{r}", snap.t_s, f)
-            self._scalar(f"plots/{i}/solve_ms", snap.t_s, cmd.solve_ms)
+                self._scalar(f"plots/rotors/{i}/{r}", snap.t_s, f)
+            self._scalar(f"plots/solve_ms/{i}", snap.t_s, cmd.solve_ms)
         # one entity each for all ropes, references and plans: a call per tick, not per drone; labels name drones
         if box is not None:
             rec.log("world/ropes", rr.LineStrips3D(ropes, radii=0.004, colors=rope_colours, labels=rope_ids,

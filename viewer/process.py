@@ -20,14 +20,15 @@ def _log(msg: str) -> None:
     print(f"[view] {msg}", file=sys.stderr, flush=True)
 
 
-def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
-    """Record until the simhost goes away. Returns the exit code."""
+def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start_timeout_s: float = 30.0) -> int:
+    """Record to rrd and/or stream to the viewer at stream until the simhost goes away or Ctrl-C. Returns the exit
+    code."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     with open_session(opts) as z:
         run = find_sim(z, opts.run, start_timeout_s)
         keys = Keys(run)
         scenario = fetch_scenario(z, keys)
-        log = RunLog.to_file(scenario, rrd, recording_id=run)
+        log = RunLog.open(scenario, rrd=rrd, stream=stream, recording_id=run)
         gate = wire.Gate(_log)
         keep = [  # noqa: F841 (kept for the session's life)
             watch_sim(z, run, lambda: inbox.put(("gone", None, None))),
@@ -37,13 +38,13 @@ def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
                                  lambda s: inbox.put(("cmd", str(s.key_expr), s.payload.to_bytes()))),
             z.liveliness().declare_token(keys.alive_view(secrets.token_hex(4))),
         ]
-        _log(f"recording run {run!r} to {rrd}")
+        _log(f"recording run {run!r} to {' and '.join(str(w) for w in (rrd, stream) if w)}")
         current: Snapshot | None = None
         plans: dict[int, Plan] = {}
         commands: dict[int, dict[str, Command]] = {}
         try:
             while True:
-                kind, key, payload = inbox.get()
+                kind, key, payload = inbox.get()  # Ctrl-C here: the recording so far is closed and kept
                 if kind == "gone":
                     break
                 if kind == "plan":
@@ -68,5 +69,5 @@ def serve(opts: ZenohOptions, rrd: Path, start_timeout_s: float = 30.0) -> int:
             if current is not None:
                 log.tick(current, plans.get(current.tick), commands.get(current.tick, {}))
             log.close()
-            _log(f"wrote {rrd}")
+            _log(f"wrote {rrd}" if rrd else "stream closed")
     return 0

@@ -1,0 +1,201 @@
+"""The rerun viewer as a child process: the web viewer served on 127.0.0.1 only, or the native viewer on this
+machine's display. Both run rerun's own CLI (`python -m rerun_cli`, from the installed rerun-sdk) because rerun's
+Python API binds every interface and takes no bind address; a run's RunLog streams to the viewer's gRPC proxy.
+
+The web server is the run's child: in its own process group (the CLI is a wrapper around the viewer binary), dying
+with us, stopped by its group. The native viewer is the user's window: started detached, it outlives the run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+HOST = "127.0.0.1"
+WEB_PORT = 9090  # rerun's own defaults
+GRPC_PORT = 9876
+READY_TIMEOUT_S = 30.0
+
+
+class ViewerError(Exception):
+    """The viewer cannot start here: one line saying why."""
+
+
+def grpc_url(port: int, host: str = HOST) -> str:
+    """Where a logger streams to (rerun's message proxy)."""
+    return f"rerun+http://{host}:{port}/proxy"
+
+
+def display_problem() -> str | None:
+    """Why a native window cannot open here, or None."""
+    if sys.platform == "darwin" or os.name == "nt":
+        return None
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "no display here ($DISPLAY and $WAYLAND_DISPLAY are unset): use --viewer web, or open the recording " \
+           "later with `rerun FILE.rrd`"
+
+
+def port_problem(port: int, flag: str) -> str | None:
+    """Why the viewer cannot listen on 127.0.0.1:port, or None (checked before anything starts)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((HOST, port))
+        except OSError as exc:
+            return f"{flag} {port}: cannot listen on {HOST}:{port} ({exc.strerror or exc}); pick another port"
+    return None
+
+
+# Runs the viewer binary in place of a short Python that first asks the kernel to end it with its parent (Linux
+# PR_SET_PDEATHSIG), and exits at once if the parent is already gone: no viewer server outlives its run.
+_DIE_WITH_PARENT = ("import ctypes, os, signal, sys\n"
+                    "if sys.platform.startswith('linux'):\n"
+                    "    ctypes.CDLL(None).prctl(1, signal.SIGTERM)\n"
+                    "    if os.getppid() != int(sys.argv[1]): os._exit(1)\n"
+                    "os.execv(sys.argv[2], sys.argv[2:])\n")
+
+
+def rerun_binary() -> str:
+    """The viewer binary that rerun-sdk installs (rerun_cli's wrapper would put a Python in between)."""
+    import importlib.util
+
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    spec = importlib.util.find_spec("rerun_cli")
+    binary = Path(spec.origin).parent / "rerun" if spec and spec.origin else None
+    if binary is None or not binary.is_file():
+        raise ViewerError("the rerun viewer binary is missing: reinstall rerun-sdk (pip install 'rerun-sdk>=0.41')")
+    return str(binary)
+
+
+def _rerun(*args: str, tied: bool) -> list[str]:
+    """The command line of the viewer; tied: it dies with this process."""
+    if not tied:
+        return [rerun_binary(), *args]
+    return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), rerun_binary(), *args]
+
+
+def _accepts(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.5)
+        return s.connect_ex((HOST, port)) == 0
+
+
+def _wait_listening(proc: subprocess.Popen, ports: tuple[int, ...], log: Path | None, what: str) -> None:
+    """Until every port accepts a connection; the viewer dying or taking too long is a ViewerError."""
+    end = time.monotonic() + READY_TIMEOUT_S
+    while not all(_accepts(p) for p in ports):
+        if proc.poll() is not None:
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] if log and log.is_file() else []
+            raise ViewerError(f"{what} exited with {proc.returncode}" + (f": {tail[0]}" if tail else ""))
+        if time.monotonic() > end:
+            raise ViewerError(f"{what} did not listen on {HOST}:{ports} within {READY_TIMEOUT_S:.0f} s")
+        time.sleep(0.05)  # polling the socket: the condition waited on is the port answering
+
+
+@dataclass
+class WebViewer:
+    """`rerun --serve-web` on 127.0.0.1: the page on web_port, the gRPC proxy (which loggers stream to and which
+    keeps the data for viewers that come later) on grpc_port."""
+
+    web_port: int = WEB_PORT
+    grpc_port: int = GRPC_PORT
+    log: Path | None = None
+    proc: subprocess.Popen | None = None
+
+    @property
+    def stream_url(self) -> str:
+        return grpc_url(self.grpc_port)
+
+    @property
+    def page_url(self) -> str:
+        from urllib.parse import quote
+
+        return f"http://{HOST}:{self.web_port}/?url={quote(self.stream_url, safe='')}"
+
+    def start(self) -> WebViewer:
+        out = open(self.log, "wb") if self.log else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(
+                _rerun("--serve-web", "--bind", HOST, "--web-viewer-port", str(self.web_port),
+                       "--port", str(self.grpc_port), tied=True),
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        finally:
+            if self.log:
+                out.close()
+        try:
+            _wait_listening(self.proc, (self.web_port, self.grpc_port), self.log, "the rerun web viewer")
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Its whole process group: the CLI wrapper and the viewer binary it runs."""
+        if self.proc is None:
+            return
+        for sig, grace in ((signal.SIGTERM, 3.0), (signal.SIGKILL, None)):
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(grace)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        self.proc.wait()
+
+    def __enter__(self) -> WebViewer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def spawn_native(grpc_port: int = GRPC_PORT) -> str:
+    """Open the native viewer, listening on 127.0.0.1:grpc_port; returns the URL to stream to. The window is the
+    user's: it stays open after the run."""
+    problem = display_problem()
+    if problem:
+        raise ViewerError(f"--viewer spawn: {problem}")
+    proc = subprocess.Popen(_rerun("--bind", HOST, "--port", str(grpc_port), "--expect-data-soon", tied=False),
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    _wait_listening(proc, (grpc_port,), None, "the rerun viewer")
+    return grpc_url(grpc_port)
+
+
+def viewer_problem(kind: str, web_port: int, grpc_port: int) -> str | None:
+    """Why `--viewer kind` cannot run here, or None: checked before anything starts."""
+    if kind == "spawn":
+        problem = display_problem()
+        return f"--viewer spawn: {problem}" if problem else port_problem(grpc_port, "--grpc-port")
+    if kind == "web":
+        if web_port == grpc_port:
+            return f"--web-port and --grpc-port are both {web_port}: they must differ"
+        return port_problem(web_port, "--web-port") or port_problem(grpc_port, "--grpc-port")
+    return None
+
+
+def start_viewer(kind: str, web_port: int, grpc_port: int, log: Path | None) -> tuple[str, WebViewer | None]:
+    """Start `--viewer spawn|web`: (the URL to stream the run to, the web server to stop later or None)."""
+    if kind == "spawn":
+        return spawn_native(grpc_port), None
+    web = WebViewer(web_port, grpc_port, log).start()
+    return web.stream_url, web
+
+
+def linger(web: WebViewer) -> None:
+    """After the run: keep the web viewer up until Ctrl-C (or SIGTERM), so the recording can still be looked at."""
+    print(f"the web viewer keeps serving the run at {web.page_url}  (Ctrl-C stops it)", flush=True)
+    try:
+        web.proc.wait()
+    except KeyboardInterrupt:
+        pass
