@@ -3,6 +3,7 @@ in-process bus. Every message a role would publish is handed straight to the rol
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 
@@ -68,7 +69,9 @@ class LocalMission:
         report = host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
         if self.log is not None:  # the last snapshot too: where everything ended
             self.log.tick(host.snapshot(), None, {})
-            self.log.close()
+            problem = self.log.close()
+            if problem:
+                print(f"cooplift: warning: {problem}", file=sys.stderr)
         return report
 
     @property

@@ -175,3 +175,50 @@ def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_pat
             proc.wait()
     leftover = subprocess.run(["pgrep", "-f", f"--web-viewer-port {web}"], capture_output=True, text=True).stdout
     assert leftover.strip() == "", "a viewer server outlived its run"
+
+
+@pytest.mark.timeout(180)
+def test_viewer_spawn_opens_the_native_viewer_on_a_display(tmp_path):
+    """Under a virtual X display (Xvfb), `--viewer spawn` starts rerun's native viewer on 127.0.0.1 and streams the
+    run into it. Where the viewer can draw, its window stays open after the run (it is the user's); where the
+    graphics driver cannot carry it (Xvfb's software GL on some machines), the run still completes and says so."""
+    import os
+    import signal
+
+    from tests.helpers import free_port
+
+    xvfb = shutil.which("Xvfb")
+    if xvfb is None:
+        pytest.skip("Xvfb is not installed here, so there is no display to open a window on (apt-get install xvfb)")
+    display = f":{free_port() % 50000 + 1000}"
+    server = subprocess.Popen([xvfb, display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    grpc = free_port()
+    viewer_pids: list[int] = []
+    try:
+        socket_file = Path(f"/tmp/.X11-unix/X{display[1:]}")
+        end = time.monotonic() + 30
+        while not socket_file.exists():  # the display is up when its socket is
+            assert server.poll() is None and time.monotonic() < end, "Xvfb did not start"
+            time.sleep(0.05)
+        env = {**os.environ, "DISPLAY": display}
+        env.pop("WAYLAND_DISPLAY", None)
+        r = subprocess.run([sys.executable, "-m", "app.cli", "run", str(ROOT / "scenarios" / "paper-three.toml"),
+                            "--local", "--quiet", "--viewer", "spawn", "--grpc-port", str(grpc),
+                            "--report", str(tmp_path / "report.json")], capture_output=True, text=True, env=env,
+                           timeout=150)
+        viewer_pids = [int(p) for p in subprocess.run(["pgrep", "-f", f"--port {grpc} --expect-data-soon"],
+                                                      capture_output=True, text=True).stdout.split()]
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert f"viewer: the native rerun viewer on rerun+http://127.0.0.1:{grpc}/proxy" in r.stdout
+        if "the native viewer exited" in r.stderr:  # it could not draw here: said in one line, with its reason
+            warning = [ln for ln in r.stderr.splitlines() if "native viewer exited" in ln]
+            assert len(warning) == 1 and "viewer.log" in warning[0], r.stderr
+        else:
+            assert viewer_pids, "the native viewer is not running after the run"
+            assert _answers("127.0.0.1", grpc) and not any(_answers(a, grpc) for a in _other_addresses())
+    finally:
+        for pid in viewer_pids:
+            os.kill(pid, signal.SIGKILL)
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(10)

@@ -200,10 +200,17 @@ class RunLog:
         d = next((d for d in self.s.drones if d.id == drone_id), None)
         return (d.vehicle(self.s.vehicle) if d is not None else self.s.vehicle).arm
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 10.0) -> str | None:
+        """Send the rest and close; returns what went wrong (a viewer that is gone or too slow), or None. A run is
+        never held up by its viewer for longer than timeout_s."""
         self._send_series()
-        self.rec.flush()
+        problem = None
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except Exception as exc:  # rerun raises its own error types; a viewer that went away is not a failed run
+            problem = f"the viewer did not take the end of the run within {timeout_s:g} s ({exc})"
         self.rec.disconnect()
+        return problem
 
 
 def _describe(e) -> str:

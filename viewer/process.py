@@ -68,6 +68,8 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
         finally:
             if current is not None:
                 log.tick(current, plans.get(current.tick), commands.get(current.tick, {}))
-            log.close()
+            problem = log.close()
+            if problem:
+                _log(f"warning: {problem}")
             _log(f"wrote {rrd}" if rrd else "stream closed")
     return 0

@@ -159,17 +159,49 @@ class WebViewer:
         self.stop()
 
 
-def spawn_native(grpc_port: int = GRPC_PORT) -> str:
-    """Open the native viewer, listening on 127.0.0.1:grpc_port; returns the URL to stream to. The window is the
-    user's: it stays open after the run."""
-    problem = display_problem()
-    if problem:
-        raise ViewerError(f"--viewer spawn: {problem}")
-    proc = subprocess.Popen(_rerun("--bind", HOST, "--port", str(grpc_port), "--expect-data-soon", tied=False),
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    _wait_listening(proc, (grpc_port,), None, "the rerun viewer")
-    return grpc_url(grpc_port)
+@dataclass
+class NativeViewer:
+    """rerun's native viewer, listening on 127.0.0.1:grpc_port. The window is the user's: it stays open after the
+    run. Its output goes to log, which says why when it cannot draw (no usable GPU driver, say)."""
+
+    grpc_port: int = GRPC_PORT
+    log: Path | None = None
+    proc: subprocess.Popen | None = None
+
+    @property
+    def stream_url(self) -> str:
+        return grpc_url(self.grpc_port)
+
+    def start(self) -> NativeViewer:
+        problem = display_problem()
+        if problem:
+            raise ViewerError(f"--viewer spawn: {problem}")
+        out = open(self.log, "wb") if self.log else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(
+                _rerun("--bind", HOST, "--port", str(self.grpc_port), "--expect-data-soon", tied=False),
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        finally:
+            if self.log:
+                out.close()
+        _wait_listening(self.proc, (self.grpc_port,), self.log, "the rerun viewer")
+        return self
+
+    def exited(self) -> str | None:
+        """Why the viewer is gone (its exit and last error line), or None while it runs or after a clean exit."""
+        if self.proc is None or self.proc.poll() in (None, 0):
+            return None
+        lines = self.log.read_text(errors="replace").splitlines() if self.log and self.log.is_file() else []
+        errors = [ln for ln in lines if "ERROR" in ln or ln.startswith("Error")]
+        why = _plain(errors[-1] if errors else (lines[-1] if lines else ""))
+        return f"the native viewer exited with {self.proc.returncode}" + (f": {why}" if why else "")
+
+
+def _plain(line: str) -> str:
+    """A log line without its terminal colours."""
+    import re
+
+    return re.sub(r"\x1b\[[0-9;]*m", "", line).strip()
 
 
 def viewer_problem(kind: str, web_port: int, grpc_port: int) -> str | None:
@@ -184,18 +216,31 @@ def viewer_problem(kind: str, web_port: int, grpc_port: int) -> str | None:
     return None
 
 
-def start_viewer(kind: str, web_port: int, grpc_port: int, log: Path | None) -> tuple[str, WebViewer | None]:
-    """Start `--viewer spawn|web`: (the URL to stream the run to, the web server to stop later or None)."""
+def start_viewer(kind: str, web_port: int, grpc_port: int, log: Path | None) -> WebViewer | NativeViewer:
+    """Start `--viewer spawn|web`; the run streams to its stream_url."""
     if kind == "spawn":
-        return spawn_native(grpc_port), None
-    web = WebViewer(web_port, grpc_port, log).start()
-    return web.stream_url, web
+        return NativeViewer(grpc_port, log).start()
+    return WebViewer(web_port, grpc_port, log).start()
 
 
-def linger(web: WebViewer) -> None:
-    """After the run: keep the web viewer up until Ctrl-C (or SIGTERM), so the recording can still be looked at."""
-    print(f"the web viewer keeps serving the run at {web.page_url}  (Ctrl-C stops it)", flush=True)
+def after_run(viewer: WebViewer | NativeViewer) -> None:
+    """The web viewer keeps serving until Ctrl-C (or SIGTERM), so the run can still be looked at; of the native
+    viewer (the user's window) only say if it could not stay open."""
+    if isinstance(viewer, NativeViewer):
+        why = viewer.exited()
+        if why:
+            print(f"cooplift: warning: {why} (see {viewer.log}); the recording options still work", file=sys.stderr)
+        return
+    if viewer.proc.poll() is not None:
+        print(f"cooplift: warning: the web viewer exited with {viewer.proc.returncode} during the run (see "
+              f"{viewer.log})", file=sys.stderr)
+        return
+    print(f"the web viewer keeps serving the run at {viewer.page_url}  (Ctrl-C stops it)", flush=True)
     try:
-        web.proc.wait()
+        viewer.proc.wait()
     except KeyboardInterrupt:
         pass
+
+
+def describe(viewer: WebViewer | NativeViewer) -> str:
+    return viewer.page_url if isinstance(viewer, WebViewer) else f"the native rerun viewer on {viewer.stream_url}"
