@@ -62,10 +62,11 @@ def _vector(name: str, value, size: int) -> np.ndarray:
     return arr
 
 
-def weights(cfg: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(Q (12, 12), R (4, 4)) from the per-unit diagonal weights of the config."""
+def weights(cfg: ControllerConfig, vehicle: Vehicle, gravity: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Q (12, 12), R (4, 4)) from the per-unit diagonal weights of the config (R scaled to the vehicle's hover
+    force unless absolute)."""
     q = np.repeat([cfg.q_pos, cfg.q_vel, cfg.q_angle, cfg.q_rate], 3)
-    return np.diag(q), cfg.r_force * np.eye(N_INPUTS)
+    return np.diag(q), cfg.input_weight(vehicle, gravity) * np.eye(N_INPUTS)
 
 
 class Controller:
@@ -73,12 +74,12 @@ class Controller:
         cfg = cfg or ControllerConfig()
         self.cfg, self.vehicle, self.gravity, self.dt = cfg, vehicle, gravity, dt
         self.model = hover_model(vehicle, gravity, dt, cfg.discretization)
-        Q, R = weights(cfg)
+        Q, R = weights(cfg, vehicle, gravity)
         P = solve_discrete_are(self.model.A, self.model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
         self.problem = MPCProblem(self.model, Q, R, 0.5 * (P + P.T), cfg.horizon, vehicle.max_rotor_force,
                                   np.deg2rad(cfg.max_tilt_deg), np.deg2rad(cfg.max_rate_deg_s))
         self.backend = make_backend(cfg.backend, self.problem)
-        self.observer = DisturbanceObserver(self.model, cfg.observer_poles)
+        self.observer = DisturbanceObserver(self.model, cfg.poles(dt))
         self.target = SteadyStateTarget(self.model, R)
         self._gamma, self._free = free_response_map(self.problem)
         self._hover = hover_input(vehicle, gravity)

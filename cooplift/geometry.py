@@ -68,10 +68,18 @@ MIN_SEPARATION_M = 0.5  # neighbouring slots at least this far apart
 ROPE_ANGLE_DEG = 25.0  # the loaded ropes' angle from the vertical, widened only if the ring needs it
 
 
-def team_problem(n: int, payload: Payload, gravity: float) -> tuple[str, str] | None:
+def separation_m(s: Scenario) -> float:
+    """How far apart neighbouring slots must be for this scenario's drones: MIN_SEPARATION_M, or 1.5 rotor spans
+    of its largest vehicle (a 2.5 kg quad needs more room than a 27 g one)."""
+    spans = [s.vehicle.span_m] + [d.vehicle(s.vehicle).span_m for d in s.drones]
+    return max(MIN_SEPARATION_M, 1.5 * max(spans))
+
+
+def team_problem(n: int, payload: Payload, gravity: float,
+                 min_separation_m: float = 0.5) -> tuple[str, str] | None:  # default: MIN_SEPARATION_M
     """(field to blame, reason) if a team of n drones cannot carry this payload in formation; None if it can."""
     try:
-        f = formation(n, payload, gravity)
+        f = formation(n, payload, gravity, min_separation_m=min_separation_m)
     except ValueError as exc:
         return "payload.rope_length", str(exc)
     if n > 1 and f.radius_m >= payload.rope_length - SLACK_M:
@@ -86,19 +94,19 @@ def team_problem(n: int, payload: Payload, gravity: float) -> tuple[str, str] | 
     return None
 
 
-def virtual_payload(n: int, gravity: float) -> Payload:
+def virtual_payload(n: int, gravity: float, min_separation_m: float = 0.5) -> Payload:
     """Without a box a team flies the formation of a virtual one: the paper's box and ropes, the ropes lengthened
     when a ring of n drones needs it (there is no rope to be too short)."""
     p = Payload()
-    if n < 2 or team_problem(n, p, gravity) is None:
+    if n < 2 or team_problem(n, p, gravity, min_separation_m) is None:
         return p
-    radius = MIN_SEPARATION_M / (2 * np.sin(np.pi / n))
+    radius = min_separation_m / (2 * np.sin(np.pi / n))
     return Payload(rope_length=float(np.ceil((radius / np.sin(np.deg2rad(ROPE_ANGLE_DEG)) + 0.1) * 10) / 10))
 
 
 def carried(s: Scenario, n: int) -> Payload:
     """The payload whose formation a team of n flies in this scenario (the virtual one without a box)."""
-    return s.payload if s.payload is not None else virtual_payload(n, s.sim.gravity)
+    return s.payload if s.payload is not None else virtual_payload(n, s.sim.gravity, separation_m(s))
 
 
 def check_formations(s: Scenario, source: str) -> None:
@@ -106,6 +114,6 @@ def check_formations(s: Scenario, source: str) -> None:
     raise ScenarioError naming the field otherwise (so nothing starts)."""
     sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
     for n, field in sizes:
-        problem = team_problem(n, carried(s, n), s.sim.gravity)
+        problem = team_problem(n, carried(s, n), s.sim.gravity, separation_m(s))
         if problem:
             raise ScenarioError(f"{source}: {problem[0]}: {problem[1]} (team of {n}, {field})")

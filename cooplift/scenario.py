@@ -126,21 +126,45 @@ class ControllerConfig(_Config):
     # |roll|, |pitch| limit: the hover model is a small-angle one, and past 60 deg a drone counts as lost
     max_tilt_deg: Annotated[float, msgspec.Meta(gt=0, le=45.0)] = 15.0
     max_rate_deg_s: Annotated[float, msgspec.Meta(gt=0, le=720.0)] = 10.0  # |roll, pitch rate| limit (paper's 10)
-    q_pos: Weight = 4.0  # state weights (diagonal of Q, per unit of the state)
+    q_pos: Weight = 4.0  # state weights (diagonal of Q, per unit of the state: m, m/s, rad, rad/s)
     q_vel: Weight = 2.0
     q_angle: Weight = 1.0
     q_rate: Weight = 0.1
-    r_force: Weight = 100.0  # input weight (diagonal of R, per N^2)
-    observer_poles: tuple[Positive, ...] = tuple((93.0 + i) / 130.0 for i in range(15))  # discrete, inside unit disc
+    # input weight per (rotor force / hover rotor force)^2, Bryson-style: the same number gives the same closed loop
+    # in metres and seconds on a 27 g drone and on a 2.5 kg one (0.6 is the paper drone's old 100 per N^2)
+    r_hover: Weight = 0.6
+    r_force: Weight | None = None  # absolute input weight per N^2; replaces r_hover when given
+    # observer: the 15 poles (12 states + 3 forces) as time constants in seconds, spread evenly over this range, so
+    # they keep their meaning at any control_dt (the paper's per-tick poles were for 0.1 s)
+    observer_time_constants_s: tuple[Positive, Positive] = (0.1, 0.2)
+    observer_poles: tuple[Positive, ...] | None = None  # discrete poles per control tick; replace the time constants
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        lo, hi = self.observer_time_constants_s
+        if not lo < hi:
+            raise ValueError("observer_time_constants_s: needs [shortest, longest] with shortest < longest")
+        if self.observer_poles is None:
+            return
         if len(self.observer_poles) != 15:
             raise ValueError(f"observer_poles: needs 15 poles (12 states + 3 forces), got {len(self.observer_poles)}")
         if any(p >= 1.0 for p in self.observer_poles):
             raise ValueError("observer_poles: every pole must be inside the unit circle (< 1)")
         if len(set(self.observer_poles)) != len(self.observer_poles):
             raise ValueError("observer_poles: poles must be distinct")
+
+    def input_weight(self, vehicle: Vehicle, gravity: float) -> float:
+        """The absolute input weight per N^2."""
+        if self.r_force is not None:
+            return self.r_force
+        return self.r_hover / (vehicle.mass * gravity / 4.0) ** 2
+
+    def poles(self, control_dt: float) -> tuple[float, ...]:
+        """The observer's discrete poles at this control_dt."""
+        if self.observer_poles is not None:
+            return self.observer_poles
+        lo, hi = self.observer_time_constants_s
+        return tuple(math.exp(-control_dt / (lo + (hi - lo) * k / 14.0)) for k in range(15))
 
 
 RESERVED_IDS = ("box",)  # names the report and the trace use for other bodies

@@ -25,19 +25,19 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from cooplift.geometry import SLACK_M, Formation, formation, slack_offset, virtual_payload
+from cooplift.geometry import MIN_SEPARATION_M, SLACK_M, Formation, formation, slack_offset, virtual_payload
 from cooplift.scenario import Payload, Plan
 from cooplift.wire import Event, EventKind, Phase
 from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
-SETTLE_RADIUS_M = 0.03  # every drone this close to its reference ...
-SETTLE_BOX_SPEED_M_S = 0.03  # ... and the box this slow: the team is settled
-HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot
+SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference, and the box
+# slower than that fraction of the tolerance per second (the paper's 0.15 m: 3 cm, 3 cm/s)
+HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot (or the tolerance, if tighter)
 SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
 LANDED_Z_M = 0.02
-LANDING_RADIUS_M = 0.6  # drones land at least this far from the box
+LANDING_RADIUS_M = 0.6  # drones land at least this far from the box (or a slot spacing, if wider)
 HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
 HEIGHT_LIMIT_M = 0.3
 
@@ -66,8 +66,14 @@ class PlanStep:
 
 class Planner:
     def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
-                 drone_starts_m: dict[str, np.ndarray]) -> None:
+                 drone_starts_m: dict[str, np.ndarray], min_separation_m: float = MIN_SEPARATION_M) -> None:
+        """min_separation_m: neighbouring slots at least this far apart (geometry.separation_m: from the vehicles'
+        size)."""
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
+        self.separation_m = min_separation_m
+        self.settle_radius_m = SETTLE_FRACTION * plan.tolerance
+        self.hook_radius_m = min(HOOK_RADIUS_M, plan.tolerance)
+        self.landing_radius_m = max(LANDING_RADIUS_M, min_separation_m)
         self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
         self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]
         self.phase = Phase.GATHER
@@ -101,7 +107,8 @@ class Planner:
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
-        formation(len(self.ids) + 1, self._geometry(len(self.ids) + 1), self.gravity)  # raises before any change
+        formation(len(self.ids) + 1, self._geometry(len(self.ids) + 1), self.gravity,  # raises before any change
+                  min_separation_m=self.separation_m)
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
@@ -139,7 +146,7 @@ class Planner:
 
     def _geometry(self, n: int) -> Payload:
         """The payload whose formation n drones fly (without a box: a virtual one, sized for the ring)."""
-        return self.payload if self.payload is not None else virtual_payload(n, self.gravity)
+        return self.payload if self.payload is not None else virtual_payload(n, self.gravity, self.separation_m)
 
     @property
     def geometry_payload(self) -> Payload:
@@ -147,7 +154,8 @@ class Planner:
 
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
-        self.formation = formation(len(self.ids), self.geometry_payload, self.gravity)
+        self.formation = formation(len(self.ids), self.geometry_payload, self.gravity,
+                                   min_separation_m=self.separation_m)
         goals = self.formation.offsets()
         now = self._current_offsets()
         slot = assign(np.array([now[i] for i in self.ids]), goals)
@@ -241,7 +249,7 @@ class Planner:
             return False
         reach = self.geometry_payload.rope_length
         ready = [i for i in sorted(self.pending)
-                 if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < HOOK_RADIUS_M
+                 if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < self.hook_radius_m
                  and (self.payload is None or np.linalg.norm(obs.drone_pos_m[i] - box_obs) <= reach)]
         for i in ready:
             self.pending.discard(i)
@@ -253,8 +261,8 @@ class Planner:
         return bool(ready)
 
     def _settled(self, obs: Observation, box_speed: float) -> bool:
-        near = all(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < SETTLE_RADIUS_M for i in self.ids)
-        if not (near and box_speed < SETTLE_BOX_SPEED_M_S):
+        near = all(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < self.settle_radius_m for i in self.ids)
+        if not (near and box_speed < self.settle_radius_m):  # per second
             self._settled_since = None
             return False
         if self._settled_since is None:
@@ -301,7 +309,7 @@ class Planner:
         for i, off in self._current_offsets().items():
             r = float(np.linalg.norm(off[:2]))
             direction = off[:2] / r if r > 1e-6 else np.array([1.0, 0.0])  # a lone drone above: land beside it
-            radial = direction * max(r, LANDING_RADIUS_M)
+            radial = direction * max(r, self.landing_radius_m)
             targets[i] = np.array([radial[0], radial[1], -self.box.pos[2] - self._z_corr])
         self._move_to(targets)
 

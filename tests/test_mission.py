@@ -49,8 +49,8 @@ def test_paper_lift_with_hot_join(paper_report):
     four = _segment(r, ["d1", "d2", "d3", "d4"])["shares"]
     assert all(abs(v - 1 / 3) <= 0.05 for v in three.values())
     assert all(abs(v - 0.25) <= 0.05 for v in four.values())
-    for d in r["drones"].values():
-        assert d["disturbance_rmse_n"] <= 0.10 * d["mean_rope_tension_n"]
+    for d in r["drones"].values():  # the bar of issue 8 (the paper's poles gave 6-8 %)
+        assert d["disturbance_rmse_n"] <= 0.04 * d["mean_rope_tension_n"]
     kinds = [(e["kind"], e.get("id")) for e in r["events"]]
     assert ("join", "d4") in kinds and ("hooked", "d4") in kinds
     assert r["drones"]["d4"]["joined_at_s"] == 25.0 and r["drones"]["d4"]["hooked_at_s"] > 25.0
@@ -81,10 +81,10 @@ def test_drones_only_flies_the_same_path(three_report):
     assert r["ok"], r["failure"]
     assert r["waypoints_reached"] == 5 and r["box"]["virtual"]
     assert _no_nan(r)
-    # the paper's claim: the box does not significantly affect tracking (here: within 2 cm RMS of each other)
+    # the paper's claim, that the box does not significantly affect tracking, as a bar: at most 1.1x worse with it
     with_box = np.mean([d["tracking_rmse_m"] for d in three_report["drones"].values()])
     without = np.mean([d["tracking_rmse_m"] for d in r["drones"].values()])
-    assert abs(with_box - without) <= 0.02
+    assert with_box <= 1.1 * without, (with_box, without)
 
 
 def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):

@@ -1,0 +1,100 @@
+"""One controller and planner for every size of drone: the shipped vehicle classes (app/scenarios/classes) fly to
+completion with the default [controller], and the scale-free weights give the same closed loop on every vehicle."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+
+from agents.controller import Controller
+from app.local import run_local
+from cooplift.scenario import ControllerConfig, load_scenario, parse_scenario
+from simhost.world import World
+from tests.conftest import ROOT
+from tests.test_mission import assert_same_report
+
+CLASSES = ROOT / "scenarios" / "classes"
+NAMES = ("crazyflie", "racer250", "f450", "heavy")
+pytestmark = pytest.mark.timeout(300)
+
+
+def unloaded(path) -> str:
+    """The same scenario with a box of 2 % of the mass: the same team, formation and path, next to no load."""
+    text = path.read_text()
+    mass = float(re.search(r"\[payload\]\nmass = ([0-9.e-]+)", text).group(1))
+    return re.sub(r"(\[payload\]\nmass = )[0-9.e-]+", rf"\g<1>{mass * 0.02:.6g}", text)
+
+
+def mean_tracking(report: dict) -> float:
+    return float(np.mean([d["tracking_rmse_m"] for d in report["drones"].values()]))
+
+
+@pytest.fixture(scope="module", params=NAMES)
+def flown(request):
+    path = CLASSES / f"{request.param}.toml"
+    scenario = load_scenario(path)
+    return request.param, scenario, run_local(scenario), run_local(parse_scenario(unloaded(path), str(path)))
+
+
+def test_every_class_completes_within_tolerance_with_equal_shares(flown):
+    name, scenario, report, _ = flown
+    assert report["ok"], f"{name}: {report['failure']}"
+    assert report["waypoints_reached"] == len(scenario.plan.waypoints) and report["box"]["landed"]
+    assert max(report["box"]["waypoint_errors_m"]) <= scenario.plan.tolerance
+    for d in report["drones"].values():
+        assert abs(d["load_share"] - 1 / 3) <= 0.02, (name, d["load_share"])
+    assert report["solver_fallbacks"] == 0
+
+
+def test_every_class_flies_its_golden_report(flown):
+    """Deterministic: every figure as in tests/golden/classes (regenerate only on purpose, with the commit saying
+    why: `cooplift run scenarios/classes/NAME.toml --local --report tests/golden/classes/NAME.json`)."""
+    name, _, report, _ = flown
+    want = json.loads((ROOT / "tests" / "golden" / "classes" / f"{name}.json").read_text())
+    assert_same_report(json.loads(json.dumps(report)), want)
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 8): with the box every class tracks 1.4-2.1x worse than without "
+                                       "it; only the paper team meets the bar so far")
+def test_tracking_with_the_box_is_no_worse_than_1_2x_without(flown):
+    name, _, report, bare = flown
+    assert bare["ok"], bare["failure"]
+    assert mean_tracking(report) <= 1.2 * mean_tracking(bare), name
+
+
+def _settling_s(scenario_path, dt: float, cfg: ControllerConfig) -> float:
+    """Seconds until a drone hovering at 1 m stays within 1 cm of a reference 5 cm to the side."""
+    v = load_scenario(scenario_path).vehicle
+    world = World(dt, 0.001, 9.81)
+    world.add_drone("a", v, (0.0, 0.0, 1.0))
+    ctl, goal, inside = Controller(v, 9.81, dt, cfg), np.array([0.05, 0.0, 1.0]), None
+    for k in range(round(8.0 / dt)):
+        world.step(ctl.step(world.state("a"), goal, k * dt).rotor_forces_n[None, :])
+        near = np.linalg.norm(world.state("a")[:3] - goal) <= 0.01
+        inside = (inside if inside is not None else (k + 1) * dt) if near else None
+    assert inside is not None
+    return inside
+
+
+@pytest.mark.parametrize("dt", [0.02, 0.05, 0.1])
+def test_the_default_weights_give_every_vehicle_the_same_closed_loop(dt):
+    """From a 27 g Crazyflie to a 2.5 kg quad, the same [controller] settles a small step in the same time (within
+    10 %); with one absolute input weight (r_force = 100 per N^2, the paper's) the heavy quad is far lazier."""
+    paths = [ROOT / "scenarios" / "paper.toml"] + [CLASSES / f"{n}.toml" for n in NAMES]
+    times = [_settling_s(p, dt, ControllerConfig()) for p in paths]
+    assert max(times) <= 1.1 * min(times), times
+    absolute = ControllerConfig(r_force=100.0)
+    assert _settling_s(CLASSES / "heavy.toml", dt, absolute) >= 1.3 * _settling_s(paths[0], dt, absolute)
+
+
+def test_observer_time_constants_keep_their_meaning_at_any_control_dt():
+    cfg = ControllerConfig()
+    for dt in (0.02, 0.05, 0.1):
+        taus = sorted(-dt / math.log(p) for p in cfg.poles(dt))
+        np.testing.assert_allclose([taus[0], taus[-1]], cfg.observer_time_constants_s, rtol=1e-12)
+    explicit = ControllerConfig(observer_poles=tuple(0.5 + 0.01 * k for k in range(15)))
+    assert explicit.poles(0.02) == explicit.poles(0.1) == explicit.observer_poles
