@@ -35,6 +35,9 @@ class DroneLog:
     sq_dist: float = 0.0
     n_dist: int = 0
     tension_sum_n: float = 0.0
+    sq_ext: float = 0.0  # with wind: against rope + drag, what the observer is meant to see
+    wind_sum_n: float = 0.0  # |drag| and |rope + drag| summed over the judged ticks
+    ext_sum_n: float = 0.0
     share_sum: float = 0.0
     n_share: int = 0
 
@@ -118,6 +121,7 @@ class Recorder:
         airborne = pos[:, 2] > AIRBORNE_Z_M
         rope = np.array(after.rope_force_n).reshape(-1, 3)
         tension = np.linalg.norm(rope, axis=1)
+        drag = np.array(after.wind_force_n).reshape(-1, 3) if after.wind_force_n else None
         for i, r in refs.items():
             if i in self._last_refs:
                 self.max_ref_speed = max(self.max_ref_speed, float(np.linalg.norm(r - self._last_refs[i])) / dt)
@@ -135,9 +139,15 @@ class Recorder:
             else:  # no rope: the estimate should read zero from ESTIMATE_GRACE_S after the drone starts
                 start = (log.joined_at_s or 0.0) + ESTIMATE_GRACE_S
             if start is not None and t >= start and i in commands:
-                log.sq_dist += float(np.sum((np.array(commands[i].force_estimate_n) - rope[k]) ** 2))
+                estimate = np.array(commands[i].force_estimate_n)
+                log.sq_dist += float(np.sum((estimate - rope[k]) ** 2))
                 log.n_dist += 1
                 log.tension_sum_n += float(tension[k])
+                if drag is not None:
+                    external = rope[k] + drag[k]
+                    log.sq_ext += float(np.sum((estimate - external) ** 2))
+                    log.wind_sum_n += float(np.linalg.norm(drag[k]))
+                    log.ext_sum_n += float(np.linalg.norm(external))
         if airborne.any() and len(after.ids) > 1:
             d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
             either = airborne[:, None] | airborne[None, :]
@@ -174,6 +184,10 @@ class Recorder:
                 "joined_at_s": log.joined_at_s,
                 "hooked_at_s": log.hooked_at_s,
             }
+            if s.wind is not None:  # the observer sees rope and wind as one force: how much of it was wind
+                entry["disturbance_rmse_vs_rope_and_wind_n"] = _rms(log.sq_ext, log.n_dist)
+                entry["mean_wind_force_n"] = log.wind_sum_n / log.n_dist if log.n_dist else None
+                entry["wind_share_of_estimate"] = log.wind_sum_n / log.ext_sum_n if log.ext_sum_n > 0 else None
             if log.left_at_s is not None:
                 entry["left_at_s"] = log.left_at_s
             if pids is not None and i in pids:

@@ -21,6 +21,7 @@ NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Coord = Annotated[float, msgspec.Meta(ge=-1e4, le=1e4)]  # m, world ENU
 Vec3 = tuple[Coord, Coord, Coord]
 Mass = Annotated[float, msgspec.Meta(gt=0, le=1000.0)]  # kg
+DragArea = Annotated[float, msgspec.Meta(ge=0, le=100.0)]  # m^2, drag coefficient times frontal area
 Weight = Annotated[float, msgspec.Meta(ge=1e-6, le=1e6)]  # an MPC weight (dimensionless per unit of its quantity)
 DroneId = Annotated[str, msgspec.Meta(pattern=r"^[a-z0-9_-]{1,32}$")]
 LIFT_MARGIN = 1.2  # the team's total rotor thrust must be at least this times the weight it carries
@@ -89,6 +90,7 @@ class Vehicle(_Config):
     arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] = 0.033  # m: rotor offset along body x and y (paper's l)
     kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] = 0.01  # m: yaw moment per unit rotor thrust
     max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] = 0.15  # N per rotor
+    drag_area: DragArea | None = None  # m^2, Cd * A in the wind; None: (2 arm)^2, a frame of that size edgewise
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -99,6 +101,10 @@ class Vehicle(_Config):
                 raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a "
                                  f"quadrotor's is {lo:g}-{hi:g} x ({lo * ref:.3g}-{hi * ref:.3g} kg m^2 for this "
                                  f"mass and arm)")
+
+    @property
+    def cd_area_m2(self) -> float:
+        return self.drag_area if self.drag_area is not None else (2.0 * self.arm) ** 2
 
     @property
     def span_m(self) -> float:
@@ -112,6 +118,11 @@ class Payload(_Config):
     rope_length: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 1.0  # m, unstretched l0
     rope_stiffness: Annotated[float, msgspec.Meta(gt=0, le=1e7)] = 0.11  # N/m
     rope_damping: Annotated[float, msgspec.Meta(ge=0, le=1e5)] = 0.0222  # N s/m, along the rope
+    drag_area: DragArea | None = None  # m^2, Cd * A in the wind; None: a cube of 500 kg/m^3 (Cd 1.05)
+
+    @property
+    def cd_area_m2(self) -> float:
+        return self.drag_area if self.drag_area is not None else 1.05 * (self.mass / 500.0) ** (2.0 / 3.0)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -184,6 +195,7 @@ class DroneSpec(_Config):
     arm: Annotated[float, msgspec.Meta(gt=0, le=5.0)] | None = None
     kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] | None = None
     max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] | None = None
+    drag_area: DragArea | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -195,6 +207,21 @@ class DroneSpec(_Config):
         """This drone's vehicle: the scenario default with this entry's overrides."""
         overrides = {k: getattr(self, k) for k in Vehicle.__struct_fields__ if getattr(self, k) is not None}
         return msgspec.structs.replace(default, **overrides)
+
+
+class Wind(_Config):
+    """Wind on every drone and the box: a mean plus gusts, first-order filtered noise (a Gauss-Markov process, the
+    simplest Dryden-like model), seeded by sim.seed."""
+
+    velocity: Vec3 = (0.0, 0.0, 0.0)  # m/s, world ENU: the mean wind (where the air goes)
+    gust_std: Annotated[float, msgspec.Meta(ge=0, le=20.0)] = 0.0  # m/s, per horizontal axis (vertical: half)
+    gust_time_s: Annotated[float, msgspec.Meta(gt=0, le=600.0)] = 2.0  # s, how long a gust lasts (correlation)
+    air_density: Annotated[float, msgspec.Meta(gt=0, le=2.0)] = 1.225  # kg/m^3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if math.hypot(*self.velocity) > 30.0:
+            raise ValueError("velocity: over 30 m/s is a storm no multirotor flies in")
 
 
 class Plan(_Config):
@@ -238,6 +265,7 @@ class Scenario(_Config):
     payload: Payload | None = None
     controller: ControllerConfig = ControllerConfig()
     events: tuple[Event, ...] = ()
+    wind: Wind | None = None
 
     def __post_init__(self) -> None:
         if not self.drones:

@@ -169,12 +169,18 @@ class Snapshot(_Msg, frozen=True):
     events: tuple[Event, ...] = ()  # join and leave, applied before this tick
     deadline_misses: Count = 0  # so far in the run
     rejected_messages: Count = 0
+    wind_m_s: Vec3 | None = None  # the air's velocity over the last tick [m/s; world ENU]; None: no [wind]
+    wind_force_n: tuple[Vec3, ...] = ()  # the wind's drag on each drone over the last tick (mean) [N]; () if no wind
 
     def check(self) -> None:
         super().check()
         n = len(self.ids)
         if len(set(self.ids)) != n:
             raise ValueError("ids: duplicate drone ids")
+        if self.wind_force_n and len(self.wind_force_n) != n:
+            raise ValueError(f"wind_force_n: {len(self.wind_force_n)} rows for {n} drones")
+        _bounded("wind_force_n", _flat(self.wind_force_n))
+        _bounded("wind_m_s", self.wind_m_s or ())
         for name in ("states", "hooked", "failsafe", "rope_force_n"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"{name}: {len(getattr(self, name))} rows for {n} drones")

@@ -20,6 +20,7 @@ cruise resumes once the team has settled.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import msgspec
@@ -33,7 +34,7 @@ from planner.formation import Shaper, assign, smoothstep
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
 SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference, and the box
-# slower than that fraction of the tolerance per second (the paper's 0.15 m: 3 cm, 3 cm/s)
+# slower than that fraction of the tolerance per second, on average over settle_s (the paper's 0.15 m: 3 cm, 3 cm/s)
 HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot (or the tolerance, if tighter)
 SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
 LANDED_Z_M = 0.02
@@ -88,6 +89,7 @@ class Planner:
         self._off_to: dict[str, np.ndarray] = {}
         self._t0, self._duration, self._t = 0.0, 0.0, 0.0
         self._settled_since: float | None = None
+        self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box speed)
         self._z_corr = 0.0
         self._box_left_ground = payload is None
         self._released = False
@@ -261,13 +263,17 @@ class Planner:
         return bool(ready)
 
     def _settled(self, obs: Observation, box_speed: float) -> bool:
-        near = all(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < self.settle_radius_m for i in self.ids)
-        if not (near and box_speed < self.settle_radius_m):  # per second
-            self._settled_since = None
-            return False
-        if self._settled_since is None:
+        """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box slower
+        than that per second, on average (so gusts that shake the team for a moment do not reset the count)."""
+        err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
+        if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
-        return self._t - self._settled_since >= self.plan.settle_s
+            self._window.clear()
+        self._window.append((err, box_speed))
+        if self._t - self._settled_since < self.plan.settle_s:
+            return False
+        errors, speeds = zip(*self._window, strict=True)
+        return float(np.mean(errors)) < self.settle_radius_m and float(np.mean(speeds)) < self.settle_radius_m
 
     def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
         if not self._box_left_ground and box_obs[2] > 0.02:

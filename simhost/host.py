@@ -16,7 +16,7 @@ import numpy as np
 
 from cooplift.geometry import carried, separation_m, team_problem
 from cooplift.recorder import Recorder, Trace, tilt_deg
-from cooplift.scenario import START_GAP_M, Scenario
+from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Command,
@@ -36,6 +36,26 @@ LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission f
 MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails
 DIVERGED = (1e4, 1e3, 1e4)  # |position| [m], |velocity| [m/s], |body rate| [rad/s] beyond which the state diverged
 ENDED_PHASES = (Phase.SETDOWN, Phase.LANDING, Phase.DONE)
+
+
+class Gusts:
+    """The wind of a run, tick by tick: its mean plus first-order filtered Gaussian noise (a Gauss-Markov process
+    with correlation time gust_time_s; vertical gusts at half the horizontal spread), seeded: every run of a
+    scenario meets the same wind, local and distributed alike."""
+
+    def __init__(self, wind: Wind, dt: float, seed: int) -> None:
+        self.mean = np.asarray(wind.velocity, dtype=float)
+        self.a = float(np.exp(-dt / wind.gust_time_s))
+        self.std = wind.gust_std * np.array([1.0, 1.0, 0.5])
+        self.rng = np.random.default_rng([seed, 0x57494E44])  # its own stream: "WIND"
+        self.gust = self.std * self.rng.standard_normal(3)  # stationary from the start
+        self.last = self.mean.copy()
+
+    def next(self) -> np.ndarray:
+        """The wind over the coming tick [m/s; world ENU]."""
+        self.last = self.mean + self.gust
+        self.gust = self.a * self.gust + np.sqrt(1.0 - self.a**2) * self.std * self.rng.standard_normal(3)
+        return self.last
 
 
 class SimHost:
@@ -64,6 +84,8 @@ class SimHost:
         self._events: list[Event] = []  # join and leave of this tick
         self._snap: Snapshot | None = None  # this tick's, built on demand
         self._rope: dict[str, tuple] = {}  # each drone's rope force, mean over the last tick [N; world ENU]
+        self._drag: dict[str, tuple] = {}  # the wind's drag on each drone, mean over the last tick [N; world ENU]
+        self.wind = Gusts(scenario.wind, scenario.sim.control_dt, scenario.sim.seed) if scenario.wind else None
         self._plan: Plan | None = None
         self._held: dict[str, np.ndarray] = {}  # each drone's last rotor forces
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
@@ -169,7 +191,10 @@ class SimHost:
                 hooked=tuple(w.is_hooked(i) for i in w.ids), failsafe=tuple(i in self.failsafes for i in w.ids),
                 rope_force_n=tuple(self._rope.get(i, (0.0, 0.0, 0.0)) for i in w.ids),
                 box=tuple(w.box.tolist()) if w.payload is not None else None, events=tuple(self._events),
-                deadline_misses=self.deadline_misses, rejected_messages=self.rejected_messages)
+                deadline_misses=self.deadline_misses, rejected_messages=self.rejected_messages,
+                **({} if self.wind is None else dict(
+                    wind_m_s=tuple(self.wind.last.tolist()),
+                    wind_force_n=tuple(self._drag.get(i, (0.0, 0.0, 0.0)) for i in w.ids))))
         return self._snap
 
     def states(self) -> list[DroneState]:
@@ -208,8 +233,9 @@ class SimHost:
             else:
                 self.deadline_misses += 1
                 forces[k] = self._held.get(i, 0.0)
-        result = w.step(forces)
+        result = w.step(forces, wind_m_s=None if self.wind is None else self.wind.next())
         self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
+        self._drag = dict(zip(w.ids, map(tuple, result.drag_force_mean_n.tolist()), strict=True))
         self._events, self._snap = [], None
         failure = self._check() or self._failed_controller(commands)
         after = self.snapshot()

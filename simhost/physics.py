@@ -97,19 +97,33 @@ def _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, fx, fy, fz, g, out)
 
 
 @njit(cache=True)
+def _drag(v0, v1, v2, air, cd_area):
+    """Aerodynamic drag 0.5 rho CdA |w - v| (w - v) of a body moving at v in the wind air[0:3] [N; world ENU]."""
+    r0, r1, r2 = air[0] - v0, air[1] - v1, air[2] - v2
+    q = 0.5 * air[3] * cd_area * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    return q * r0, q * r1, q * r2
+
+
+@njit(cache=True)
 def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                       l0, k, c, g, d_out, b_out, rope_out):
-    """Derivative of every body; ground contact holds resting bodies. rope_out (N, 3) receives the rope forces."""
+                       l0, k, c, g, air, cd_area, d_out, b_out, rope_out, drag_out):
+    """Derivative of every body; ground contact holds resting bodies. rope_out (N, 3) receives the rope forces,
+    drag_out (N, 3) the wind's drag on each drone. air: wind velocity (3) [m/s], air density [kg/m^3], the box's
+    drag area [m^2]; cd_area (N,) the drones' drag areas [m^2]."""
     n = drones.shape[0]
     fb0, fb1, fb2 = 0.0, 0.0, 0.0
     if has_box:
         fb0, fb1, fb2 = rope_forces(drones, box, hooked, l0, k, c, rope_out)
+        d0, d1, d2 = _drag(box[3], box[4], box[5], air, air[4])
+        fb0, fb1, fb2 = fb0 + d0, fb1 + d1, fb2 + d2
     else:
         rope_out[:, :] = 0.0
     for i in range(n):
+        drag_out[i, 0], drag_out[i, 1], drag_out[i, 2] = _drag(drones[i, VEL0], drones[i, VEL0 + 1],
+                                                               drones[i, VEL0 + 2], air, cd_area[i])
         _drone_derivative(drones[i], rotor_n[i], mass[i], inertia[i], arm[i], kappa[i],
-                          rope_out[i, 0] + ext_n[i, 0], rope_out[i, 1] + ext_n[i, 1], rope_out[i, 2] + ext_n[i, 2],
-                          g, d_out[i])
+                          rope_out[i, 0] + ext_n[i, 0] + drag_out[i, 0], rope_out[i, 1] + ext_n[i, 1] + drag_out[i, 1],
+                          rope_out[i, 2] + ext_n[i, 2] + drag_out[i, 2], g, d_out[i])
         if drones[i, POS0 + 2] <= _GROUND_EPS_M and d_out[i, VEL0 + 2] <= 0.0 and drones[i, VEL0 + 2] <= 0.0:
             d_out[i, :] = 0.0  # resting on the ground: the normal force and friction hold the drone
     if has_box:
@@ -162,7 +176,7 @@ def _rk4_combine(x, h, k1, k2, k3, k4):
 
 @njit(cache=True)
 def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                l0, k, c, g, dt, substeps, rope_mean_out, rope_end_out):
+                l0, k, c, g, air, cd_area, dt, substeps, rope_mean_out, rope_end_out, drag_mean_out):
     """Advance every body in place by `substeps` RK4 substeps of dt [s].
 
     drones (N, 13), box (6,), rotor_n (N, 4) [N], ext_n (N, 3) [N; world ENU], per-drone params (N,) / (N, 3),
@@ -181,24 +195,27 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
     b4 = np.zeros(6)
     btmp = box.copy()
     rope = np.zeros((n, 3))
+    drag = np.zeros((n, 3))
     rope_mean_out[:, :] = 0.0
+    drag_mean_out[:, :] = 0.0
     h = dt
     for _ in range(substeps):
         _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, k1, b1, rope)
+                           l0, k, c, g, air, cd_area, k1, b1, rope, drag)
         rope_mean_out += rope
+        drag_mean_out += drag
         _axpy(drones, 0.5 * h, k1, tmp)
         _axpy(box, 0.5 * h, b1, btmp)
         _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, k2, b2, rope)
+                           l0, k, c, g, air, cd_area, k2, b2, rope, drag)
         _axpy(drones, 0.5 * h, k2, tmp)
         _axpy(box, 0.5 * h, b2, btmp)
         _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, k3, b3, rope)
+                           l0, k, c, g, air, cd_area, k3, b3, rope, drag)
         _axpy(drones, h, k3, tmp)
         _axpy(box, h, b3, btmp)
         _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, k4, b4, rope)
+                           l0, k, c, g, air, cd_area, k4, b4, rope, drag)
         _rk4_combine(drones, h, k1, k2, k3, k4)
         if has_box:
             _rk4_combine(box, h, b1, b2, b3, b4)
@@ -209,6 +226,7 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
                 drones[i, QUAT0 + j] /= norm
         _ground(drones, box, has_box, k1, b1)
     rope_mean_out /= substeps
+    drag_mean_out /= substeps
     if has_box:
         rope_forces(drones, box, hooked, l0, k, c, rope_end_out)
     else:

@@ -22,18 +22,20 @@ class TickResult:
     t_s: float  # simulation time at the end of the tick
     rope_force_mean_n: np.ndarray  # (N, 3) rope force on each drone averaged over the tick [N; world ENU]
     rope_force_n: np.ndarray  # (N, 3) rope force on each drone at the end of the tick [N; world ENU]
+    drag_force_mean_n: np.ndarray  # (N, 3) the wind's drag on each drone averaged over the tick [N; world ENU]
 
 
 class World:
     """Drones + optional box + ropes + ground, advanced by `step` one control tick at a time."""
 
     def __init__(self, control_dt: float, physics_dt: float, gravity: float = 9.81,
-                 payload: Payload | None = None) -> None:
+                 payload: Payload | None = None, air_density: float | None = None) -> None:
         self.control_dt = control_dt
         self.physics_dt = physics_dt
         self.substeps = round(control_dt / physics_dt)
         self.gravity = gravity
         self.payload = payload
+        self.air_density = air_density  # kg/m^3; None: no air, no drag (a scenario without [wind])
         self.t_s = 0.0
         self.tick = 0
         self.ids: list[str] = []
@@ -48,7 +50,8 @@ class World:
     @classmethod
     def from_scenario(cls, s: Scenario) -> World:
         """A world with the scenario's payload and initial drones on their start poses, all hooked."""
-        world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload)
+        world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload,
+                    s.wind.air_density if s.wind is not None else None)
         for d in s.drones:
             world.add_drone(d.id, d.vehicle(s.vehicle), d.start, hooked=s.payload is not None)
         return world
@@ -109,13 +112,16 @@ class World:
         self._arm = np.array([v.arm for v in vs], dtype=float)
         self._kappa = np.array([v.kappa for v in vs], dtype=float)
         self._fmax = np.array([v.max_rotor_force for v in vs], dtype=float)
+        self._cd_area = np.array([v.cd_area_m2 for v in vs], dtype=float)
         self._hook_mask = np.array([self._hooked[i] for i in self.ids], dtype=np.bool_)
         self.states = np.ascontiguousarray(self.states, dtype=float).reshape(-1, DRONE_DIM)
 
     # --- stepping -------------------------------------------------------------------------------------------
-    def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None) -> TickResult:
+    def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None,
+             wind_m_s=None) -> TickResult:
         """Advance one control tick. rotor_forces_n (N, 4) [N] in `ids` order, clipped to each drone's [0, max]
-        (actuator saturation); external_force_n (N, 3) [N; world ENU], constant over the tick."""
+        (actuator saturation); external_force_n (N, 3) [N; world ENU], constant over the tick; wind_m_s (3,)
+        [m/s; world ENU] the air's velocity over the tick (drag on every body from its velocity relative to it)."""
         n = len(self.ids)
         u = np.asarray(rotor_forces_n, dtype=float).reshape(n, 4)
         if not np.all(np.isfinite(u)):
@@ -126,13 +132,17 @@ class World:
         p = self.payload
         rope_mean = np.zeros((n, 3))
         rope_end = np.zeros((n, 3))
+        drag = np.zeros((n, 3))
+        wind = (0.0, 0.0, 0.0) if wind_m_s is None else tuple(float(w) for w in wind_m_s)
+        rho = self.air_density or 0.0
+        air = np.array([*wind, rho, p.cd_area_m2 if p else 0.0])
         step_system(self.states, self.box, np.ascontiguousarray(u), ext, self._mass, self._inertia, self._arm,
                     self._kappa, p is not None, p.mass if p else 1.0, self._hook_mask,
                     p.rope_length if p else 1.0, p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0,
-                    self.gravity, self.physics_dt, self.substeps, rope_mean, rope_end)
+                    self.gravity, air, self._cd_area, self.physics_dt, self.substeps, rope_mean, rope_end, drag)
         self.tick += 1
         self.t_s = self.tick * self.control_dt
-        return TickResult(self.t_s, rope_mean, rope_end)
+        return TickResult(self.t_s, rope_mean, rope_end, drag)
 
     # --- views ----------------------------------------------------------------------------------------------
     def state(self, drone_id: str) -> np.ndarray:
