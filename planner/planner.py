@@ -88,6 +88,7 @@ class Planner:
         self._off_from: dict[str, np.ndarray] = {}
         self._off_to: dict[str, np.ndarray] = {}
         self._t0, self._duration, self._t = 0.0, 0.0, 0.0
+        self._then: tuple[dict[str, np.ndarray], float] | None = None  # the move that follows this one
         self._settled_since: float | None = None
         self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box speed)
         self._z_corr = 0.0
@@ -175,8 +176,17 @@ class Planner:
         lift = np.array([0.0, 0.0, self._z_corr])
         return {i: self._refs[i] - self.box.pos - lift for i in self.ids}
 
+    def _take_up(self, loaded: dict[str, np.ndarray]) -> None:
+        """The ropes take the load over LOAD_S of tension, not of travel: first to where each rope is just taut
+        (quickly: nothing pulls yet), then to the loaded slots over LOAD_S. On a stiff rope the whole load comes in
+        its last centimetre of stretch, which a single move would cross in a fraction of a second."""
+        l0 = self.geometry_payload.rope_length
+        self._move_to({i: slack_offset(loaded[i], l0, 0.0) for i in self.ids})
+        self._then = ({i: loaded[i] for i in self.ids}, LOAD_S)
+
     def _move_to(self, targets: dict[str, np.ndarray], min_s: float = 1.0) -> None:
         """Synchronised straight-line moves of every drone's offset to its target (one smoothstep for all)."""
+        self._then = None
         self._off_from = self._current_offsets()
         self._off_to = {i: targets.get(i, self._off_from[i]) for i in self.ids}
         travel = max(np.linalg.norm(self._off_to[i] - self._off_from[i]) for i in self.ids)
@@ -193,18 +203,26 @@ class Planner:
 
     @property
     def moving(self) -> bool:
-        """A formation move is in progress."""
-        return self._t < self._t0 + self._duration
+        """A formation move is in progress (or one is queued after it)."""
+        return self._t < self._t0 + self._duration or self._then is not None
+
+    def _next_move(self) -> None:
+        """Start the queued move once the current one has ended."""
+        if self._then is not None and self._t >= self._t0 + self._duration:
+            targets, min_s = self._then
+            self._move_to(targets, min_s)
 
     # --- one tick -------------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> PlanStep:
         self._t = obs.t_s
+        self._next_move()
         self._events, self._queued = [msgspec.structs.replace(e, t=obs.t_s) for e in self._queued], []
         holding = bool(self.pending) or self.moving or self._await_settle
         if holding and self._hold_at is None:
             self._hold_at = self.box.stopping_point(self.dt)  # brake smoothly, along the way it was going
         elif not holding:
             self._hold_at = None
+        self.box.speed = self._box_speed()
         self.box.step(self._box_target(), self.dt)
         box_obs, box_speed = self._observed_box(obs)
         if self.phase == Phase.CRUISE and not holding and self.box.at_rest and self.payload is not None:
@@ -224,6 +242,29 @@ class Planner:
             refs[i], vels[i] = p.copy(), np.zeros(3)
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == Phase.DONE, not (self.pending or self.moving))
+
+    def _creep_m_s(self) -> float:
+        """How fast the box reference moves while the box is on the ground and the ropes bear on it: the stretch
+        that carries the box over LOAD_S, so the ropes take up (or give up) its weight gently however stiff they
+        are (a few millimetres of tracking error are most of a stiff rope's stretch)."""
+        p = self.geometry_payload
+        return min(self.plan.speed, (self.formation.tension_n / p.rope_stiffness + 0.02) / LOAD_S)
+
+    def _box_speed(self) -> float:
+        if self.payload is None:
+            return self.plan.speed
+        if self.phase == Phase.LIFTOFF and not self._box_left_ground:
+            return self._creep_m_s()
+        braking_m = self.plan.speed**2 / (2.0 * ACCEL_M_S2)  # slowed to a creep by the time the band is reached
+        if self.phase == Phase.SETDOWN and self.box.pos[2] <= self._ground_band_m() + braking_m:
+            return self._creep_m_s()
+        return self.plan.speed
+
+    def _ground_band_m(self) -> float:
+        """Below this box-reference height a setdown creeps: the box may touch within the ropes' stretch (and the
+        drones' tracking error) of the ground."""
+        p = self.geometry_payload
+        return 2.0 * self.formation.tension_n / p.rope_stiffness + 0.02
 
     def _box_target(self) -> np.ndarray:
         if self._hold_at is not None:
@@ -282,7 +323,7 @@ class Planner:
         if self.phase == Phase.GATHER:
             if settled:
                 self._set_phase(Phase.LIFTOFF)
-                self._move_to(self._slot, min_s=LOAD_S)  # the ropes take the load
+                self._take_up(self._slot)
         elif self.phase in (Phase.LIFTOFF, Phase.CRUISE):
             target = self.waypoints[self.wp]
             error = float(np.linalg.norm(box_obs - target))

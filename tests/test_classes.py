@@ -58,7 +58,7 @@ def test_every_class_flies_its_golden_report(flown):
     assert_same_report(json.loads(json.dumps(report)), want)
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 8): with the box every class tracks 1.4-2.1x worse than without "
+@pytest.mark.xfail(strict=True, reason="open (issue 8): with the box every class tracks 1.4-1.6x worse than without "
                                        "it; only the paper team meets the bar so far")
 def test_tracking_with_the_box_is_no_worse_than_1_2x_without(flown):
     name, _, report, bare = flown
