@@ -247,7 +247,7 @@ class OsqpBackend:
         self._setup_args = (P, np.zeros(nz), Acon, self.l, self.u)
         # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible
         self._setup_kw = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True, verbose=False,
-                              warm_starting=True, adaptive_rho_interval=50, rho=0.1)
+                              warm_starting=True, adaptive_rho_interval=100, rho=0.1)
         self.solver.setup(*self._setup_args, **self._setup_kw)
         self._last_x: np.ndarray | None = None
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -20,38 +21,50 @@ from agents.model import LinearModel
 from cooplift.state import L_ANG, LIN_DIM, N_DIST, PITCH, ROLL
 from cooplift.state import quat_to_rotation as _rot
 
-AUG_DIM = LIN_DIM + N_DIST
+AUG_DIM = LIN_DIM + N_DIST  # the constant-force model; the ramp model adds the force's rate (3 more states)
 
 
-def augmented(model: LinearModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(Aa (15, 15), Ba (15, 4), ba (15,), Bda (15, 3)) of the disturbance-augmented model."""
-    Aa = np.eye(AUG_DIM)
+def augmented(model: LinearModel, ramp: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(Aa, Ba, ba, Bda) of the disturbance-augmented model: [x; d] (15) or, ramp, [x; d; d_rate] (18) with
+    d+ = d + dt d_rate, so a load that ramps is followed without lag."""
+    n = AUG_DIM + (N_DIST if ramp else 0)
+    Aa = np.eye(n)
     Aa[:LIN_DIM, :LIN_DIM] = model.A
-    Aa[:LIN_DIM, LIN_DIM:] = model.Bd
-    Ba = np.vstack([model.B, np.zeros((N_DIST, model.B.shape[1]))])
-    ba = np.r_[model.b, np.zeros(N_DIST)]
-    Bda = np.vstack([model.Bd, np.zeros((N_DIST, N_DIST))])
+    Aa[:LIN_DIM, LIN_DIM:AUG_DIM] = model.Bd
+    if ramp:
+        Aa[LIN_DIM:AUG_DIM, AUG_DIM:] = model.dt * np.eye(N_DIST)
+        # the rate acts on x within the tick too: half a tick of it, as the force grows over the tick
+        Aa[:LIN_DIM, AUG_DIM:] = 0.5 * model.dt * model.Bd
+    Ba = np.vstack([model.B, np.zeros((n - LIN_DIM, model.B.shape[1]))])
+    ba = np.r_[model.b, np.zeros(n - LIN_DIM)]
+    Bda = np.vstack([model.Bd, np.zeros((n - LIN_DIM, N_DIST))])
     return Aa, Ba, ba, Bda
 
 
 def observer_gain(model: LinearModel, poles) -> np.ndarray:
-    """(15, 12) gain L with eig(Aa - L C) = poles (scipy place_poles on the dual system).
+    """(15 or 18, 12) gain L with eig(Aa - L C) = poles (scipy place_poles on the dual system); 18 poles: the ramp
+    model.
 
     The gain is cached on disk by its inputs: scipy.signal costs an agent process ~50 MB, so the simhost computes
     the gains of its scenario's vehicles once at start and agents on the same machine only load them."""
-    Aa, _, _, _ = augmented(model)
-    C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, N_DIST))])
     poles = np.asarray(poles, dtype=float)
+    Aa, _, _, _ = augmented(model, ramp=len(poles) > AUG_DIM)
+    C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, len(Aa) - LIN_DIM))])
     path = _cache_dir() / f"observer-{hashlib.sha256(Aa.tobytes() + poles.tobytes()).hexdigest()[:32]}.npy"
     try:
         gain = np.load(path)
-        if gain.shape == (AUG_DIM, LIN_DIM) and np.all(np.isfinite(gain)):
+        if gain.shape == (len(Aa), LIN_DIM) and np.all(np.isfinite(gain)):
             return gain
     except (OSError, ValueError):
         pass
     from scipy.signal import place_poles  # only on a cache miss
 
-    gain = place_poles(Aa.T, C.T, poles).gain_matrix.T
+    with warnings.catch_warnings():  # its robustness refinement may stop early; the placement is checked below
+        warnings.simplefilter("ignore", UserWarning)
+        gain = place_poles(Aa.T, C.T, poles).gain_matrix.T
+    placed = np.sort_complex(np.linalg.eigvals(Aa - gain @ C))
+    if not np.allclose(placed, np.sort_complex(poles.astype(complex)), atol=1e-6):
+        raise ValueError(f"observer poles could not be placed at {poles.tolist()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
@@ -78,18 +91,18 @@ class DisturbanceObserver:
     """State and disturbance-force estimate of one drone, updated once per control tick."""
 
     def __init__(self, model: LinearModel, poles) -> None:
-        self.Aa, self.Ba, self.ba, self.Bda = augmented(model)
+        self.Aa, self.Ba, self.ba, self.Bda = augmented(model, ramp=len(poles) > AUG_DIM)
         self.L = observer_gain(model, poles)
         self.z: np.ndarray | None = None  # (15,) current estimate [x_hat; d_hat]
 
     @property
     def force_n(self) -> np.ndarray:
         """(3,) disturbance-force estimate [N; world ENU]."""
-        return np.zeros(N_DIST) if self.z is None else self.z[LIN_DIM:].copy()
+        return np.zeros(N_DIST) if self.z is None else self.z[LIN_DIM:AUG_DIM].copy()
 
     def reset(self, x_lin: np.ndarray) -> None:
         """Start at the measured state with zero force (the paper's initial estimate)."""
-        self.z = np.r_[x_lin, np.zeros(N_DIST)]
+        self.z = np.r_[x_lin, np.zeros(len(self.Aa) - LIN_DIM)]
 
     def update(self, x_lin: np.ndarray, u_n: np.ndarray, residual_n: np.ndarray) -> None:
         """Predict the next tick from this tick's measurement x_lin (12,), applied input u_n (4,) and known

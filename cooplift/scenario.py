@@ -147,8 +147,11 @@ class ControllerConfig(_Config):
     r_force: Weight | None = None  # absolute input weight per N^2; replaces r_hover when given
     # observer: the 15 poles (12 states + 3 forces) as time constants in seconds, spread evenly over this range, so
     # they keep their meaning at any control_dt (the paper's per-tick poles were for 0.1 s)
-    observer_time_constants_s: tuple[Positive, Positive] = (0.1, 0.2)
+    observer_time_constants_s: tuple[Positive, Positive] = (0.1, 0.5)
     observer_poles: tuple[Positive, ...] | None = None  # discrete poles per control tick; replace the time constants
+    # the observer's model of the external force: "ramp" (the force and its rate: a load taken up over seconds is
+    # followed without lag) or "constant" (the paper's)
+    disturbance_model: Annotated[str, msgspec.Meta(pattern=r"^(constant|ramp)$")] = "ramp"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -157,8 +160,10 @@ class ControllerConfig(_Config):
             raise ValueError("observer_time_constants_s: needs [shortest, longest] with shortest < longest")
         if self.observer_poles is None:
             return
-        if len(self.observer_poles) != 15:
-            raise ValueError(f"observer_poles: needs 15 poles (12 states + 3 forces), got {len(self.observer_poles)}")
+        need = 18 if self.disturbance_model == "ramp" else 15
+        if len(self.observer_poles) != need:
+            raise ValueError(f"observer_poles: needs {need} poles (12 states + 3 forces"
+                             f"{' + 3 rates' if need == 18 else ''}), got {len(self.observer_poles)}")
         if any(p >= 1.0 for p in self.observer_poles):
             raise ValueError("observer_poles: every pole must be inside the unit circle (< 1)")
         if len(set(self.observer_poles)) != len(self.observer_poles):
@@ -175,7 +180,8 @@ class ControllerConfig(_Config):
         if self.observer_poles is not None:
             return self.observer_poles
         lo, hi = self.observer_time_constants_s
-        return tuple(math.exp(-control_dt / (lo + (hi - lo) * k / 14.0)) for k in range(15))
+        n = 18 if self.disturbance_model == "ramp" else 15
+        return tuple(math.exp(-control_dt / (lo + (hi - lo) * k / (n - 1))) for k in range(n))
 
 
 RESERVED_IDS = ("box",)  # names the report and the trace use for other bodies

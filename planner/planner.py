@@ -33,8 +33,9 @@ from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
-SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference, and the box
-# slower than that fraction of the tolerance per second, on average over settle_s (the paper's 0.15 m: 3 cm, 3 cm/s)
+SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference ...
+BOX_SETTLE_FRACTION = 0.5  # ... and the box slower than this fraction of the tolerance per second, on average over
+# settle_s (the paper's 0.15 m: 3 cm and 7.5 cm/s; a light box swings that much in gusts while on station)
 HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot (or the tolerance, if tighter)
 SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
 LANDED_Z_M = 0.02
@@ -305,7 +306,8 @@ class Planner:
 
     def _settled(self, obs: Observation, box_speed: float) -> bool:
         """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box slower
-        than that per second, on average (so gusts that shake the team for a moment do not reset the count)."""
+        than BOX_SETTLE_FRACTION of the tolerance per second, on average (so gusts that shake the team for a moment
+        do not reset the count)."""
         err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
@@ -314,7 +316,8 @@ class Planner:
         if self._t - self._settled_since < self.plan.settle_s:
             return False
         errors, speeds = zip(*self._window, strict=True)
-        return float(np.mean(errors)) < self.settle_radius_m and float(np.mean(speeds)) < self.settle_radius_m
+        return (float(np.mean(errors)) < self.settle_radius_m
+                and float(np.mean(speeds)) < BOX_SETTLE_FRACTION * self.plan.tolerance)
 
     def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
         if not self._box_left_ground and box_obs[2] > 0.02:

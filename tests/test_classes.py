@@ -58,9 +58,8 @@ def test_every_class_flies_its_golden_report(flown):
     assert_same_report(json.loads(json.dumps(report)), want)
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 8): with the box every class tracks 1.4-1.6x worse than without "
-                                       "it; only the paper team meets the bar so far")
 def test_tracking_with_the_box_is_no_worse_than_1_2x_without(flown):
+    """The box's pull, taken up and given back over seconds, is a ramp the observer's ramp model follows."""
     name, _, report, bare = flown
     assert bare["ok"], bare["failure"]
     assert mean_tracking(report) <= 1.2 * mean_tracking(bare), name
@@ -96,5 +95,5 @@ def test_observer_time_constants_keep_their_meaning_at_any_control_dt():
     for dt in (0.02, 0.05, 0.1):
         taus = sorted(-dt / math.log(p) for p in cfg.poles(dt))
         np.testing.assert_allclose([taus[0], taus[-1]], cfg.observer_time_constants_s, rtol=1e-12)
-    explicit = ControllerConfig(observer_poles=tuple(0.5 + 0.01 * k for k in range(15)))
+    explicit = ControllerConfig(observer_poles=tuple(0.5 + 0.01 * k for k in range(18)))
     assert explicit.poles(0.02) == explicit.poles(0.1) == explicit.observer_poles

@@ -13,6 +13,7 @@ from agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig
 from cooplift.state import LIN_DIM, PITCH, PITCH_RATE, RATE, ROLL, ROLL_RATE, VEL, drone_at_rest, from_linear
 from simhost.physics import drone_derivative
+from simhost.world import World
 from tests.helpers import DT, G, V, fly
 
 cvxpy_mpc = pytest.importorskip("benchmarks.cvxpy_mpc")
@@ -64,6 +65,31 @@ def test_observer_poles_are_the_requested_ones():
     eig = np.linalg.eigvals(Aa - observer_gain(model, poles) @ C)
     np.testing.assert_allclose(np.sort(eig.real), poles, atol=1e-8)
     assert np.abs(eig.imag).max() < 1e-8
+    ramp = ControllerConfig(disturbance_model="ramp").poles(DT)  # 18: the force's rate as 3 more states
+    Aa, _, _, _ = augmented(model, ramp=True)
+    C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, 6))])
+    eig = np.linalg.eigvals(Aa - observer_gain(model, ramp) @ C)
+    np.testing.assert_allclose(np.sort(eig.real), np.sort(ramp), atol=1e-6)
+
+
+def test_the_ramp_model_follows_a_ramping_load_that_the_constant_model_lags():
+    """A sideways pull growing at 2 % of the weight per second (a rope taking up its load): after the transient
+    the ramp model's estimate has no lag (but the half tick over which the force grows); the constant model's trails
+    by the ramp rate times its time constants."""
+    rate = 0.02 * V.mass * G
+    lags = {}
+    for model in ("ramp", "constant"):
+        cfg = ControllerConfig(disturbance_model=model)
+        world = World(DT, 0.001, G)
+        world.add_drone("a", V, (0.0, 0.0, 1.0))
+        ctl = Controller(V, G, DT, cfg)
+        for k in range(100):
+            force = np.array([rate * k * DT, 0.0, 0.0])
+            out = ctl.step(world.state("a"), (0.0, 0.0, 1.0), k * DT)
+            world.step(out.rotor_forces_n[None, :], force[None, :])
+        lags[model] = rate * 99 * DT - out.force_estimate_n[0]
+    assert abs(lags["ramp"]) <= 0.6 * rate * DT, lags  # within half a tick (the force grows over the tick)
+    assert lags["constant"] >= 0.5 * rate, lags  # half a second or more behind
 
 
 @pytest.mark.parametrize("force_n", [(0.2 * V.mass * G, 0, 0),
