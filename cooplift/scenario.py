@@ -236,6 +236,10 @@ class Plan(_Config):
     land: bool = True  # lower the box under the last waypoint, then land the drones
     speed: Annotated[float, msgspec.Meta(gt=0, le=10.0)] = 0.3  # m/s: how fast the references move
     settle_s: Annotated[float, msgspec.Meta(ge=0, le=600.0)] = 1.0  # s settled at a waypoint before advancing
+    # m: settled means every drone this close to its reference on average (None: 20 % of the tolerance)
+    settle_radius: Annotated[float, msgspec.Meta(gt=0, le=10.0)] | None = None
+    # m: a joiner hooks its rope when this close to its slot (None: 0.1 m, or the tolerance if tighter)
+    hook_radius: Annotated[float, msgspec.Meta(gt=0, le=10.0)] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -73,8 +73,8 @@ class Planner:
         size)."""
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
         self.separation_m = min_separation_m
-        self.settle_radius_m = SETTLE_FRACTION * plan.tolerance
-        self.hook_radius_m = min(HOOK_RADIUS_M, plan.tolerance)
+        self.settle_radius_m = plan.settle_radius or SETTLE_FRACTION * plan.tolerance
+        self.hook_radius_m = plan.hook_radius or min(HOOK_RADIUS_M, plan.tolerance)
         self.landing_radius_m = max(LANDING_RADIUS_M, min_separation_m)
         self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)
         self.waypoints = [np.asarray(w, dtype=float) for w in plan.waypoints]

@@ -78,3 +78,35 @@ def test_bad_wind_is_refused_naming_the_field(wind, needle):
     text = (SCENARIOS / "paper.toml").read_text().replace("[plan]", f"[wind]\n{wind}\n\n[plan]")
     with pytest.raises(ScenarioError, match=needle.replace(".", r"\.")):
         parse_scenario(text, "w.toml")
+
+
+def test_a_windy_runs_recording_plots_the_wind(tmp_path):
+    from tests.test_viewer import rows_per_entity, verify
+    from viewer.log import RunLog
+
+    s = load_scenario(SCENARIOS / "paper-wind.toml")
+    from app.local import LocalMission
+
+    mission = LocalMission(s)
+    mission.log = RunLog.open(s, rrd=tmp_path / "wind.rrd")
+    for _ in range(30):  # three seconds are enough to see it
+        plan = mission.planner.step(mission.host.snapshot())
+        mission.host.plan(plan)
+        commands = {st.id: mission.agents[st.id].step(st, plan.ref(st.id)) for st in mission.host.states()}
+        mission.log.tick(mission.host.snapshot(), plan, commands)
+        mission.host.step(commands)
+    mission.log.close()
+    verify(tmp_path / "wind.rrd")
+    rows = rows_per_entity(tmp_path / "wind.rrd")
+    assert rows["/plots/wind/d1/x"] >= 29 and rows["/plots/wind/air_m_s/x"] >= 29
+
+
+def test_plan_radii_can_be_set():
+    text = (SCENARIOS / "paper.toml").read_text().replace("tolerance = 0.15", "tolerance = 0.15\nsettle_radius = 0.05\n"
+                                                          "hook_radius = 0.08")
+    from planner.node import PlannerNode
+
+    node = PlannerNode(parse_scenario(text, "p.toml"))
+    assert node.planner.settle_radius_m == 0.05 and node.planner.hook_radius_m == 0.08
+    default = PlannerNode(load_scenario(SCENARIOS / "paper.toml")).planner
+    assert default.settle_radius_m == pytest.approx(0.03) and default.hook_radius_m == 0.1

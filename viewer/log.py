@@ -15,6 +15,7 @@ Entities (world ENU, z up, metres):
     plots/solve_ms/<id>           QP solve time
     plots/tension_n/<id>          rope tension
     plots/box/height_m            box height
+    plots/wind/<id>/{x,y,z}       with [wind]: the wind's drag on each drone [N]; plots/wind/air_m_s the wind
 (grouped by quantity, then drone: a view's contents are a path prefix, which holds every drone, joiners too)
     events                        phase, waypoint, join, hook, leave, ... as text
 """
@@ -67,6 +68,7 @@ def blueprint() -> rrb.Blueprint:
                                name="rope tensions [N], box height [m]"),
             rrb.TimeSeriesView(origin="/plots/rotors", name="rotor forces [N]"),
             rrb.TimeSeriesView(origin="/plots/solve_ms", name="QP solve time [ms]"),
+            rrb.TimeSeriesView(origin="/plots/wind", name="wind drag [N], wind [m/s]"),
             rrb.TextLogView(origin="/events", name="events"),
         ),
         column_shares=[3, 2]))
@@ -159,6 +161,12 @@ class RunLog:
             for r, f in enumerate(cmd.rotor_forces_n, start=1):
                 self._scalar(f"plots/rotors/{i}/{r}", snap.t_s, f)
             self._scalar(f"plots/solve_ms/{i}", snap.t_s, cmd.solve_ms)
+        if snap.wind_force_n:  # the wind's part of what each observer estimates, and the wind itself
+            for k, i in enumerate(snap.ids):
+                for axis, f in zip("xyz", snap.wind_force_n[k], strict=True):
+                    self._scalar(f"plots/wind/{i}/{axis}", snap.t_s, f)
+            for axis, w in zip("xyz", snap.wind_m_s or (0.0, 0.0, 0.0), strict=True):
+                self._scalar(f"plots/wind/air_m_s/{axis}", snap.t_s, w)
         # one entity each for all ropes, references and plans: a call per tick, not per drone; labels name drones
         if box is not None:
             rec.log("world/ropes", rr.LineStrips3D(ropes, radii=0.004, colors=rope_colours, labels=rope_ids,
