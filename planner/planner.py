@@ -40,6 +40,8 @@ HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot (or the tolera
 SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
 LANDED_Z_M = 0.02
 LANDING_RADIUS_M = 0.6  # drones land at least this far from the box (or a slot spacing, if wider)
+SLACK_MARGIN = 3.0  # a slack slot leaves at least this many times the measured tracking error (RMS) of slack
+TRACK_WINDOW_S = 5.0  # the tracking error is measured over about this long (exponential average)
 HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
 HEIGHT_LIMIT_M = 0.3
 
@@ -91,6 +93,7 @@ class Planner:
         self._t0, self._duration, self._t = 0.0, 0.0, 0.0
         self._then: tuple[dict[str, np.ndarray], float] | None = None  # the move that follows this one
         self._settled_since: float | None = None
+        self._track_ms = 0.0  # mean square tracking error of the team [m^2], averaged over ~TRACK_WINDOW_S
         self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box speed)
         self._z_corr = 0.0
         self._box_left_ground = payload is None
@@ -171,7 +174,14 @@ class Planner:
         self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids}, min_s)
 
     def _slack(self, offset: np.ndarray) -> np.ndarray:
-        return slack_offset(offset, self.geometry_payload.rope_length, SLACK_M)
+        return slack_offset(offset, self.geometry_payload.rope_length, self.slack_m)
+
+    @property
+    def slack_m(self) -> float:
+        """How much shorter than the rope a slack slot is: SLACK_M, or three times the team's measured tracking
+        error (RMS over the last TRACK_WINDOW_S) if that is more, so a team that tracks loosely does not pull its
+        ropes taut at what should be slack slots."""
+        return max(SLACK_M, SLACK_MARGIN * float(np.sqrt(self._track_ms)))
 
     def _current_offsets(self) -> dict[str, np.ndarray]:
         lift = np.array([0.0, 0.0, self._z_corr])
@@ -308,7 +318,12 @@ class Planner:
         """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box slower
         than BOX_SETTLE_FRACTION of the tolerance per second, on average (so gusts that shake the team for a moment
         do not reset the count)."""
-        err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
+        errs = [float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids]
+        err = max(errs)
+        airborne = [e for e, i in zip(errs, self.ids, strict=True) if obs.drone_pos_m[i][2] > LANDED_Z_M]
+        if airborne:  # on the ground a drone does not track (it waits for lift): not an error of the team's
+            a = min(self.dt / TRACK_WINDOW_S, 1.0)
+            self._track_ms += a * (float(np.mean(np.square(airborne))) - self._track_ms)
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
             self._window.clear()

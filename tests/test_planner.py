@@ -165,3 +165,19 @@ def test_a_drone_leaving_mid_cruise_re_forms_the_rest_smoothly():
         if step.done:
             break
     assert step.done and planner.formation.n == 3 and set(step.refs_m) == {"a", "b", "c"}
+
+
+def test_a_team_that_tracks_loosely_gets_more_slack():
+    """Slack slots leave three times the team's measured tracking error of slack (RMS over ~5 s), never less
+    than 5 cm: drones 8 cm off their references would pull 5-cm-slack ropes taut."""
+    plan = Plan(waypoints=((0, 0, 1.5),))
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    tight, loose = (Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts) for _ in range(2))
+    off = np.array([0.0, 0.08, 0.0])
+    for k in range(300):
+        for planner, error in ((tight, np.zeros(3)), (loose, off)):
+            refs = dict(planner._refs)
+            pos = {i: r + error for i, r in refs.items()}
+            planner.step(Observation(k * 0.1, pos, {i: np.zeros(3) for i in pos}, np.zeros(3), np.zeros(3)))
+    assert tight.slack_m == pytest.approx(0.05)
+    assert loose.slack_m == pytest.approx(3 * 0.08, rel=0.1)
