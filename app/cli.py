@@ -237,7 +237,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
     """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
     the viewer watches it live."""
     from app.display import output_problem
-    from viewer.serve import ViewerError, WebViewer, after_run, describe, start_viewer, viewer_problem
+    from viewer.serve import ViewerError, viewer_problem, viewing
 
     endpoint = None
     if not local:
@@ -257,25 +257,16 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         raise _BadInput(problem)
     folder, path = _outputs(out, report_path, trace or rrd_in_folder)
     rrd_path = folder / "recording.rrd" if rrd_in_folder else (Path(rrd) if rrd else None)
-    shown = None
+    logs = _logs(folder, path)
+    if viewer.kind != "none":
+        logs.mkdir(parents=True, exist_ok=True)
     try:
-        if viewer.kind != "none":
-            logs = _logs(folder, path)
-            logs.mkdir(parents=True, exist_ok=True)
-            try:
-                shown = start_viewer(viewer.kind, viewer.web_port, viewer.grpc_port, logs / "viewer.log")
-            except ViewerError as exc:
-                raise _BadInput(str(exc)) from None
-            print(f"viewer: {describe(shown)} (live)", flush=True)
-        code = _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
-                                 shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
-                                 trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms)
-        if shown is not None:
-            after_run(shown)
-        return code
-    finally:
-        if isinstance(shown, WebViewer):
-            shown.stop()
+        with viewing(viewer.kind, viewer.web_port, viewer.grpc_port, logs / "viewer.log") as shown:
+            return _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
+                                     shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
+                                     trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms)
+    except ViewerError as exc:
+        raise _BadInput(str(exc)) from None
 
 
 def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, out: str | None,
@@ -450,7 +441,7 @@ def _view(args: argparse.Namespace) -> int:
 
     from app.display import make_folder, output_problem
     from viewer.process import serve
-    from viewer.serve import ViewerError, WebViewer, after_run, describe, start_viewer, viewer_problem
+    from viewer.serve import ViewerError, viewer_problem, viewing
 
     rrd = Path(args.rrd) if args.rrd else None
     if rrd is None and args.viewer == "none" and not args.stream:
@@ -466,21 +457,11 @@ def _view(args: argparse.Namespace) -> int:
     if problem:
         return _bad(problem)
     opts = _zenoh(args)
-    shown = None
     try:
-        if args.viewer != "none":
-            try:
-                shown = start_viewer(args.viewer, args.web_port, args.grpc_port, None)
-            except ViewerError as exc:
-                return _bad(str(exc))
-            print(f"viewer: {describe(shown)}", flush=True)
-        code = serve(opts, rrd, shown.stream_url if shown else args.stream)
-        if shown is not None:
-            after_run(shown)
-        return code
-    finally:
-        if isinstance(shown, WebViewer):
-            shown.stop()
+        with viewing(args.viewer, args.web_port, args.grpc_port, None) as shown:
+            return serve(opts, rrd, shown.stream_url if shown else args.stream)
+    except ViewerError as exc:
+        return _bad(str(exc))
 
 
 def _goal(args: argparse.Namespace) -> int:

@@ -1,9 +1,9 @@
 """The rerun viewer as a child process: the web viewer served on 127.0.0.1 only, or the native viewer on this
-machine's display. Both run rerun's own CLI (`python -m rerun_cli`, from the installed rerun-sdk) because rerun's
-Python API binds every interface and takes no bind address; a run's RunLog streams to the viewer's gRPC proxy.
+machine's display. Both run the viewer binary that rerun-sdk installs, because rerun's Python API binds every
+interface and takes no bind address; a run's RunLog streams to the viewer's gRPC proxy.
 
-The web server is the run's child: in its own process group (the CLI is a wrapper around the viewer binary), dying
-with us, stopped by its group. The native viewer is the user's window: started detached, it outlives the run."""
+The web server is the run's child: in its own process group, dying with us (PR_SET_PDEATHSIG), stopped by its
+group. The native viewer is the user's window: started detached, it outlives the run."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,7 +69,8 @@ def rerun_binary() -> str:
     if override:
         return override
     spec = importlib.util.find_spec("rerun_cli")
-    binary = Path(spec.origin).parent / "rerun" if spec and spec.origin else None
+    name = "rerun.exe" if os.name == "nt" else "rerun"
+    binary = Path(spec.origin).parent / name if spec and spec.origin else None
     if binary is None or not binary.is_file():
         raise ViewerError("the rerun viewer binary is missing: reinstall rerun-sdk (pip install 'rerun-sdk>=0.41')")
     return str(binary)
@@ -79,6 +81,17 @@ def _rerun(*args: str, tied: bool) -> list[str]:
     if not tied:
         return [rerun_binary(), *args]
     return [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), rerun_binary(), *args]
+
+
+def _spawn(argv: list[str], log: Path | None) -> subprocess.Popen:
+    """The viewer in its own process group, its output to log (or nowhere)."""
+    out = open(log, "wb") if log else subprocess.DEVNULL
+    try:
+        return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    finally:
+        if log:
+            out.close()
 
 
 def _accepts(port: int) -> bool:
@@ -120,15 +133,8 @@ class WebViewer:
         return f"http://{HOST}:{self.web_port}/?url={quote(self.stream_url, safe='')}"
 
     def start(self) -> WebViewer:
-        out = open(self.log, "wb") if self.log else subprocess.DEVNULL
-        try:
-            self.proc = subprocess.Popen(
-                _rerun("--serve-web", "--bind", HOST, "--web-viewer-port", str(self.web_port),
-                       "--port", str(self.grpc_port), tied=True),
-                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-        finally:
-            if self.log:
-                out.close()
+        self.proc = _spawn(_rerun("--serve-web", "--bind", HOST, "--web-viewer-port", str(self.web_port),
+                                  "--port", str(self.grpc_port), tied=True), self.log)
         try:
             _wait_listening(self.proc, (self.web_port, self.grpc_port), self.log, "the rerun web viewer")
         except BaseException:
@@ -176,14 +182,8 @@ class NativeViewer:
         problem = display_problem()
         if problem:
             raise ViewerError(f"--viewer spawn: {problem}")
-        out = open(self.log, "wb") if self.log else subprocess.DEVNULL
-        try:
-            self.proc = subprocess.Popen(
-                _rerun("--bind", HOST, "--port", str(self.grpc_port), "--expect-data-soon", tied=False),
-                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-        finally:
-            if self.log:
-                out.close()
+        self.proc = _spawn(_rerun("--bind", HOST, "--port", str(self.grpc_port), "--expect-data-soon", tied=False),
+                           self.log)
         _wait_listening(self.proc, (self.grpc_port,), self.log, "the rerun viewer")
         return self
 
@@ -244,3 +244,20 @@ def after_run(viewer: WebViewer | NativeViewer) -> None:
 
 def describe(viewer: WebViewer | NativeViewer) -> str:
     return viewer.page_url if isinstance(viewer, WebViewer) else f"the native rerun viewer on {viewer.stream_url}"
+
+
+@contextmanager
+def viewing(kind: str, web_port: int, grpc_port: int, log: Path | None):
+    """`--viewer none|spawn|web` around a run: yields the viewer to stream to (None for none), then after_run; a
+    web server is stopped however the run ends. A viewer that cannot start raises ViewerError before the run."""
+    if kind == "none":
+        yield None
+        return
+    shown = start_viewer(kind, web_port, grpc_port, log)
+    try:
+        print(f"viewer: {describe(shown)} (live)", flush=True)
+        yield shown
+        after_run(shown)
+    finally:
+        if isinstance(shown, WebViewer):
+            shown.stop()
