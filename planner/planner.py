@@ -33,9 +33,9 @@ from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
-SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference ...
-BOX_SETTLE_FRACTION = 0.5  # ... and the box slower than this fraction of the tolerance per second, on average over
-# settle_s (the paper's 0.15 m: 3 cm and 7.5 cm/s; a light box swings that much in gusts while on station)
+SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference and the box
+# drifting slower than that per second, both on average over settle_s (the paper's 0.15 m: 3 cm and 3 cm/s). The
+# box's drift is its mean velocity, not its mean speed: a box that swings in gusts about a point is on station.
 HOOK_RADIUS_M = 0.1  # a joiner hooks when this close to its slot (or the tolerance, if tighter)
 SETDOWN_DEPTH_M = 0.05  # the box reference goes this far below ground so the box surely rests
 LANDED_Z_M = 0.02
@@ -235,7 +235,7 @@ class Planner:
             self._hold_at = None
         self.box.speed = self._box_speed()
         self.box.step(self._box_target(), self.dt)
-        box_obs, box_speed = self._observed_box(obs)
+        box_obs, box_vel = self._observed_box(obs)
         if self.phase == Phase.CRUISE and not holding and self.box.at_rest and self.payload is not None:
             err = self.box.pos[2] - box_obs[2]
             self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
@@ -243,7 +243,7 @@ class Planner:
         lift = np.array([0.0, 0.0, self._z_corr])
         self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
         hooked = self._hook(obs, box_obs)
-        settled = self._settled(obs, box_speed)
+        settled = self._settled(obs, box_vel)
         if self._await_settle and settled and not self.moving:
             self._await_settle = False
         self._advance(obs, box_obs, settled and not holding and not hooked)
@@ -287,13 +287,13 @@ class Planner:
         last = self.waypoints[-1]
         return np.array([last[0], last[1], -SETDOWN_DEPTH_M])  # setdown
 
-    def _observed_box(self, obs: Observation) -> tuple[np.ndarray, float]:
-        """The box as seen, or without a payload the formation's centre as the drones fly it."""
+    def _observed_box(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """The box (position, velocity) as seen, or without a payload the formation's centre as the drones fly it
+        and their mean velocity."""
         if obs.box_pos_m is not None:
-            return obs.box_pos_m, float(np.linalg.norm(obs.box_vel_m_s))
+            return obs.box_pos_m, np.asarray(obs.box_vel_m_s, dtype=float)
         centre = np.mean([obs.drone_pos_m[i] - (self._refs[i] - self.box.pos) for i in self.ids], axis=0)
-        speed = float(np.mean([np.linalg.norm(obs.drone_vel_m_s[i]) for i in self.ids]))
-        return centre, speed
+        return centre, np.mean([obs.drone_vel_m_s[i] for i in self.ids], axis=0)
 
     def _hook(self, obs: Observation, box_obs: np.ndarray) -> bool:
         """Hook pending joiners that wait at their slack slot with the rope slack; then (unless still gathering,
@@ -314,10 +314,10 @@ class Planner:
             self._await_settle = True
         return bool(ready)
 
-    def _settled(self, obs: Observation, box_speed: float) -> bool:
-        """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box slower
-        than BOX_SETTLE_FRACTION of the tolerance per second, on average (so gusts that shake the team for a moment
-        do not reset the count)."""
+    def _settled(self, obs: Observation, box_vel: np.ndarray) -> bool:
+        """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box's mean
+        velocity below settle_radius_m per second, on average (so gusts that shake the team for a moment do not
+        reset the count)."""
         errs = [float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids]
         err = max(errs)
         airborne = [e for e, i in zip(errs, self.ids, strict=True) if obs.drone_pos_m[i][2] > LANDED_Z_M]
@@ -327,12 +327,12 @@ class Planner:
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
             self._window.clear()
-        self._window.append((err, box_speed))
+        self._window.append((err, box_vel))
         if self._t - self._settled_since < self.plan.settle_s:
             return False
-        errors, speeds = zip(*self._window, strict=True)
-        return (float(np.mean(errors)) < self.settle_radius_m
-                and float(np.mean(speeds)) < BOX_SETTLE_FRACTION * self.plan.tolerance)
+        errors, vels = zip(*self._window, strict=True)
+        drift = float(np.linalg.norm(np.mean(vels, axis=0)))
+        return float(np.mean(errors)) < self.settle_radius_m and drift < self.settle_radius_m
 
     def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
         if not self._box_left_ground and box_obs[2] > 0.02:
