@@ -93,7 +93,7 @@ class DisturbanceObserver:
     def __init__(self, model: LinearModel, poles) -> None:
         self.Aa, self.Ba, self.ba, self.Bda = augmented(model, ramp=len(poles) > AUG_DIM)
         self.L = observer_gain(model, poles)
-        self.z: np.ndarray | None = None  # (15,) current estimate [x_hat; d_hat]
+        self.z: np.ndarray | None = None  # (15,) [x_hat; d_hat] or, ramp, (18,) [x_hat; d_hat; d_rate_hat]
 
     @property
     def force_n(self) -> np.ndarray:

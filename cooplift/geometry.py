@@ -109,11 +109,16 @@ def carried(s: Scenario, n: int) -> Payload:
     return s.payload if s.payload is not None else virtual_payload(n, s.sim.gravity, separation_m(s))
 
 
+def team_problem_of(s: Scenario, n: int) -> tuple[str, str] | None:
+    """team_problem for a team of n in this scenario (its box or the virtual one, its drones' size)."""
+    return team_problem(n, carried(s, n), s.sim.gravity, separation_m(s))
+
+
 def check_formations(s: Scenario, source: str) -> None:
     """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
     raise ScenarioError naming the field otherwise (so nothing starts)."""
     sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
     for n, field in sizes:
-        problem = team_problem(n, carried(s, n), s.sim.gravity, separation_m(s))
+        problem = team_problem_of(s, n)
         if problem:
             raise ScenarioError(f"{source}: {problem[0]}: {problem[1]} (team of {n}, {field})")

@@ -42,6 +42,7 @@ LANDED_Z_M = 0.02
 LANDING_RADIUS_M = 0.6  # drones land at least this far from the box (or a slot spacing, if wider)
 SLACK_MARGIN = 3.0  # a slack slot leaves at least this many times the measured tracking error (RMS) of slack
 TRACK_WINDOW_S = 5.0  # the tracking error is measured over about this long (exponential average)
+CREEP_MARGIN_M = 0.02  # while the box is on the ground its reference creeps (stretch + this) per LOAD_S
 HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
 HEIGHT_LIMIT_M = 0.3
 
@@ -94,7 +95,7 @@ class Planner:
         self._then: tuple[dict[str, np.ndarray], float] | None = None  # the move that follows this one
         self._settled_since: float | None = None
         self._track_ms = 0.0  # mean square tracking error of the team [m^2], averaged over ~TRACK_WINDOW_S
-        self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box speed)
+        self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box velocity)
         self._z_corr = 0.0
         self._box_left_ground = payload is None
         self._released = False
@@ -243,6 +244,7 @@ class Planner:
         lift = np.array([0.0, 0.0, self._z_corr])
         self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
         hooked = self._hook(obs, box_obs)
+        self._measure_tracking(obs)
         settled = self._settled(obs, box_vel)
         if self._await_settle and settled and not self.moving:
             self._await_settle = False
@@ -254,12 +256,16 @@ class Planner:
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == Phase.DONE, not (self.pending or self.moving))
 
+    @property
+    def _stretch_m(self) -> float:
+        """How far each rope stretches under its static share of the box."""
+        return self.formation.tension_n / self.geometry_payload.rope_stiffness
+
     def _creep_m_s(self) -> float:
         """How fast the box reference moves while the box is on the ground and the ropes bear on it: the stretch
         that carries the box over LOAD_S, so the ropes take up (or give up) its weight gently however stiff they
         are (a few millimetres of tracking error are most of a stiff rope's stretch)."""
-        p = self.geometry_payload
-        return min(self.plan.speed, (self.formation.tension_n / p.rope_stiffness + 0.02) / LOAD_S)
+        return min(self.plan.speed, (self._stretch_m + CREEP_MARGIN_M) / LOAD_S)
 
     def _box_speed(self) -> float:
         if self.payload is None:
@@ -274,8 +280,7 @@ class Planner:
     def _ground_band_m(self) -> float:
         """Below this box-reference height a setdown creeps: the box may touch within the ropes' stretch (and the
         drones' tracking error) of the ground."""
-        p = self.geometry_payload
-        return 2.0 * self.formation.tension_n / p.rope_stiffness + 0.02
+        return 2.0 * self._stretch_m + CREEP_MARGIN_M
 
     def _box_target(self) -> np.ndarray:
         if self._hold_at is not None:
@@ -314,16 +319,20 @@ class Planner:
             self._await_settle = True
         return bool(ready)
 
+    def _measure_tracking(self, obs: Observation) -> None:
+        """The team's mean square tracking error, averaged over ~TRACK_WINDOW_S (for slack_m). On the ground a
+        drone does not track (it waits for lift): that is not an error of the team's."""
+        airborne = [float(np.sum((obs.drone_pos_m[i] - self._refs[i]) ** 2)) for i in self.ids
+                    if obs.drone_pos_m[i][2] > LANDED_Z_M]
+        if airborne:
+            a = min(self.dt / TRACK_WINDOW_S, 1.0)
+            self._track_ms += a * (float(np.mean(airborne)) - self._track_ms)
+
     def _settled(self, obs: Observation, box_vel: np.ndarray) -> bool:
         """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box's mean
         velocity below settle_radius_m per second, on average (so gusts that shake the team for a moment do not
         reset the count)."""
-        errs = [float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids]
-        err = max(errs)
-        airborne = [e for e, i in zip(errs, self.ids, strict=True) if obs.drone_pos_m[i][2] > LANDED_Z_M]
-        if airborne:  # on the ground a drone does not track (it waits for lift): not an error of the team's
-            a = min(self.dt / TRACK_WINDOW_S, 1.0)
-            self._track_ms += a * (float(np.mean(np.square(airborne))) - self._track_ms)
+        err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
             self._window.clear()

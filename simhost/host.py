@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cooplift.geometry import carried, separation_m, team_problem
+from cooplift.geometry import team_problem_of
 from cooplift.recorder import Recorder, Trace, tilt_deg
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.state import POS, QUAT, RATE, VEL
@@ -151,7 +151,7 @@ class SimHost:
         if req.start is not None and req.start[2] < 0:
             return f"start z = {req.start[2]} is below the ground"
         n = len(self.team) + 1
-        problem = team_problem(n, carried(self.s, n), self.s.sim.gravity, separation_m(self.s))
+        problem = team_problem_of(self.s, n)
         if problem:
             return f"a team of {n} cannot fly in formation: {problem[1]}"
         start = req.start if req.start is not None else next(e.join.start for e in self.scheduled

@@ -113,11 +113,9 @@ def _wait_listening(proc: subprocess.Popen, ports: tuple[int, ...], log: Path | 
 
 
 @dataclass
-class WebViewer:
-    """`rerun --serve-web` on 127.0.0.1: the page on web_port, the gRPC proxy (which loggers stream to and which
-    keeps the data for viewers that come later) on grpc_port."""
+class _Viewer:
+    """A rerun viewer process listening for the run's stream on 127.0.0.1:grpc_port, its output going to log."""
 
-    web_port: int = WEB_PORT
     grpc_port: int = GRPC_PORT
     log: Path | None = None
     proc: subprocess.Popen | None = None
@@ -126,11 +124,22 @@ class WebViewer:
     def stream_url(self) -> str:
         return grpc_url(self.grpc_port)
 
+
+@dataclass
+class WebViewer(_Viewer):
+    """`rerun --serve-web` on 127.0.0.1: the page on web_port, the gRPC proxy (which loggers stream to and which
+    keeps the data for viewers that come later) on grpc_port."""
+
+    web_port: int = WEB_PORT
+
     @property
     def page_url(self) -> str:
         from urllib.parse import quote
 
         return f"http://{HOST}:{self.web_port}/?url={quote(self.stream_url, safe='')}"
+
+    def where(self) -> str:
+        return self.page_url
 
     def start(self) -> WebViewer:
         self.proc = _spawn(_rerun("--serve-web", "--bind", HOST, "--web-viewer-port", str(self.web_port),
@@ -138,12 +147,24 @@ class WebViewer:
         try:
             _wait_listening(self.proc, (self.web_port, self.grpc_port), self.log, "the rerun web viewer")
         except BaseException:
-            self.stop()
+            self.close()
             raise
         return self
 
-    def stop(self) -> None:
-        """Its whole process group: the CLI wrapper and the viewer binary it runs."""
+    def after_run(self) -> None:
+        """Keep serving until Ctrl-C (or SIGTERM), so the run can still be looked at."""
+        if self.proc.poll() is not None:
+            print(f"cooplift: warning: the web viewer exited with {self.proc.returncode} during the run (see "
+                  f"{self.log})", file=sys.stderr)
+            return
+        print(f"the web viewer keeps serving the run at {self.page_url}  (Ctrl-C stops it)", flush=True)
+        try:
+            self.proc.wait()
+        except KeyboardInterrupt:
+            pass
+
+    def close(self) -> None:
+        """Stop its whole process group: SIGTERM, then SIGKILL."""
         if self.proc is None:
             return
         for sig, grace in ((signal.SIGTERM, 3.0), (signal.SIGKILL, None)):
@@ -158,25 +179,14 @@ class WebViewer:
                 continue
         self.proc.wait()
 
-    def __enter__(self) -> WebViewer:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
 
 @dataclass
-class NativeViewer:
-    """rerun's native viewer, listening on 127.0.0.1:grpc_port. The window is the user's: it stays open after the
-    run. Its output goes to log, which says why when it cannot draw (no usable GPU driver, say)."""
+class NativeViewer(_Viewer):
+    """rerun's native viewer. The window is the user's: it stays open after the run. Its log says why when it
+    cannot draw (no usable GPU driver, say)."""
 
-    grpc_port: int = GRPC_PORT
-    log: Path | None = None
-    proc: subprocess.Popen | None = None
-
-    @property
-    def stream_url(self) -> str:
-        return grpc_url(self.grpc_port)
+    def where(self) -> str:
+        return f"the native rerun viewer on {self.stream_url}"
 
     def start(self) -> NativeViewer:
         problem = display_problem()
@@ -195,6 +205,15 @@ class NativeViewer:
         errors = [ln for ln in lines if "ERROR" in ln or ln.startswith("Error")]
         why = _plain(errors[-1] if errors else (lines[-1] if lines else ""))
         return f"the native viewer exited with {self.proc.returncode}" + (f": {why}" if why else "")
+
+    def after_run(self) -> None:
+        """Only say if the window could not stay open."""
+        why = self.exited()
+        if why:
+            print(f"cooplift: warning: {why} (see {self.log}); the recording options still work", file=sys.stderr)
+
+    def close(self) -> None:
+        """Nothing: the window is the user's."""
 
 
 def _plain(line: str) -> str:
@@ -216,48 +235,20 @@ def viewer_problem(kind: str, web_port: int, grpc_port: int) -> str | None:
     return None
 
 
-def start_viewer(kind: str, web_port: int, grpc_port: int, log: Path | None) -> WebViewer | NativeViewer:
-    """Start `--viewer spawn|web`; the run streams to its stream_url."""
-    if kind == "spawn":
-        return NativeViewer(grpc_port, log).start()
-    return WebViewer(web_port, grpc_port, log).start()
-
-
-def after_run(viewer: WebViewer | NativeViewer) -> None:
-    """The web viewer keeps serving until Ctrl-C (or SIGTERM), so the run can still be looked at; of the native
-    viewer (the user's window) only say if it could not stay open."""
-    if isinstance(viewer, NativeViewer):
-        why = viewer.exited()
-        if why:
-            print(f"cooplift: warning: {why} (see {viewer.log}); the recording options still work", file=sys.stderr)
-        return
-    if viewer.proc.poll() is not None:
-        print(f"cooplift: warning: the web viewer exited with {viewer.proc.returncode} during the run (see "
-              f"{viewer.log})", file=sys.stderr)
-        return
-    print(f"the web viewer keeps serving the run at {viewer.page_url}  (Ctrl-C stops it)", flush=True)
-    try:
-        viewer.proc.wait()
-    except KeyboardInterrupt:
-        pass
-
-
-def describe(viewer: WebViewer | NativeViewer) -> str:
-    return viewer.page_url if isinstance(viewer, WebViewer) else f"the native rerun viewer on {viewer.stream_url}"
-
-
 @contextmanager
 def viewing(kind: str, web_port: int, grpc_port: int, log: Path | None):
-    """`--viewer none|spawn|web` around a run: yields the viewer to stream to (None for none), then after_run; a
-    web server is stopped however the run ends. A viewer that cannot start raises ViewerError before the run."""
+    """`--viewer none|spawn|web` around a run: yields the viewer to stream to (None for none), then its after_run;
+    a web server is stopped however the run ends. A viewer that cannot start raises ViewerError before the run."""
     if kind == "none":
         yield None
         return
-    shown = start_viewer(kind, web_port, grpc_port, log)
+    if kind == "spawn":
+        shown: WebViewer | NativeViewer = NativeViewer(grpc_port, log).start()
+    else:
+        shown = WebViewer(grpc_port, log, web_port=web_port).start()
     try:
-        print(f"viewer: {describe(shown)} (live)", flush=True)
+        print(f"viewer: {shown.where()} (live)", flush=True)
         yield shown
-        after_run(shown)
+        shown.after_run()
     finally:
-        if isinstance(shown, WebViewer):
-            shown.stop()
+        shown.close()
