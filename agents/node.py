@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from agents.controller import Controller, DroneController
+from cooplift.state import L_ANG, L_RATE
 from cooplift.wire import Command, DroneState, JoinReply, Reference
 
 
@@ -24,4 +25,6 @@ class AgentNode:
                        step_ms=out.step_ms, fallback=bool(out.fallback), soft_violation=float(out.soft_violation),
                        status=str(out.status)[:64],
                        plan_pos_m=() if plan is None else tuple(map(tuple, plan[:, 0:3].tolist())),
+                       next_att_rad=None if plan is None else tuple(plan[1, L_ANG].tolist()),
+                       next_rate_rad_s=None if plan is None else tuple(plan[1, L_RATE].tolist()),
                        rejected=self.rejected)

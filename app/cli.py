@@ -15,7 +15,7 @@ from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
-NOT_BUILT = ("bridge",)
+NOT_BUILT: tuple[str, ...] = ()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -88,6 +88,25 @@ def _viewer_flags(p: argparse.ArgumentParser) -> None:
                    help=f"the viewer's port the run streams to ({GRPC_PORT})")
 
 
+def _sysid(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a MAVLink system id (1-255)") from None
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"{v} is not a MAVLink system id (1-255)")
+    return v
+
+
+def _mavlink_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("MAVLink")
+    g.add_argument("--mavlink", required=True, metavar="URL",
+                   help="as pymavlink takes it: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0,57600")
+    g.add_argument("--sysid", type=_sysid, default=1, help="the vehicle's MAVLink system id (1)")
+    g.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing: 32 bytes, raw or as 64 hex digits; "
+                                                          "unsigned and wrongly signed frames are then refused")
+
+
 def _run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--speed", type=_positive, default=None,
@@ -113,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run a scenario (one process per drone over Zenoh unless --local)")
     run.add_argument("scenario")
     run.add_argument("--local", action="store_true", help="one process, same math")
+    run.add_argument("--via-mavlink", action="store_true",
+                     help="a MAVLink bridge and an emulated PX4-style vehicle between every agent and its drone")
     _run_flags(run)
     run.add_argument("--report", help="report path (default OUT/report.json)")
     run.add_argument("--rrd", help="rerun recording path")
@@ -134,6 +155,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--join-timeout", type=_positive, default=60.0,
                      help="lockstep: seconds the clock waits at a scheduled join for that joiner to ask")
     sim.add_argument("--quiet", action="store_true", help="no closing table")
+    sim.add_argument("--via-mavlink", action="store_true",
+                     help="every drone is flown by an emulated vehicle over MAVLink: truth to drone/<id>/truth, rotor "
+                          "forces from drone/<id>/actuators")
     _zenoh_flags(sim, "default")
 
     planner = sub.add_parser("planner", help="the motion planner alone")
@@ -155,6 +179,33 @@ def _parser() -> argparse.ArgumentParser:
     goal = sub.add_parser("goal", help="new box waypoints for the running mission")
     goal.add_argument("waypoints", nargs="+", type=_vec3, metavar="X,Y,Z")
     _zenoh_flags(goal, "*")
+
+    bridge = sub.add_parser("bridge", help="one drone's MAVLink bridge: its agent's commands -> an autopilot's "
+                                           "setpoints, its telemetry -> the drone's state")
+    bridge.add_argument("--id", required=True, help="drone id, [a-z0-9_-]{1,32}")
+    _mavlink_flags(bridge)
+    bridge.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
+                        help="PX4 (OFFBOARD) or ArduPilot (GUIDED_NOGPS; set GUID_OPTIONS bit 3 so thrust is thrust)")
+    bridge.add_argument("--arm", action="store_true", help="arm the vehicle once it is in OFFBOARD / GUIDED_NOGPS")
+    bridge.add_argument("--on-stale", choices=["none", "hold", "land"], default="none",
+                        help="what to command when the agent's commands stop for 0.5 s (the stream stops anyway)")
+    bridge.add_argument("--stamp", choices=["vehicle", "ref"], default="ref",
+                        help="tick of each state: from the drone's references, the mission clock (ref, for a real "
+                             "autopilot), or from the vehicle's time_boot_ms (vehicle: the emulated vehicle's clock "
+                             "is the simulation's)")
+    bridge.add_argument("--connect-timeout", type=_positive, default=10.0,
+                        help="seconds to wait for the vehicle's heartbeat (10)")
+    _zenoh_flags(bridge, "*")
+
+    vehicle = sub.add_parser("vehicle", help="an emulated PX4-style vehicle on MAVLink, flying the simhost's drone "
+                                             "(or, with --standalone, a world of its own)")
+    vehicle.add_argument("--id", required=True, help="drone id, [a-z0-9_-]{1,32}")
+    _mavlink_flags(vehicle)
+    vehicle.add_argument("--standalone", metavar="SCENARIO",
+                         help="fly this scenario's drone --id alone, paced by the wall clock, without a simhost")
+    vehicle.add_argument("--setpoint-wait-ms", type=_positive, default=500.0,
+                         help="how long a tick waits for the setpoint that answers its telemetry (500)")
+    _zenoh_flags(vehicle, "*")
 
     for role in NOT_BUILT:
         sub.add_parser(role, help=f"the {role} role alone (not built yet)")
@@ -233,7 +284,8 @@ class ViewerChoice:
 def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
          clock: str = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
-         rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice()) -> int:
+         rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice(),
+         via_mavlink: bool = False) -> int:
     """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
     the viewer watches it live."""
     from app.display import output_problem
@@ -264,7 +316,8 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
         with viewing(viewer.kind, viewer.web_port, viewer.grpc_port, logs / "viewer.log") as shown:
             return _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
                                      shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
-                                     trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms)
+                                     trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms,
+                                     via_mavlink=via_mavlink)
     except ViewerError as exc:
         raise _BadInput(str(exc)) from None
 
@@ -300,7 +353,8 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
 def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str,
             speed: float | None,
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
-            rrd: Path | None = None, stream: str | None = None) -> tuple[dict | None, dict | None]:
+            rrd: Path | None = None, stream: str | None = None,
+            via_mavlink: bool = False) -> tuple[dict | None, dict | None]:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked)."""
     from app.display import fly_distributed, fly_local
@@ -315,6 +369,7 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     trace_path = folder / "trace.npz" if trace else None
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
                     deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
+                    via_mavlink=via_mavlink,
                     **({"run": run} if run else {}))
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
@@ -383,7 +438,10 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     scenario = _load(args.scenario)  # validate before anything starts
+    if args.via_mavlink and args.local:
+        return _bad("--via-mavlink needs the distributed run (one process per role); drop --local")
     return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
+                via_mavlink=args.via_mavlink,
                 speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
                 deadline_ms=args.deadline_ms, rrd=args.rrd, viewer=ViewerChoice.of(args))
 
@@ -402,7 +460,8 @@ def _sim(args: argparse.Namespace) -> int:
         if problem:
             return _bad(f"--report: {problem}")
     opts = SimOptions(zenoh=_zenoh(args), clock=args.clock, speed=args.speed, deadline_s=args.deadline_ms / 1e3,
-                      start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace))
+                      start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace),
+                      via_mavlink=args.via_mavlink)
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
     if report_path is not None:
@@ -477,6 +536,53 @@ def _goal(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _link_args(args: argparse.Namespace) -> bytes | None:
+    """Check the drone id, the URL and the key before anything starts; the signing key."""
+    import re
+
+    from bridge.link import LinkError, load_key, url_problem
+
+    if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):
+        raise _BadInput(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
+    problem = url_problem(args.mavlink)
+    if problem:
+        raise _BadInput(problem)
+    try:
+        return load_key(args.signing_key) if args.signing_key else None
+    except LinkError as exc:
+        raise _BadInput(str(exc)) from None
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    from bridge.process import BridgeError, LinkError, serve
+
+    key = _link_args(args)
+    try:
+        return serve(_zenoh(args), args.id, args.mavlink, args.sysid, autopilot=args.autopilot, key=key,
+                     arm=args.arm, on_stale=args.on_stale, stamp=args.stamp, connect_timeout_s=args.connect_timeout)
+    except LinkError as exc:
+        return _bad(str(exc))
+    except BridgeError as exc:
+        print(f"cooplift: bridge {args.id}: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+def _vehicle(args: argparse.Namespace) -> int:
+    from bridge.link import LinkError
+    from bridge.vehicle_process import serve_simhost, serve_standalone
+
+    key = _link_args(args)
+    try:
+        if args.standalone:
+            scenario = _load(args.standalone)
+            if args.id not in {d.id for d in scenario.drones}:
+                return _bad(f"--id {args.id!r} is not a drone of {args.standalone}")
+            return serve_standalone(scenario, args.id, args.mavlink, args.sysid, key)
+        return serve_simhost(_zenoh(args), args.id, args.mavlink, args.sysid, key, args.setpoint_wait_ms / 1e3)
+    except LinkError as exc:
+        return _bad(str(exc))
+
+
 def _not_built(args: argparse.Namespace) -> int:
     return _bad(f"{args.command}: not built yet (see the issues: the MAVLink bridge and the rerun viewer)")
 
@@ -512,7 +618,8 @@ def _bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal, "view": _view}
+ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal, "view": _view, "bridge": _bridge,
+         "vehicle": _vehicle}
 
 
 class Interrupted(KeyboardInterrupt):

@@ -61,6 +61,7 @@ class Launch:
     trace_path: Path | None = None
     rrd_path: Path | None = None  # a `cooplift view` process records the run here,
     stream_url: str | None = None  # and/or streams it to the rerun viewer listening here
+    via_mavlink: bool = False  # each agent flies its drone through a bridge and an emulated vehicle on MAVLink
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -84,6 +85,8 @@ class Launch:
             args += ["--speed", repr(self.speed)]
         if self.trace_path is not None:
             args += ["--trace", str(self.trace_path)]
+        if self.via_mavlink:
+            args += ["--via-mavlink"]
         return self._spawn("sim", *args)
 
     def start_planner(self) -> Child:
@@ -93,6 +96,18 @@ class Launch:
         args = (["--rrd", str(self.rrd_path)] if self.rrd_path else []) + \
                (["--stream", self.stream_url] if self.stream_url else [])
         return self._spawn("view", "view", *args, *self._zenoh_args())
+
+    def start_drone(self, drone_id: str, start=None) -> None:
+        """A drone's agent and, --via-mavlink, its emulated vehicle and its bridge on a UDP port of their own."""
+        if self.via_mavlink:
+            port, sysid = _free_udp_port(), len([c for c in self.children if c.name.startswith("vehicle-")]) + 1
+            wait_ms = 500.0 if self.clock == "lockstep" else \
+                500.0 * self.scenario.sim.control_dt / (self.speed or 1.0)
+            self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
+                        "--sysid", str(sysid), "--setpoint-wait-ms", repr(wait_ms), *self._zenoh_args())
+            self._spawn(f"bridge-{drone_id}", "bridge", "--id", drone_id, "--mavlink", f"udpout:127.0.0.1:{port}",
+                        "--sysid", str(sysid), "--arm", "--stamp", "vehicle", *self._zenoh_args())
+        self.start_agent(drone_id, start)
 
     def start_agent(self, drone_id: str, start=None) -> Child:
         args = ["agent", "--id", drone_id, *self._zenoh_args()]
@@ -119,6 +134,13 @@ class Launch:
     def processes(self) -> dict[str, dict]:
         """Each child's pid and peak resident memory [MB] (for the report)."""
         return {c.name: {"pid": c.proc.pid, "peak_rss_mb": c.peak_rss_mb} for c in self.children}
+
+
+def _free_udp_port() -> int:
+    """A UDP port on loopback that nothing holds now (the kernel's choice)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
@@ -177,7 +199,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                     return None, _died("the recorder (cooplift view)", view)
             launch.start_planner()
             for d in launch.scenario.drones:
-                launch.start_agent(d.id)
+                launch.start_drone(d.id)
             while sim.proc.poll() is None:
                 try:
                     kind, payload = progress.get(timeout=0.25)
@@ -192,7 +214,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                     continue
                 for drone_id in msg.awaiting:  # a scheduled joiner's time has come: its own agent process
                     if drone_id in joiners:
-                        launch.start_agent(drone_id, joiners.pop(drone_id))
+                        launch.start_drone(drone_id, joiners.pop(drone_id))
                 if on_progress is not None:
                     on_progress(msg)
             if view is not None:  # it writes the end of the recording once the simhost is gone

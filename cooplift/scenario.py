@@ -91,6 +91,8 @@ class Vehicle(_Config):
     kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] = 0.01  # m: yaw moment per unit rotor thrust
     max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] = 0.15  # N per rotor
     drag_area: DragArea | None = None  # m^2, Cd * A in the wind; None: (2 arm)^2, a frame of that size edgewise
+    hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] = 0.5  # normalised MAVLink thrust that hovers the
+    # drone (PX4's MPC_THR_HOVER): thrust = hover_thrust * F / (m g) on the bridge, the inverse on the vehicle
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -202,6 +204,7 @@ class DroneSpec(_Config):
     kappa: Annotated[float, msgspec.Meta(gt=0, le=0.2)] | None = None
     max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] | None = None
     drag_area: DragArea | None = None
+    hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -11,12 +11,16 @@ Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Ze
     drone/<id>/state     DroneState per tick            simhost (or a bridge) -> that drone's agent
     drone/<id>/ref       Reference per tick             planner -> that drone's agent
     drone/<id>/cmd       Command per tick               agent -> simhost (or a bridge)
+    drone/<id>/truth     DroneState per tick            simhost -> the emulated MAVLink vehicle of a drone flown
+                                                        through MAVLink (its agent's state then comes from its bridge)
+    drone/<id>/actuators Command per tick (rotor forces, status = the vehicle's flight mode)   vehicle -> simhost
     planner/plan         Plan per tick (all refs, phase, events, hooks)   planner -> simhost
     planner/goal         queryable: Goal -> GoalReply   user -> planner
     sim/join             queryable: JoinRequest -> JoinReply   agent -> simhost
     sim/scenario         queryable: -> the Scenario     any role -> simhost
     sim/progress         Progress, a few per wall second, and on every wait for a joiner
     alive/sim, alive/planner, alive/agent/<id>/<token>, alive/view/<token>   liveliness tokens
+    alive/vehicle/<id>   an emulated vehicle armed in offboard, ready to fly (the simhost waits for it)
 """
 
 from __future__ import annotations
@@ -145,6 +149,8 @@ class Command(_Msg, frozen=True):
     soft_violation: Annotated[float, msgspec.Meta(ge=0)] = 0.0  # largest softened-limit slack [rad or rad/s]
     status: Annotated[str, msgspec.Meta(max_length=64)] = ""
     plan_pos_m: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)] = ()  # predicted positions x_0..x_N
+    next_att_rad: Vec3 | None = None  # the plan's (roll, pitch, yaw) at the next tick [rad; ENU/FLU, Z-Y-X]: what
+    next_rate_rad_s: Vec3 | None = None  # a MAVLink bridge sends as the attitude setpoint; body rates [rad/s; FLU]
     rejected: Count = 0  # messages this agent has rejected so far (the report sums every process's count)
 
     def check(self) -> None:
@@ -152,6 +158,7 @@ class Command(_Msg, frozen=True):
         _bounded("rotor_forces_n", self.rotor_forces_n + self.force_estimate_n + (self.solve_ms, self.step_ms,
                                                                                   self.soft_violation))
         _bounded("plan_pos_m", _flat(self.plan_pos_m))
+        _bounded("next_att_rad", (self.next_att_rad or ()) + (self.next_rate_rad_s or ()))
 
 
 class Snapshot(_Msg, frozen=True):
@@ -367,6 +374,7 @@ class Keys:
         self.alive_all = f"{self.prefix}/alive/**"
         self.alive_views = f"{self.prefix}/alive/view/**"
         self.all_cmds = f"{self.prefix}/drone/*/cmd"
+        self.all_actuators = f"{self.prefix}/drone/*/actuators"
 
     def state(self, drone_id: str) -> str:
         return f"{self.prefix}/drone/{drone_id}/state"
@@ -376,6 +384,15 @@ class Keys:
 
     def cmd(self, drone_id: str) -> str:
         return f"{self.prefix}/drone/{drone_id}/cmd"
+
+    def truth(self, drone_id: str) -> str:
+        return f"{self.prefix}/drone/{drone_id}/truth"
+
+    def actuators(self, drone_id: str) -> str:
+        return f"{self.prefix}/drone/{drone_id}/actuators"
+
+    def alive_vehicle(self, drone_id: str) -> str:
+        return f"{self.prefix}/alive/vehicle/{drone_id}"
 
     def alive_agent(self, drone_id: str, token: str) -> str:
         """An agent's liveliness token: per process, so a refused second agent with the same id cannot end it."""
@@ -390,6 +407,8 @@ class Keys:
         parts = key[len(self.prefix) + 1:].split("/") if key.startswith(self.prefix + "/alive/") else []
         if len(parts) == 2:
             return parts[1], None, None
+        if len(parts) == 3 and parts[1] == "vehicle":
+            return "vehicle", parts[2], None
         if len(parts) == 4 and parts[1] == "agent":
             return "agent", parts[2], parts[3]
         return "", None, None

@@ -218,13 +218,21 @@ class SimHost:
             self.outcome = (ok, None if ok else "the plan ended before every waypoint was reached")
         return plan.done
 
-    def step(self, commands: dict[str, Command]) -> Snapshot:
-        """Advance one tick with these commands (a team drone without one holds its last: a deadline miss)."""
+    def step(self, commands: dict[str, Command], actuators: dict[str, Command] | None = None) -> Snapshot:
+        """Advance one tick with these commands (a team drone without one holds its last: a deadline miss).
+
+        actuators: the rotor forces of drones flown through MAVLink, from their (emulated) autopilots; they drive
+        those drones whatever the agent commanded (its command then only carries the diagnostics)."""
         w, before = self.world, self.snapshot()
         forces = np.zeros((len(w.ids), 4))
         t = w.t_s
+        actuators = actuators or {}
         for k, i in enumerate(w.ids):
-            if i in self.failsafes:
+            if i in actuators:
+                forces[k] = self._held[i] = np.asarray(actuators[i].rotor_forces_n)
+                if i in commands:
+                    self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
+            elif i in self.failsafes:
                 fs = self.failsafes[i]
                 forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
             elif i in commands:

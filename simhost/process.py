@@ -24,6 +24,7 @@ from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
 TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to be seen
+VEHICLE_WAIT_S = 30.0  # --via-mavlink: a join waits this long for its vehicle to be armed in offboard
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,8 @@ class SimOptions:
     start_timeout_s: float = 120.0  # the planner and the initial team must be up within this
     join_timeout_s: float = 60.0  # lockstep: a scheduled joiner must ask within this
     trace: bool = False
+    via_mavlink: bool = False  # every drone is flown through a MAVLink bridge and an emulated vehicle: its truth goes
+    # to drone/<id>/truth, its rotor forces come from drone/<id>/actuators, and the clock waits for its vehicle
 
 
 def _log(msg: str) -> None:
@@ -59,6 +62,8 @@ class SimProcess:
         self.tokens: dict[str, str] = {}  # drone id -> the liveliness token of its agent
         self.dead_tokens: set[str] = set()
         self.planner_alive = False
+        self.vehicles_ready: set[str] = set()  # --via-mavlink: drones whose emulated vehicle is armed in offboard
+        self.autopilot_left: dict[str, str] = {}  # drones whose vehicle left offboard, and its flight mode
         self.planner_lost = False
         self.last_plan: Plan | None = None
         self.agent_rejected: dict[str, int] = {}
@@ -87,6 +92,8 @@ class SimProcess:
             z.declare_subscriber(k.all_cmds, lambda s: put(("cmd", str(s.key_expr),
                                                                            s.payload.to_bytes()))),
             z.declare_subscriber(k.plan, lambda s: put(("plan", s.payload.to_bytes()))),
+            *([z.declare_subscriber(k.all_actuators, lambda s: put(("act", str(s.key_expr), s.payload.to_bytes())))]
+              if self.opts.via_mavlink else []),
             z.liveliness().declare_subscriber(k.alive_all, lambda s: put(
                 ("alive", str(s.key_expr), s.kind == _put_kind())), history=True),
         ]
@@ -94,10 +101,15 @@ class SimProcess:
     def _publish(self) -> wire.Snapshot:
         snap = self.host.snapshot()
         self.pub_world.put(wire.encode(snap))
-        for msg in self.host.states():
+        states = self.host.states()
+        if self.opts.via_mavlink:  # each vehicle's truth, failsafe or not: its autopilot flies it either way
+            states = [wire.DroneState(tick=snap.tick, t_s=snap.t_s, id=i, state=x)
+                      for i, x in zip(snap.ids, snap.states, strict=True) if i in self.vehicles_ready]
+        key = self.keys.truth if self.opts.via_mavlink else self.keys.state
+        for msg in states:
             pub = self.pub_state.get(msg.id)
             if pub is None:
-                pub = self.pub_state[msg.id] = self.z.declare_publisher(self.keys.state(msg.id))
+                pub = self.pub_state[msg.id] = self.z.declare_publisher(key(msg.id))
             pub.put(wire.encode(msg))
         return snap
 
@@ -114,7 +126,8 @@ class SimProcess:
             drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome[1] if ended else None)))
 
     # --- the inbox ----------------------------------------------------------------------------------------------
-    def _take(self, timeout: float, tick: int | None = None, cmds: dict | None = None) -> str | None:
+    def _take(self, timeout: float, tick: int | None = None, cmds: dict | None = None,
+              acts: dict | None = None) -> str | None:
         """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count only
         within a tick (tick given)."""
         try:
@@ -130,6 +143,8 @@ class SimProcess:
             self._command(item[1], item[2], tick, cmds)
         elif kind == "plan":
             self._plan(item[1], tick)
+        elif kind == "act":
+            self._actuators(item[1], item[2], tick, acts)
         return kind
 
     def _join_request(self, query) -> None:
@@ -151,6 +166,11 @@ class SimProcess:
         if role == "planner":
             self.planner_alive = alive
             self.planner_lost |= not alive
+        elif role == "vehicle":
+            (self.vehicles_ready.add if alive else self.vehicles_ready.discard)(drone_id)
+            if not alive and drone_id in self.host.joined and drone_id not in self.leaves:
+                self.autopilot_left[drone_id] = "its vehicle vanished"
+                self.leaves.append(drone_id)
         elif role == "agent":
             if alive:
                 self.live_tokens.add((drone_id, token))
@@ -174,6 +194,24 @@ class SimProcess:
         else:
             cmds[drone_id] = cmd
 
+    def _actuators(self, key: str, payload: bytes, tick: int | None, acts: dict | None) -> None:
+        """An emulated vehicle's rotor forces for this tick; a vehicle that left offboard flies its own failsafe,
+        and its drone leaves the team (the hook opens) as when its agent is lost."""
+        drone_id = Keys.drone_of(key)
+        act = self.gate.accept(Command, key, payload, drone_id=drone_id)
+        if act is None:
+            return
+        if drone_id not in self.host.world.ids or tick is None or act.tick != tick:
+            if tick is None or act.tick < tick:
+                self.late_commands += 1
+            else:
+                self.gate.reject(key, f"Command: actuators of {drone_id!r} for tick {act.tick} not expected now")
+            return
+        acts[drone_id] = act
+        if act.status != "offboard" and drone_id in self.host.joined and drone_id not in self.leaves:
+            self.autopilot_left[drone_id] = f"its autopilot left offboard for {act.status or 'another mode'}"
+            self.leaves.append(drone_id)
+
     def _plan(self, payload: bytes, tick: int | None) -> None:
         plan = self.gate.accept(Plan, self.keys.plan, payload, ids=set(self.host.world.ids))
         if plan is None:
@@ -194,8 +232,9 @@ class SimProcess:
         h = self.host
         for drone_id in self.leaves:
             if drone_id in h.joined:
-                _log(f"{drone_id}: agent lost at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
-                h.leave(drone_id, "agent lost")
+                why = self.autopilot_left.pop(drone_id, "agent lost")
+                _log(f"{drone_id}: {why} at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
+                h.leave(drone_id, why)
         self.leaves = []
         waiting = []
         for query, req, since in self.joins:
@@ -203,6 +242,12 @@ class SimProcess:
                 reply = JoinReply(ok=False, reason="a join needs the agent's liveliness token", run=h.run)
             elif req.token in self.dead_tokens:
                 reply = JoinReply(ok=False, reason="the agent's liveliness token is already gone", run=h.run)
+            elif self.opts.via_mavlink and req.id not in self.vehicles_ready:
+                if time.perf_counter() - since < VEHICLE_WAIT_S:
+                    waiting.append((query, req, since))  # its bridge arms its vehicle in offboard first
+                    continue
+                reply = JoinReply(ok=False, reason=f"its MAVLink vehicle was not armed in offboard within "
+                                                   f"{VEHICLE_WAIT_S:g} s", run=h.run)
             elif (req.id, req.token) not in self.live_tokens:
                 if time.perf_counter() - since < TOKEN_WAIT_S:
                     waiting.append((query, req, since))  # its token may still be on its way
@@ -252,8 +297,11 @@ class SimProcess:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")
             initial = set(h.initial)
-            if not self._wait(lambda: self.planner_alive and initial <= h.joined, opts.start_timeout_s):
-                missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"])
+            vehicles = initial if opts.via_mavlink else set()
+            if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,
+                              opts.start_timeout_s):
+                missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"]) + \
+                    [f"the vehicle of {i}" for i in sorted(vehicles - self.vehicles_ready)]
                 h.outcome = (False, f"not started: {', '.join(missing)} did not come up within "
                                     f"{opts.start_timeout_s:g} s")
                 return self._end()
@@ -285,18 +333,21 @@ class SimProcess:
             return
         tick_start = time.perf_counter()
         snap = self._publish()
-        k, need, cmds = snap.tick, set(h.team), {}
+        k, need, cmds, acts = snap.tick, set(h.team), {}, {}
+        need_acts = set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else set()
         self.last_plan = None
         # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)
         # gets the lockstep deadline and starts the clock, so a slow start is not counted as misses
         paced = realtime and h.last_plan is not None
         deadline = self._due(k + 1) if paced else tick_start + opts.deadline_s
-        while (self.last_plan is None or not need <= cmds.keys()) and not self.planner_lost:
+        while (self.last_plan is None or not need <= cmds.keys() or not need_acts <= acts.keys()) \
+                and not self.planner_lost:
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
-            self._take(left, k, cmds)
+            self._take(left, k, cmds, acts)
             need -= set(self.leaves)  # an agent that vanished is not waited for
+            need_acts &= self.vehicles_ready
         if self.planner_lost:
             h.interrupt("the planner vanished")
             return
@@ -315,7 +366,9 @@ class SimProcess:
         if h.plan(plan):
             return
         t_phys = time.perf_counter()
-        h.step(cmds)
+        if opts.via_mavlink:
+            h.deadline_misses += len(need_acts - acts.keys())
+        h.step(cmds, acts if opts.via_mavlink else None)
         t_end = time.perf_counter()
         self._timing(tick_start, t_phys, t_end, cmds)
         self._progress()

@@ -117,12 +117,25 @@ def test_run_writes_the_report_where_asked(tmp_path):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["bridge"], "bridge"),
+    (["bridge", "--id", "d1"], "--mavlink"),
+    (["bridge", "--id", "d1", "--mavlink", "bogus"], "not a MAVLink URL"),
+    (["bridge", "--id", "d1", "--mavlink", "udpout:127.0.0.1:0"], "port"),
+    (["bridge", "--id", "d1", "--mavlink", "/dev/nonexistent-tty,57600"], "no such serial device"),
+    (["bridge", "--id", "d1", "--mavlink", "udpout:127.0.0.1:5", "--sysid", "300"], "system id"),
+    (["bridge", "--id", "d1", "--mavlink", "udpout:127.0.0.1:5", "--signing-key", "/nonexistent"], "--signing-key"),
+    (["vehicle", "--id", "D!", "--mavlink", "udpin:127.0.0.1:5"], "--id"),
+    (["vehicle", "--id", "d9", "--mavlink", "udpin:127.0.0.1:5", "--standalone", "SC"], "d9"),
+    (["run", "SC", "--via-mavlink", "--local"], "--local"),
 ])
-def test_what_is_not_built_yet_is_refused_before_anything_starts(argv, needle, tmp_path, capsys, monkeypatch):
+def test_bad_bridge_and_vehicle_arguments_are_refused_before_anything_starts(argv, needle, tmp_path, capsys,
+                                                                             monkeypatch):
     monkeypatch.chdir(tmp_path)
     argv = [str(SCENARIOS / "paper.toml") if a == "SC" else a for a in argv]
-    assert main(argv) == 2
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's own errors
+        code = exc.code
+    assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
     assert not (tmp_path / "runs").exists()

@@ -1,0 +1,154 @@
+"""One MAVLink 2 link (pymavlink) as both ends of cooplift use it: the bridge (a companion computer) and the emulated
+vehicle (an autopilot). Opening with clear errors, signing, PX4 and ArduPilot mode numbers, and a reader thread that
+turns frames into checked inbox items; everything a hostile peer can send is refused here and counted.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")  # MAVLink 2 framing (signing, extensions): must precede the import
+from pymavlink import mavutil  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1
+ONBOARD_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER: what a companion computer calls itself
+NO_TICK_MS = 2**32 - 1  # a setpoint's time_boot_ms when it answers no telemetry (the preflight stream)
+
+# PX4 custom modes: main mode << 16 | sub mode << 24 (REFERENCE.md)
+PX4_MAIN = {"manual": 1, "altctl": 2, "posctl": 3, "auto": 4, "acro": 5, "offboard": 6, "stabilized": 7}
+PX4_AUTO_SUB = {"takeoff": 2, "loiter": 3, "mission": 4, "rtl": 5, "land": 6}
+ARDUPILOT_GUIDED_NOGPS = 20  # ArduCopter custom mode number
+ARDUPILOT_MODES = {0: "stabilize", 2: "althold", 4: "guided", 5: "loiter", 6: "rtl", 9: "land", 20: "guided_nogps"}
+
+
+def px4_custom_mode(main: str, sub: str | None = None) -> int:
+    return PX4_MAIN[main] << 16 | (PX4_AUTO_SUB[sub] if sub else 0) << 24
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """'offboard', 'auto.loiter', ... of a PX4 HEARTBEAT custom_mode."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = next((k for k, v in PX4_MAIN.items() if v == main), f"main{main}")
+    if name == "auto":
+        name += "." + next((k for k, v in PX4_AUTO_SUB.items() if v == sub), f"sub{sub}")
+    return name
+
+
+class LinkError(RuntimeError):
+    """The link cannot be opened or the peer does not answer; str() says which and why."""
+
+
+URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT",
+             "/dev/ttyXXX,BAUD")
+
+
+def url_problem(url: str) -> str | None:
+    """Why a MAVLink URL is not one pymavlink takes (None if fine); checked before anything starts."""
+    m = re.fullmatch(r"(udpin|udpout|udp|udpbcast|tcp|tcpin):([^:]+):(\d+)", url)
+    if m:
+        return None if 0 < int(m.group(3)) < 65536 else f"--mavlink {url!r}: port must be 1-65535"
+    if re.fullmatch(r"/dev/\S+?(,\d+)?", url):
+        return None if Path(url.split(",")[0]).exists() else f"--mavlink {url!r}: no such serial device"
+    return f"--mavlink {url!r} is not a MAVLink URL; use one of {', '.join(URL_FORMS)}"
+
+
+def load_key(path: str | Path) -> bytes:
+    """A MAVLink 2 signing key: a file holding 32 bytes, raw or as 64 hex digits."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise LinkError(f"--signing-key {path}: {exc.strerror}") from None
+    text = data.strip()
+    if re.fullmatch(rb"[0-9a-fA-F]{64}", text):
+        return bytes.fromhex(text.decode())
+    if len(data) == 32:
+        return data
+    raise LinkError(f"--signing-key {path}: must hold 32 bytes, raw or as 64 hex digits (it has {len(data)} bytes)")
+
+
+def open_link(url: str, sysid: int, compid: int, key: bytes | None = None):
+    """A pymavlink connection speaking MAVLink 2 as (sysid, compid); with a key, every frame out is signed and every
+    unsigned or wrongly signed frame in is refused (pymavlink counts them)."""
+    problem = url_problem(url)
+    if problem:
+        raise LinkError(problem)
+    serial = url.startswith("/dev/")
+    try:
+        conn = mavutil.mavlink_connection(url.split(",")[0] if serial else url,
+                                          baud=int(url.split(",")[1]) if serial and "," in url else 57600,
+                                          source_system=sysid, source_component=compid, autoreconnect=False,
+                                          dialect="common")
+    except Exception as exc:  # pymavlink raises bare OSError/socket errors with no URL in them
+        raise LinkError(f"--mavlink {url}: {getattr(exc, 'strerror', None) or exc}") from None
+    conn.mav.robust_parsing = True  # garbage is skipped (and counted as bad data), never raised
+    if key is not None:
+        conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda mav, msg_id: False)
+    return conn
+
+
+def refused_frames(conn) -> int:
+    """Frames the parser refused: bad signatures, replays and unsigned frames on a signed link."""
+    s = conn.mav.signing
+    return s.badsig_count + s.reject_count
+
+
+def finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+@dataclass
+class Frame:
+    """One received MAVLink message with who sent it."""
+
+    msg: object
+    sysid: int
+    compid: int
+
+    @property
+    def kind(self) -> str:
+        return self.msg.get_type()
+
+
+class Reader:
+    """Reads frames on a thread and hands the ones addressed to us (or to everyone) to `put`; what is not ours,
+    not parsable or not signed right is dropped and counted."""
+
+    def __init__(self, conn, own_sysid: int, put, peer_sysid: int | None = None) -> None:
+        self.conn, self.own, self.peer, self.put = conn, own_sysid, peer_sysid, put
+        self.ignored = 0  # another system's traffic, or addressed to another system
+        self.bad = 0  # unparsable bytes
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._loop, name="mavlink-reader", daemon=True)
+
+    def start(self) -> Reader:
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            except Exception:  # a socket error or a frame pymavlink could not take: counted, the link lives on
+                self.bad += 1
+                continue
+            if msg is None:
+                continue
+            if msg.get_type() == "BAD_DATA":
+                self.bad += 1
+                continue
+            src = msg.get_srcSystem()
+            target = getattr(msg, "target_system", 0)
+            if (self.peer is not None and src != self.peer) or target not in (0, self.own):
+                self.ignored += 1
+                continue
+            self.put(("mavlink", Frame(msg, src, msg.get_srcComponent())))

@@ -1,0 +1,252 @@
+"""An emulated PX4-style vehicle: one simulated drone that speaks MAVLink like a PX4 autopilot, so the bridge (and any
+ground station: MAVSDK, QGroundControl, MAVProxy) can fly it as it would fly hardware.
+
+`Autopilot` is the pure part: flight modes, arming rules, COMMAND_LONG handling, the loss-of-offboard failsafe and the
+controllers that turn an attitude setpoint, a position hold or a landing into rotor forces. `VehicleNode` puts it
+on a MAVLink link (heartbeat, acks, telemetry); the simhost or a small world of its own supplies the physics.
+
+The attitude controller runs once per control tick, as the MPC does: per axis it picks the one angular acceleration
+that best reaches the setpoint's attitude and body rate at the end of the tick (least squares, the rate weighted by
+dt/2). When the setpoint is the MPC's own plan the answer is the MPC's own rotor forces; a held setpoint is reached
+deadbeat in two ticks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.model import mixer
+from bridge import frames
+from bridge.link import PX4_AUTO_SUB, PX4_MAIN, mavlink, px4_custom_mode
+from cooplift.scenario import Vehicle
+from cooplift.state import L_ANG, L_RATE, POS, QUAT, VEL, YAW, quat_to_euler, to_linear
+
+OFFBOARD_LOSS_S = 1.0  # PX4 COM_OF_LOSS_T: offboard without a fresh setpoint this long -> failsafe
+FAILSAFE_HOLD_S = 1.0  # the failsafe holds position this long, then lands
+SIGNAL_FRESH_S = 0.5  # offboard can be entered (and armed in) only with a setpoint this recent [wall s]
+LAND_SPEED_M_S = 0.5  # PX4 MPC_LAND_SPEED
+LANDED_Z_M = 0.05
+MAX_HOLD_TILT_RAD = math.radians(20.0)  # the hold and land controllers' tilt limit
+HOLD_OMEGA = 2.0  # rad/s, natural frequency of the hold/land position loop (critically damped)
+FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms in the air (PX4, ArduPilot)
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A received SET_ATTITUDE_TARGET, in cooplift's frames."""
+
+    q_enu_flu: np.ndarray  # (4,) w, x, y, z
+    thrust_n: float  # collective [N]
+    rates_flu_rad_s: np.ndarray  # (3,) body rates feed-forward (zero if the mask ignores them)
+    stamp_ms: int  # its time_boot_ms: the telemetry time it answers (link.NO_TICK_MS: none)
+
+
+def attitude_forces(vehicle: Vehicle, dt: float, state: np.ndarray, rpy_sp: np.ndarray, rates_sp: np.ndarray,
+                    thrust_n: float) -> np.ndarray:
+    """(4,) rotor forces [N] for one tick of dt [s] that bring the drone's (roll, pitch, yaw) [rad; ENU Z-Y-X] and
+    body rates [rad/s; FLU] to the setpoint at the tick's end (least squares per axis), with this collective."""
+    x = to_linear(state)
+    angle, rate = x[L_ANG], x[L_RATE]
+    target = rpy_sp.copy()
+    target[2] = angle[2] + math.remainder(rpy_sp[2] - angle[2], 2 * math.pi)  # yaw the short way round
+    alpha = dt * dt / 2
+    c_angle = angle + rate * dt - target
+    c_rate = (dt / 2) * (rate - rates_sp)
+    accel = -(c_angle + c_rate) / (2 * alpha)  # rad/s^2
+    torque = np.asarray(vehicle.inertia) * accel
+    return _allocate(vehicle, thrust_n, torque)
+
+
+def _allocate(vehicle: Vehicle, thrust_n: float, torque_nm: np.ndarray) -> np.ndarray:
+    """Rotor forces for a collective thrust [N] and body torques [N m; FLU] within [0, max], by priority as an
+    autopilot's mixer does: the collective first, then as much of the roll and pitch torque as fits, then of the yaw."""
+    inv = np.linalg.inv(np.vstack([np.ones(4), mixer(vehicle)]))
+    fmax = vehicle.max_rotor_force
+    base = inv[:, 0] * min(max(thrust_n, 0.0), 4 * fmax)
+    base = np.clip(base, 0.0, fmax)
+    for part in (inv[:, 1:3] @ torque_nm[:2], inv[:, 3] * torque_nm[2]):
+        base = base + _fit(base, part, fmax) * part
+    return np.clip(base, 0.0, fmax)
+
+
+def _fit(base: np.ndarray, part: np.ndarray, fmax: float) -> float:
+    """The largest s in [0, 1] with base + s part within [0, fmax]."""
+    s = 1.0
+    for b, p in zip(base, part, strict=True):
+        if p > 1e-12:
+            s = min(s, (fmax - b) / p)
+        elif p < -1e-12:
+            s = min(s, -b / p)
+    return max(s, 0.0)
+
+
+def position_attitude(vehicle: Vehicle, gravity: float, state: np.ndarray, pos_ref: np.ndarray, vel_ref: np.ndarray,
+                      yaw_rad: float) -> tuple[np.ndarray, float]:
+    """The hold and land controllers: ((roll, pitch, yaw) [rad; ENU], collective [N]) that steer toward pos_ref
+    (critically damped at HOLD_OMEGA, tilt at most MAX_HOLD_TILT_RAD)."""
+    accel = HOLD_OMEGA**2 * (pos_ref - state[POS]) + 2 * HOLD_OMEGA * (vel_ref - state[VEL])
+    vertical = max(gravity + accel[2], 0.2 * gravity)  # never command free fall
+    horizontal = accel[:2]
+    limit, size = vertical * math.tan(MAX_HOLD_TILT_RAD), float(np.linalg.norm(accel[:2]))
+    if size > limit:
+        horizontal = horizontal * (limit / size)
+    force = vehicle.mass * np.array([*horizontal, vertical])
+    b3 = force / np.linalg.norm(force)
+    b1c = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
+    b2 = np.cross(b3, b1c)
+    b2 /= np.linalg.norm(b2)
+    b1 = np.cross(b2, b3)
+    r = np.column_stack([b1, b2, b3])  # body FLU -> world ENU
+    rpy = np.array([math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
+                    math.atan2(r[1, 0], r[0, 0])])
+    return rpy, float(force @ b3)
+
+
+class Autopilot:
+    """The vehicle's flight modes and controllers. Times: `now_s` is the vehicle's own clock (the simulation's),
+    `wall_s` the link's (the freshness of the offboard signal)."""
+
+    def __init__(self, vehicle: Vehicle, gravity: float, control_dt: float) -> None:
+        self.vehicle, self.gravity, self.dt = vehicle, gravity, control_dt
+        self.armed = False
+        self.mode = "auto.loiter"  # PX4 boots in hold (no RC)
+        self.failsafe = False  # the mode is the loss-of-offboard failsafe's, not the operator's
+        self.setpoint: Setpoint | None = None
+        self.setpoint_wall_s = -math.inf  # when the last setpoint arrived
+        self.setpoint_used_s = -math.inf  # sim time of the last tick a fresh setpoint flew
+        self.state: np.ndarray | None = None  # the latest truth (13,)
+        self.now_s = 0.0
+        self._hold: np.ndarray | None = None  # position the hold keeps [m; ENU]
+        self._land_from: tuple[np.ndarray, float] | None = None  # (position, time) the landing began
+        self._failsafe_at_s = 0.0
+        self.rejected_setpoints = 0
+
+    # --- the link side ----------------------------------------------------------------------------------------
+    def take_setpoint(self, sp: Setpoint, wall_s: float) -> None:
+        self.setpoint, self.setpoint_wall_s = sp, wall_s
+
+    def signal_fresh(self, wall_s: float) -> bool:
+        return wall_s - self.setpoint_wall_s < SIGNAL_FRESH_S
+
+    @property
+    def custom_mode(self) -> int:
+        main, _, sub = self.mode.partition(".")
+        return px4_custom_mode(main, sub or None)
+
+    @property
+    def landed(self) -> bool:
+        return self.state is None or self.state[2] < LANDED_Z_M
+
+    def command(self, cmd: int, params: tuple[float, ...], wall_s: float) -> int:
+        """A COMMAND_LONG -> its MAV_RESULT (the caller acks it)."""
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm(params[0] > 0.5, int(params[1]) == FORCE_DISARM, wall_s)
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(params[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            main = next((k for k, v in PX4_MAIN.items() if v == int(params[1])), None)
+            sub = next((k for k, v in PX4_AUTO_SUB.items() if v == int(params[2])), None)
+            if main == "offboard":
+                return self._enter("offboard", wall_s)
+            if main == "auto" and sub in ("loiter", "land"):
+                return self._enter(f"auto.{sub}", wall_s)
+            return mavlink.MAV_RESULT_UNSUPPORTED  # the emulator flies offboard, hold and land only
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            return self._enter("auto.land", wall_s)
+        if cmd in (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                   mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            return mavlink.MAV_RESULT_ACCEPTED  # telemetry already streams at the tick rate
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def _arm(self, arm: bool, force: bool, wall_s: float) -> int:
+        if not arm:
+            if not self.landed and not force:
+                return mavlink.MAV_RESULT_DENIED  # disarming in the air drops the drone
+            self.armed = False
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.mode == "offboard" and not self.signal_fresh(wall_s):
+            return mavlink.MAV_RESULT_DENIED  # PX4: no arming in offboard without the offboard signal
+        self.armed = True
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _enter(self, mode: str, wall_s: float) -> int:
+        if mode == "offboard" and not self.signal_fresh(wall_s):
+            return mavlink.MAV_RESULT_DENIED  # proof of life first: a setpoint stream must be running
+        self._switch(mode)
+        self.failsafe = False
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _switch(self, mode: str) -> None:
+        self.mode = mode
+        pos = self.state[POS].copy() if self.state is not None else np.zeros(3)
+        self._hold = pos if mode == "auto.loiter" else None
+        self._land_from = (pos, self.now_s) if mode == "auto.land" else None
+        if mode == "offboard":
+            self.setpoint_used_s = self.now_s  # the loss timer starts with the mode
+
+    # --- one tick ---------------------------------------------------------------------------------------------
+    def actuate(self, state: np.ndarray, t_s: float, setpoint: Setpoint | None) -> np.ndarray:
+        """(4,) rotor forces [N] over the tick starting at t_s [s] from state (13,); setpoint: the one that answers
+        this tick's telemetry, or None if none came."""
+        self.state, self.now_s = np.asarray(state, dtype=float), t_s
+        if self.mode == "offboard":
+            if setpoint is not None:
+                self.setpoint_used_s = t_s
+            elif t_s - self.setpoint_used_s >= OFFBOARD_LOSS_S - 1e-9:
+                self._switch("auto.loiter")  # the loss-of-offboard failsafe: hold, then land
+                self.failsafe, self._failsafe_at_s = True, t_s
+        if self.failsafe and self.mode == "auto.loiter" and t_s - self._failsafe_at_s >= FAILSAFE_HOLD_S:
+            self._switch("auto.land")
+        if self.mode == "auto.land" and self.armed and self.landed and t_s - self._land_from[1] > 1.0:
+            self.armed = False  # PX4 auto-disarms after touchdown
+        if not self.armed:
+            return np.zeros(4)
+        if self.mode == "offboard":
+            sp = setpoint or self.setpoint  # PX4 flies the last setpoint until the loss timeout
+            if sp is None:
+                return np.zeros(4)
+            rpy = quat_to_euler(sp.q_enu_flu)
+            return attitude_forces(self.vehicle, self.dt, self.state, rpy, sp.rates_flu_rad_s, sp.thrust_n)
+        return self._position_mode()
+
+    def _position_mode(self) -> np.ndarray:
+        yaw = float(to_linear(self.state)[YAW])
+        if self.mode == "auto.land":
+            start, t0 = self._land_from
+            z = max(start[2] - LAND_SPEED_M_S * (self.now_s - t0), -0.1)  # a little below: it surely touches
+            ref, vel = np.array([start[0], start[1], z]), np.array([0.0, 0.0, -LAND_SPEED_M_S if z > -0.1 else 0.0])
+        else:
+            ref, vel = self._hold, np.zeros(3)
+        rpy, thrust = position_attitude(self.vehicle, self.gravity, self.state, ref, vel, yaw)
+        return attitude_forces(self.vehicle, self.dt, self.state, rpy, np.zeros(3), thrust)
+
+
+def decode_setpoint(msg, vehicle: Vehicle, gravity: float) -> Setpoint | None:
+    """A SET_ATTITUDE_TARGET as a Setpoint, or None if it is unfit to fly (non-finite, not a unit quaternion,
+    thrust outside 0..1, or a mask that leaves out the attitude or the thrust): PX4 refuses those too."""
+    q = np.array(msg.q, dtype=float)
+    rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rates)) and math.isfinite(msg.thrust)):
+        return None
+    if abs(np.linalg.norm(q) - 1.0) > 1e-3 or not 0.0 <= msg.thrust <= 1.0 or msg.type_mask & (64 | 128):
+        return None
+    if np.any(np.abs(rates) > 100.0):
+        return None
+    q_enu = frames.quat_ned_frd_to_enu_flu(q / np.linalg.norm(q))
+    rates_flu = frames.frd_to_flu(rates) if not msg.type_mask & 7 else np.zeros(3)
+    force = frames.thrust_force_n(msg.thrust, vehicle.mass, gravity, vehicle.hover_thrust)
+    return Setpoint(q_enu, force, rates_flu, int(msg.time_boot_ms))
+
+
+def telemetry(conn, state: np.ndarray, t_ms: int) -> None:
+    """LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE of a truth state (13,) at time_boot_ms t_ms."""
+    pos, vel = frames.enu_to_ned(state[POS]), frames.enu_to_ned(state[VEL])
+    q = frames.quat_enu_flu_to_ned_frd(state[QUAT])
+    rates = frames.flu_to_frd(state[10:13])
+    conn.mav.local_position_ned_send(t_ms, *map(float, pos), *map(float, vel))
+    conn.mav.attitude_quaternion_send(t_ms, *map(float, q), *map(float, rates))
+    rpy = frames.euler_enu_to_ned(to_linear(state)[L_ANG])
+    conn.mav.attitude_send(t_ms, *map(float, rpy), *map(float, rates))
