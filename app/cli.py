@@ -211,7 +211,7 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_parser(role, help=f"the {role} role alone (not built yet)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
-    bench.add_argument("name", choices=["sim", "mpc", "swarm"])
+    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge"])
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
     return p
@@ -611,6 +611,10 @@ def _bench(args: argparse.Namespace) -> int:
         from benchmarks.mpc import run
 
         run(args.json_path, ticks=30 if args.quick else 300)
+    elif args.name == "bridge":
+        from benchmarks.bridge import run
+
+        run(args.json_path, quick=args.quick)
     else:
         from benchmarks.swarm import run
 

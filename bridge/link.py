@@ -120,7 +120,7 @@ class Reader:
     """Reads frames on a thread and hands the ones addressed to us (or to everyone) to `put`; what is not ours,
     not parsable or not signed right is dropped and counted."""
 
-    def __init__(self, conn, own_sysid: int, put, peer_sysid: int | None = None) -> None:
+    def __init__(self, conn, own_sysid: int | None, put, peer_sysid: int | None = None) -> None:
         self.conn, self.own, self.peer, self.put = conn, own_sysid, peer_sysid, put
         self.ignored = 0  # another system's traffic, or addressed to another system
         self.bad = 0  # unparsable bytes
@@ -148,7 +148,7 @@ class Reader:
                 continue
             src = msg.get_srcSystem()
             target = getattr(msg, "target_system", 0)
-            if (self.peer is not None and src != self.peer) or target not in (0, self.own):
+            if (self.peer is not None and src != self.peer) or (self.own is not None and target not in (0, self.own)):
                 self.ignored += 1
                 continue
             self.put(("mavlink", Frame(msg, src, msg.get_srcComponent())))

@@ -85,9 +85,6 @@ class Bridge:
 
     conn: object
     drone_id: str
-    vehicle: Vehicle
-    gravity: float
-    control_dt: float
     target: int  # the vehicle's system id
     autopilot: str = "px4"  # or "ardupilot"
     arm: bool = False
@@ -107,12 +104,21 @@ class Bridge:
     stale: bool = False
     tel: Telemetry = field(default_factory=Telemetry)
     tick_ms: dict = field(default_factory=dict)  # tick -> the telemetry time_boot_ms its state was made of
+    vehicle: Vehicle | None = None  # known once the mission is found (fly): until then only the preflight stream
+    gravity: float = 9.81
+    control_dt: float = 0.1
     sent_setpoints: int = 0
     refused_commands: int = 0  # agent commands unfit to send (no planned attitude, non-finite)
     stale_events: int = 0
 
+    def fly(self, vehicle: Vehicle, gravity: float, control_dt: float, publish) -> None:
+        """The drone the bridge flies, now that the mission is known."""
+        self.vehicle, self.gravity, self.control_dt, self.publish = vehicle, gravity, control_dt, publish
+
     # --- from the agent -------------------------------------------------------------------------------------
     def on_command(self, cmd: Command, wall_s: float) -> None:
+        if self.vehicle is None:
+            return
         if cmd.next_att_rad is None:
             self._refuse(f"the command of tick {cmd.tick} has no planned attitude (next_att_rad): a controller "
                          "flown through MAVLink must plan its attitude")
@@ -174,6 +180,8 @@ class Bridge:
         return self.in_mode and (self.armed or not self.arm)
 
     def _modes(self, wall_s: float) -> None:
+        if self.vehicle is None:  # no mode change, no arming before the mission and its drone are known
+            return
         p = self.pending
         if p is not None:
             if wall_s - p.sent_at >= ACK_TIMEOUT_S:
@@ -339,24 +347,30 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     log = lambda m: _log(drone_id, m)  # noqa: E731
+    conn = open_link(url, sysid, ONBOARD_COMPONENT, key)
+    reader = Reader(conn, sysid, inbox.put, peer_sysid=sysid).start()
+    bridge = Bridge(conn, drone_id, target=sysid, autopilot=autopilot, arm=arm, on_stale=on_stale, stamp=stamp,
+                    log=log)
+    log(f"MAVLink {url} -> system {sysid} ({autopilot}{', signed' if key else ''}); waiting for its heartbeat")
+    try:  # the vehicle first: an unreachable one is reported within connect_timeout_s, before any mission is sought
+        wait_for_vehicle(bridge, inbox, connect_timeout_s)
+    except BaseException:
+        reader.stop()
+        raise
     with open_session(opts) as z:
         run = find_sim(z, opts.run, start_timeout_s)
         keys = Keys(run)
         s = fetch_scenario(z, keys)
-        conn = open_link(url, sysid, ONBOARD_COMPONENT, key)
-        reader = Reader(conn, sysid, inbox.put, peer_sysid=sysid).start()
         gate = wire.Gate(log)
         pub = z.declare_publisher(keys.state(drone_id))
-        bridge = Bridge(conn, drone_id, s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt,
-                        sysid, autopilot, arm, on_stale, stamp, publish=lambda m: pub.put(wire.encode(m)), log=log)
+        bridge.fly(s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt,
+                   publish=lambda m: pub.put(wire.encode(m)))
         keep = [watch_sim(z, run, lambda: inbox.put(("gone", None))),
                 z.declare_subscriber(keys.cmd(drone_id), lambda smp: inbox.put(("cmd", smp.payload.to_bytes())))]
         if stamp == "ref":
             keep.append(z.declare_subscriber(keys.ref(drone_id), lambda smp: inbox.put(("ref",
                                                                                       smp.payload.to_bytes()))))
-        log(f"MAVLink {url} -> system {sysid} ({autopilot}{', signed' if key else ''}); waiting for its heartbeat")
         try:
-            wait_for_vehicle(bridge, inbox, connect_timeout_s)
             while True:
                 now = time.monotonic()
                 bridge.tick(now)

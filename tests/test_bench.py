@@ -52,3 +52,14 @@ def test_bench_mpc_without_its_baseline_says_what_to_install(monkeypatch, capsys
     assert main(["bench", "mpc", "--quick"]) == 2
     err = capsys.readouterr().err.strip()
     assert "cvxpy" in err and "cooplift[bench]" in err and len(err.splitlines()) == 1
+
+
+def test_bench_bridge_writes_contract_json(tmp_path):
+    path = tmp_path / "bridge.json"
+    assert main(["bench", "bridge", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    rows = {r["metric"]: r for r in doc["results"]}
+    assert set(rows) == {"setpoint_latency", "throughput", "mission"}
+    assert 0 < rows["setpoint_latency"]["p50_ms"] <= rows["setpoint_latency"]["p99_ms"]
+    assert rows["throughput"]["messages_per_s"] > 0 and rows["throughput"]["received"] <= rows["throughput"]["sent"]
+    assert rows["mission"]["realtime_factor_direct"] > 0 and rows["mission"]["realtime_factor_mavlink"] > 0

@@ -1,0 +1,145 @@
+"""`cooplift bench bridge`: what the MAVLink path costs.
+
+- setpoint_latency: an agent's command into the bridge -> SET_ATTITUDE_TARGET over UDP on loopback -> the emulated
+  vehicle's parser, checks and attitude controller -> rotor forces; p50/p99 over many commands, one at a time.
+- throughput: commands one bridge converts and sends per second, counted where the vehicle receives them.
+- mission: a scenario flown distributed, direct and --via-mavlink (lockstep), and the real-time factor of each.
+"""
+
+from __future__ import annotations
+
+import queue
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import emit
+from bridge.link import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Reader, open_link
+from bridge.process import Bridge
+from bridge.vehicle import Autopilot
+from bridge.vehicle_process import VehicleNode
+from cooplift.scenario import Vehicle
+from cooplift.state import drone_at_rest
+from cooplift.wire import Command
+
+G = 9.81
+DT = 0.1
+
+
+def _pair():
+    """A bridge and an emulated vehicle (armed, in offboard) on a fresh UDP port of loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    vehicle = Vehicle()
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    vconn = open_link(f"udpin:127.0.0.1:{port}", 1, AUTOPILOT_COMPONENT)
+    reader = Reader(vconn, 1, inbox.put).start()
+    ap = Autopilot(vehicle, G, DT)
+    ap.armed, ap.mode = True, "offboard"
+    node = VehicleNode(ap, vconn, 1, "d1", G)
+    bconn = open_link(f"udpout:127.0.0.1:{port}", 1, ONBOARD_COMPONENT)
+    bridge = Bridge(bconn, "d1", target=1, log=lambda m: None)
+    bridge.fly(vehicle, G, DT, publish=None)
+    return bridge, node, inbox, reader, (vconn, bconn)
+
+
+def _command(tick: int) -> Command:
+    f = Vehicle().mass * G / 4
+    return Command(tick=tick, id="d1", rotor_forces_n=(f, f * 1.01, f, f * 0.99), next_att_rad=(0.01, -0.02, 0.3),
+                   next_rate_rad_s=(0.0, 0.1, 0.0))
+
+
+def latency(samples: int) -> dict:
+    bridge, node, inbox, reader, conns = _pair()
+    state = drone_at_rest((0.0, 0.0, 1.0))
+    out = []
+    try:
+        for k in range(samples + 50):
+            t0 = time.perf_counter()
+            bridge.on_command(_command(k), time.monotonic())
+            _, frame = inbox.get(timeout=2.0)
+            node.handle(frame, time.monotonic())
+            forces = node.ap.actuate(state, k * DT, node.latest)
+            t1 = time.perf_counter()
+            assert np.all(np.isfinite(forces))
+            if k >= 50:  # warm-up excluded
+                out.append((t1 - t0) * 1e3)
+    finally:
+        reader.stop()
+        for c in conns:
+            c.close()
+    return {"metric": "setpoint_latency", "p50_ms": float(np.percentile(out, 50)),
+            "p99_ms": float(np.percentile(out, 99)), "samples": len(out)}
+
+
+def throughput(seconds: float) -> dict:
+    bridge, node, inbox, reader, conns = _pair()
+    received = [0]
+    stop = threading.Event()
+
+    def count() -> None:
+        while not stop.is_set():
+            try:
+                _, frame = inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            node.handle(frame, time.monotonic())
+            received[0] += 1
+
+    counter = threading.Thread(target=count, daemon=True)
+    counter.start()
+    t0 = time.perf_counter()
+    k = 0
+    while time.perf_counter() - t0 < seconds:
+        bridge.on_command(_command(k), time.monotonic())
+        k += 1
+    elapsed = time.perf_counter() - t0
+    end = time.monotonic() + 2.0
+    while received[0] < k and time.monotonic() < end:
+        time.sleep(0.01)  # let the last datagrams land before counting
+    stop.set()
+    counter.join(1.0)
+    reader.stop()
+    for c in conns:
+        c.close()
+    return {"metric": "throughput", "messages_per_s": received[0] / elapsed, "sent": k, "received": received[0]}
+
+
+def mission(scenario_path: Path) -> dict:
+    from app.launcher import Launch, fly
+    from cooplift.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    row = {"metric": "mission", "scenario": scenario.name}
+    for name, via in (("direct", False), ("mavlink", True)):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        with tempfile.TemporaryDirectory() as tmp:
+            launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",
+                            endpoint=f"tcp/127.0.0.1:{port}", run=f"bench-bridge-{name}-{port}", via_mavlink=via)
+            report, why = fly(launch)
+        if report is None or not report["ok"]:
+            raise RuntimeError(f"bench bridge: the {name} run failed: {why or report['failure']}")
+        row[f"realtime_factor_{name}"] = report["realtime_factor"]
+        row[f"wall_s_{name}"] = report["wall_time_s"]
+        row[f"box_error_max_m_{name}"] = max(e["error_m"] for e in report["events"] if e["kind"] == "waypoint")
+    return row
+
+
+def run(json_path: str | None = None, quick: bool = False) -> dict:
+    from app.cli import DEFAULT_SCENARIO
+
+    scenarios = DEFAULT_SCENARIO.parent
+    rows = [latency(200 if quick else 5000), throughput(0.5 if quick else 5.0),
+            mission(scenarios / ("drones-only.toml" if quick else "paper-three.toml"))]
+    return emit("bridge", rows, json_path, notes={
+        "setup": "loopback UDP, MAVLink 2 unsigned, pymavlink 2.4.50; latency and throughput in one process (the "
+                 "bridge's send and the vehicle's receive, parse, checks and attitude controller); mission: "
+                 "lockstep, one process per role, a bridge and an emulated vehicle per drone",
+        "targets": "setpoint stream >= 20 Hz per drone (PX4 needs > 2 Hz)"})

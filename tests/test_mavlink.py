@@ -1,0 +1,385 @@
+"""The MAVLink bridge and the emulated vehicle, with real MAVLink 2 bytes over UDP on loopback.
+
+Each test has its own ports; the tests wait on frames with timeouts (no sleeps as synchronisation) and stop every
+process they start."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from bridge import frames
+from bridge.link import NO_TICK_MS, Reader, mavlink, open_link, px4_custom_mode, px4_mode_name
+from bridge.process import STREAM_HZ, WATCHDOG_S, Bridge
+from cooplift.scenario import Vehicle
+from cooplift.wire import Command
+from tests.conftest import ROOT
+from tests.helpers import free_port
+from tests.test_distributed import processes_of
+
+SCENARIOS = ROOT / "scenarios"
+pytestmark = pytest.mark.timeout(240)
+G = 9.81
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Peer:
+    """The other end of a link, written with plain pymavlink: frames land in a queue, with their arrival time."""
+
+    def __init__(self, url: str, sysid: int, compid: int, key: bytes | None = None) -> None:
+        self.conn = open_link(url, sysid, compid, key)
+        self.frames: queue.SimpleQueue = queue.SimpleQueue()
+        self.reader = Reader(self.conn, None, lambda item: self.frames.put((time.monotonic(), item[1]))).start()
+
+    def wait(self, kind: str, timeout_s: float, where=lambda m: True, during=None):
+        """The first frame of this kind (and condition) within timeout_s; during() is called meanwhile."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if during is not None:
+                during()
+            try:
+                _, frame = self.frames.get(timeout=0.02)
+            except queue.Empty:
+                continue
+            if frame.kind == kind and where(frame.msg):
+                return frame.msg
+        return None
+
+    def drain(self) -> list:
+        out = []
+        while True:
+            try:
+                out.append(self.frames.get_nowait())
+            except queue.Empty:
+                return out
+
+    def hello(self, timeout_s: float = 20.0):
+        """Heartbeat (as a companion computer) every 0.2 s until the vehicle's own HEARTBEAT comes back: a udpin
+        vehicle learns where we are from our first frame, and its process may still be starting."""
+        last = [0.0]
+
+        def beat() -> None:
+            if time.monotonic() - last[0] > 0.2:
+                last[0] = time.monotonic()
+                self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0,
+                                             0, 4)
+        return self.wait("HEARTBEAT", timeout_s, during=beat)
+
+    def close(self) -> None:
+        self.reader.stop()
+        self.reader.thread.join(1.0)
+        self.conn.close()
+
+
+def start_vehicle(*extra: str, port: int, sysid: int = 1) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "app.cli", "vehicle", "--id", "d1", "--mavlink",
+                             f"udpin:127.0.0.1:{port}", "--sysid", str(sysid), "--standalone",
+                             str(SCENARIOS / "drones-only.toml"), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def stop(proc: subprocess.Popen) -> str:
+    proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def level_setpoint(peer: Peer, thrust: float, roll_deg: float = 0.0, yaw_ned_rad: float = math.pi / 2) -> None:
+    """SET_ATTITUDE_TARGET: roll about the nose, heading yaw_ned (pi/2: east, the drone's start)."""
+    q = frames.quat_enu_flu_to_ned_frd(frames_euler_enu(roll_deg, yaw_ned_rad))
+    peer.conn.mav.set_attitude_target_send(NO_TICK_MS, 1, 1, 7, list(q), 0, 0, 0, thrust)
+
+
+def frames_euler_enu(roll_deg: float, yaw_ned_rad: float) -> np.ndarray:
+    from cooplift.state import euler_to_quat
+
+    rpy_ned = np.array([math.radians(roll_deg), 0.0, yaw_ned_rad])
+    return euler_to_quat(frames.euler_ned_to_enu(rpy_ned))
+
+
+def command(peer: Peer, cmd: int, *params: float, stream=None):
+    """COMMAND_LONG to system 1 and its COMMAND_ACK (None if none came within 2 s)."""
+    p = list(params) + [0.0] * (7 - len(params))
+    peer.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+    return peer.wait("COMMAND_ACK", 2.0, lambda m: m.command == cmd, during=stream)
+
+
+def stream_for(peer: Peer, seconds: float, thrust: float, roll_deg: float = 0.0) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        level_setpoint(peer, thrust, roll_deg)
+        time.sleep(0.02)  # the stream's pace (50 Hz), not a synchronisation
+
+
+def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_stop():
+    port = free_udp_port()
+    proc = start_vehicle(port=port)
+    peer = Peer(f"udpout:127.0.0.1:{port}", 1, 191)
+    try:
+        hb = peer.hello()
+        assert hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and px4_mode_name(hb.custom_mode) == \
+            "auto.loiter" and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        # proof of life first: offboard (and arming in it) is refused without a setpoint stream
+        ack = command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
+        assert command(peer, 42424).result == mavlink.MAV_RESULT_UNSUPPORTED  # every command gets its ack
+        stream_for(peer, 1.2, 0.0)
+        assert command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, stream=lambda: level_setpoint(peer, 0.0)).result \
+            == mavlink.MAV_RESULT_ACCEPTED
+        assert command(peer, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, stream=lambda: level_setpoint(peer, 0.0)) \
+            .result == mavlink.MAV_RESULT_ACCEPTED
+        peer.drain()
+        stream_for(peer, 1.5, 0.6)  # hover thrust is 0.5: it climbs
+        got = peer.drain()
+        pos = [f.msg for _, f in got if f.kind == "LOCAL_POSITION_NED"]
+        assert pos[-1].z < -0.1 and pos[-1].vz < 0, "it climbs (NED z is down)"
+        span = got[-1][0] - got[0][0]
+        assert len(pos) / span >= 50, f"telemetry at {len(pos) / span:.0f} Hz"
+        stream_for(peer, 1.0, 0.5, roll_deg=10.0)
+        att = [f.msg for _, f in peer.drain() if f.kind == "ATTITUDE"][-1]
+        assert abs(math.degrees(att.roll) - 10.0) < 1.0, f"rolled to {math.degrees(att.roll):.1f} deg"
+        armed_hb = peer.wait("HEARTBEAT", 2.0, during=lambda: level_setpoint(peer, 0.5, 10.0))
+        assert px4_mode_name(armed_hb.custom_mode) == "offboard" and armed_hb.base_mode & 128
+        level_setpoint(peer, 0.5)
+        last = time.monotonic()  # the setpoints stop here
+        hold = peer.wait("HEARTBEAT", 3.0, lambda m: px4_mode_name(m.custom_mode) != "offboard")
+        t_hold = time.monotonic() - last
+        assert hold is not None and px4_mode_name(hold.custom_mode) == "auto.loiter"
+        assert 0.9 <= t_hold <= 1.4, f"the loss-of-offboard failsafe after {t_hold:.2f} s"
+        land = peer.wait("HEARTBEAT", 3.0, lambda m: px4_mode_name(m.custom_mode) == "auto.land")
+        assert land is not None, "the failsafe holds, then lands"
+    finally:
+        peer.close()
+        out = stop(proc)
+    assert "loss-of-offboard failsafe" in out
+
+
+class FakePx4:
+    """A vehicle end for the bridge written in plain pymavlink: PX4 heartbeats, acks, and a record of setpoints."""
+
+    def __init__(self, port: int) -> None:
+        self.peer = Peer(f"udpin:127.0.0.1:{port}", 1, 1)
+        self.armed, self.mode = False, px4_custom_mode("posctl")
+        self.setpoints: list[tuple[float, object]] = []
+        self.commands: list[tuple[float, object]] = []
+        self.heard = False
+
+    def serve(self, seconds: float = 0.0) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            for t, f in self.peer.drain():
+                if f.kind == "HEARTBEAT" and not self.heard:
+                    self.heard = True
+                    self.beat()
+                elif f.kind == "SET_ATTITUDE_TARGET":
+                    self.setpoints.append((t, f.msg))
+                elif f.kind == "COMMAND_LONG":
+                    self.commands.append((t, f.msg))
+                    if f.msg.command == mavlink.MAV_CMD_DO_SET_MODE:
+                        self.mode = px4_custom_mode("offboard")
+                    elif f.msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                        self.armed = f.msg.param1 > 0.5
+                    self.peer.conn.mav.command_ack_send(f.msg.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0, f.sysid,
+                                                        f.compid)
+                    self.beat()
+            if time.monotonic() >= end:
+                return
+            time.sleep(0.002)
+
+    def beat(self) -> None:
+        self.peer.conn.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                          1 | (128 if self.armed else 0), self.mode, 3)
+
+
+def make_bridge(port: int, published: list) -> tuple[Bridge, queue.SimpleQueue]:
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    conn = open_link(f"udpout:127.0.0.1:{port}", 1, 191)
+    Reader(conn, 1, inbox.put, peer_sysid=1).start()
+    bridge = Bridge(conn, "d1", target=1, arm=True, log=lambda m: published.append(("log", m)))
+    bridge.fly(Vehicle(), G, 0.1, publish=lambda m: published.append(("state", m)))
+    return bridge, inbox
+
+
+def pump(bridge: Bridge, inbox: queue.SimpleQueue, px4: FakePx4, seconds: float, command=None) -> None:
+    """Run bridge and vehicle for this long; command() gives the agent's command every 50 ms (None: none)."""
+    end, next_cmd = time.monotonic() + seconds, 0.0
+    while time.monotonic() < end:
+        now = time.monotonic()
+        if command is not None and now >= next_cmd:
+            bridge.on_command(command(), now)
+            next_cmd = now + 0.05
+        bridge.tick(now)
+        while True:
+            try:
+                _, frame = inbox.get_nowait()
+            except queue.Empty:
+                break
+            bridge.on_frame(frame, time.monotonic())
+        px4.serve()
+        time.sleep(1.0 / STREAM_HZ / 4)
+
+
+def hover_command(tick: int = 0, **over) -> Command:
+    v = Vehicle()
+    f = v.mass * G / 4
+    fields = dict(tick=tick, id="d1", rotor_forces_n=(f, f, f, f), next_att_rad=(0.0, 0.0, 0.0),
+                  next_rate_rad_s=(0.0, 0.0, 0.0))
+    fields.update(over)
+    return Command(**fields)
+
+
+def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_a_second_of_them():
+    port = free_udp_port()
+    px4 = FakePx4(port)
+    log: list = []
+    bridge, inbox = make_bridge(port, log)
+    try:
+        pump(bridge, inbox, px4, 3.0, command=hover_command)
+        first_sp = px4.setpoints[0][0]
+        mode = next(t for t, c in px4.commands if c.command == mavlink.MAV_CMD_DO_SET_MODE)
+        assert mode - first_sp > 1.0, "OFFBOARD only after more than a second of setpoints"
+        arm = next(c for _, c in px4.commands if c.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+        assert arm.param1 == 1 and arm.target_system == 1 and arm.target_component == 1
+        times = np.array([t for t, _ in px4.setpoints])
+        assert len(times) / (times[-1] - times[0]) >= 20, "the stream runs at >= 20 Hz"
+        sp = px4.setpoints[-1][1]
+        assert sp.thrust == pytest.approx(Vehicle().hover_thrust, abs=1e-6), "hover force -> hover thrust"
+        assert np.allclose(sp.q, frames.quat_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0])), atol=1e-6)
+        # non-finite or absurd commands never leave the bridge; too much thrust is clamped
+        n = len(px4.setpoints)
+        bridge.on_command(hover_command(rotor_forces_n=(math.nan, 0.1, 0.1, 0.1)), time.monotonic())
+        bridge.on_command(hover_command(next_att_rad=(math.inf, 0.0, 0.0)), time.monotonic())
+        bridge.on_command(hover_command(next_att_rad=None), time.monotonic())
+        assert bridge.refused_commands == 3
+        bridge.on_command(hover_command(rotor_forces_n=(10.0, 10.0, 10.0, 10.0)), time.monotonic())
+        px4.serve(0.2)
+        assert all(math.isfinite(m.thrust) and all(map(math.isfinite, m.q)) for _, m in px4.setpoints[n:])
+        assert px4.setpoints[-1][1].thrust == 1.0
+        # the watchdog: the commands stop -> no setpoint after WATCHDOG_S, never a replay
+        last = time.monotonic()
+        pump(bridge, inbox, px4, 1.5)
+        after = [t - last for t, _ in px4.setpoints if t > last]
+        assert after and max(after) < WATCHDOG_S + 0.1, f"a setpoint {max(after):.2f} s after the last command"
+        assert any("watchdog" in m for k, m in log if k == "log")
+    finally:
+        px4.peer.close()
+
+
+def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_ignored():
+    port = free_udp_port()
+    px4 = FakePx4(port)
+    out: list = []
+    bridge, inbox = make_bridge(port, out)
+    bridge.stamp = "vehicle"
+    stranger = Peer(f"udpout:127.0.0.1:{port}", 99, 1)
+    try:
+        pump(bridge, inbox, px4, 0.3)
+        assert bridge.seen_vehicle
+        q_enu = np.array([math.cos(0.2), 0.0, 0.0, math.sin(0.2)])  # yawed 0.4 rad
+        q_ned = frames.quat_enu_flu_to_ned_frd(q_enu)
+        mav = px4.peer.conn.mav
+        mav.local_position_ned_send(300, math.nan, 0, 0, 0, 0, 0)  # NaN: ignored
+        mav.attitude_quaternion_send(300, 0.9, 0.1, 0.1, 0.1, 0, 0, 0)  # not a unit quaternion: ignored
+        stranger.conn.mav.local_position_ned_send(300, 5, 5, -5, 0, 0, 0)  # another system: ignored
+        mav.local_position_ned_send(300, 2.0, 1.0, -3.0, 0.5, 0.0, -0.1)  # north 2, east 1, up 3
+        mav.attitude_quaternion_send(300, *q_ned, 0.1, 0.2, 0.3)
+        pump(bridge, inbox, px4, 0.3)
+        states = [m for k, m in out if k == "state"]
+        assert len(states) == 1
+        s = states[0]
+        assert s.tick == 3 and s.t_s == pytest.approx(0.3)
+        assert np.allclose(s.state[0:3], (1.0, 2.0, 3.0)) and np.allclose(s.state[3:6], (0.0, 0.5, 0.1))
+        assert np.allclose(s.state[6:10], q_enu, atol=1e-6)
+        assert np.allclose(s.state[10:13], (0.1, -0.2, -0.3), atol=1e-6)
+        assert bridge.tel.ignored == 2
+    finally:
+        stranger.close()
+        px4.peer.close()
+
+
+def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tmp_path):
+    key = os.urandom(32)
+    (tmp_path / "key").write_text(key.hex())
+    port = free_udp_port()
+    proc = start_vehicle("--signing-key", str(tmp_path / "key"), port=port)
+    try:
+        for name, peer_key in (("unsigned", None), ("wrongly signed", os.urandom(32))):
+            peer = Peer(f"udpout:127.0.0.1:{port}", 1, 191, peer_key)
+            peer.hello(timeout_s=2.0 if peer_key is None else 1.0)  # its frames are refused: no answer expected
+            stream_for(peer, 1.2, 0.0)
+            ack = command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6)
+            assert ack is None, f"an {name} command was answered"
+            peer.close()
+        good = Peer(f"udpout:127.0.0.1:{port}", 1, 191, key)
+        hb = good.hello()
+        assert hb is not None and not hb.base_mode & 128
+        stream_for(good, 1.2, 0.0)
+        assert command(good, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, stream=lambda: level_setpoint(good, 0.0)).result \
+            == mavlink.MAV_RESULT_ACCEPTED
+        arm = good.conn.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        good.conn.mav.send(arm)
+        assert good.wait("COMMAND_ACK", 2.0, lambda m: m.command == 400).result == mavlink.MAV_RESULT_ACCEPTED
+        signed_arm = bytes(arm.get_msgbuf())
+        assert command(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, stream=lambda: level_setpoint(good, 0.0)) \
+            .result == mavlink.MAV_RESULT_ACCEPTED  # disarmed on the ground
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # the captured arm frame, replayed
+            raw.sendto(signed_arm, ("127.0.0.1", port))
+        assert good.wait("COMMAND_ACK", 1.0, lambda m: m.command == 400) is None, "a replayed frame was obeyed"
+        hb = good.wait("HEARTBEAT", 2.0)
+        assert not hb.base_mode & 128
+        good.close()
+    finally:
+        stop(proc)
+
+
+def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
+    port = free_udp_port()
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-m", "app.cli", "bridge", "--id", "d1", "--mavlink",
+                           f"udpout:127.0.0.1:{port}", "--connect-timeout", "1.5"], capture_output=True, text=True,
+                          timeout=30)
+    assert done.returncode == 1 and time.monotonic() - t0 < 10
+    assert "no HEARTBEAT from vehicle system 1 within 1.5 s" in done.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.timeout(300)
+def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path):
+    port = free_port()
+    run = f"m{os.getpid()}-{port}"
+    report = tmp_path / "report.json"
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENARIOS / "paper.toml"), "--via-mavlink",
+                           "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=280)
+    assert done.returncode == 0, done.stderr[-2000:]
+    doc = json.loads(report.read_text())
+    direct = json.loads((ROOT / "tests" / "golden" / "paper.json").read_text())
+    assert doc["ok"] and doc["waypoints_reached"] == doc["waypoints_total"] == direct["waypoints_total"]
+
+    def errors(d):
+        return [e["error_m"] for e in d["events"] if e["kind"] == "waypoint"]
+
+    assert all(m <= 2 * max(d, 0.005) for m, d in zip(errors(doc), errors(direct), strict=True))
+    assert any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
+    assert {"vehicle-d4", "bridge-d4", "agent-d4"} <= set(doc["processes"])
+    assert doc["deadline_misses"] == 0 and doc["rejected_messages"] == 0
+    log = next(tmp_path.rglob("bridge-d4.log"))
+    assert "vehicle armed, mode offboard" in log.read_text()
+    assert not processes_of(run)
