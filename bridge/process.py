@@ -71,6 +71,7 @@ class Telemetry:
     att: tuple[int, np.ndarray, np.ndarray] | None = None  # (t_ms, q ENU/FLU, rates [rad/s; FLU])
     at_wall: float = -math.inf
     ignored: int = 0  # samples refused (non-finite, absurd, not a unit quaternion)
+    positions: int = 0  # LOCAL_POSITION_NED samples taken
 
     def state(self) -> tuple[int, np.ndarray] | None:
         """(t_ms, state (13,)) once position and attitude of one instant are in."""
@@ -269,6 +270,7 @@ class Bridge:
                 t.ignored += 1
                 return
             t.pos = (msg.time_boot_ms, frames.ned_to_enu(values[:3]), frames.ned_to_enu(values[3:]))
+            t.positions += 1
         elif kind == "ATTITUDE_QUATERNION":
             q, rates = (msg.q1, msg.q2, msg.q3, msg.q4), (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             if not _sane(q + rates) or abs(math.fsum(c * c for c in q) - 1.0) > 1e-3:
@@ -286,8 +288,8 @@ class Bridge:
         if sample is not None and self.stamp == "vehicle":
             t_ms, state = sample
             tick = round(t_ms / 1000.0 / self.control_dt)
-            if self.tick_ms.get(tick) == t_ms:
-                return  # this instant has been published already
+            if abs(t_ms - tick * self.control_dt * 1000.0) >= 0.5 or self.tick_ms.get(tick) == t_ms:
+                return  # between ticks (telemetry only), or this instant has been published already
             self.tick_ms[tick] = t_ms
             self.tick_ms.pop(tick - 100, None)
             self._publish(tick, tick * self.control_dt, state)
@@ -393,7 +395,9 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
         finally:
             reader.stop()
             ignored = reader.ignored + reader.bad + bridge.tel.ignored + refused_frames(conn)
-            log(f"sent {bridge.sent_setpoints} setpoints; refused {bridge.refused_commands} commands and "
+            last_s = bridge.tel.pos[0] / 1e3 if bridge.tel.pos else 0.0
+            log(f"took {bridge.tel.positions} position samples up to t = {last_s:g} s; "
+                f"sent {bridge.sent_setpoints} setpoints; refused {bridge.refused_commands} commands and "
                 f"{gate.rejected} messages; ignored {ignored} MAVLink frames; {bridge.stale_events} watchdog stops")
             del keep
     return 0

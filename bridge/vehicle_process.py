@@ -127,6 +127,8 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
                     continue
                 state = np.array(truth.state)
                 t_ms = node.telemetry(state, truth.t_s)
+                if abs(truth.t_s - truth.tick * s.sim.control_dt) > 1e-9:
+                    continue  # between ticks: telemetry only, the rotor forces hold until the next tick
                 sp = _answer(node, inbox, t_ms, setpoint_wait_s) if ap.armed and ap.mode == "offboard" else None
                 forces = ap.actuate(state, truth.t_s, sp)
                 node.beat(time.monotonic())  # a mode the failsafe changed shows at once

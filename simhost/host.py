@@ -218,11 +218,13 @@ class SimHost:
             self.outcome = (ok, None if ok else "the plan ended before every waypoint was reached")
         return plan.done
 
-    def step(self, commands: dict[str, Command], actuators: dict[str, Command] | None = None) -> Snapshot:
+    def step(self, commands: dict[str, Command], actuators: dict[str, Command] | None = None, chunks: int = 1,
+             on_chunk=None) -> Snapshot:
         """Advance one tick with these commands (a team drone without one holds its last: a deadline miss).
 
         actuators: the rotor forces of drones flown through MAVLink, from their (emulated) autopilots; they drive
-        those drones whatever the agent commanded (its command then only carries the diagnostics)."""
+        those drones whatever the agent commanded (its command then only carries the diagnostics). chunks and
+        on_chunk: see World.step."""
         w, before = self.world, self.snapshot()
         forces = np.zeros((len(w.ids), 4))
         t = w.t_s
@@ -241,7 +243,8 @@ class SimHost:
             else:
                 self.deadline_misses += 1
                 forces[k] = self._held.get(i, 0.0)
-        result = w.step(forces, wind_m_s=None if self.wind is None else self.wind.next())
+        result = w.step(forces, wind_m_s=None if self.wind is None else self.wind.next(), chunks=chunks,
+                        on_chunk=on_chunk)
         self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
         self._drag = dict(zip(w.ids, map(tuple, result.drag_force_mean_n.tolist()), strict=True))
         self._events, self._snap = [], None

@@ -7,6 +7,7 @@ same as in the local runner and a lockstep run flies the same numbers.
 
 from __future__ import annotations
 
+import math
 import queue
 import sys
 import time
@@ -24,6 +25,7 @@ from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
 TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to be seen
+TELEMETRY_HZ = 50.0  # --via-mavlink: the vehicles' telemetry rate, at least (PX4 streams its estimate at 30-50 Hz)
 VEHICLE_WAIT_S = 30.0  # --via-mavlink: a join waits this long for its vehicle to be armed in offboard
 
 
@@ -112,6 +114,21 @@ class SimProcess:
                 pub = self.pub_state[msg.id] = self.z.declare_publisher(key(msg.id))
             pub.put(wire.encode(msg))
         return snap
+
+    @property
+    def telemetry_chunks(self) -> int:
+        """--via-mavlink: truth is published this many times a tick, so that telemetry runs at >= TELEMETRY_HZ
+        (the smallest divisor of the tick's physics substeps that is enough)."""
+        substeps = self.host.world.substeps
+        need = math.ceil(self.s.sim.control_dt * TELEMETRY_HZ - 1e-9)
+        return next(c for c in range(max(need, 1), substeps + 1) if substeps % c == 0)
+
+    def _publish_truth(self, t_s: float) -> None:
+        """The vehicles' truth between ticks (for their telemetry only: an agent never sees it)."""
+        w = self.host.world
+        for i, x in zip(w.ids, w.states.tolist(), strict=True):
+            if i in self.vehicles_ready and i in self.pub_state:
+                self.pub_state[i].put(wire.encode(wire.DroneState(tick=w.tick, t_s=t_s, id=i, state=tuple(x))))
 
     def _progress(self, force: bool = False) -> None:
         now = time.perf_counter()
@@ -368,7 +385,10 @@ class SimProcess:
         t_phys = time.perf_counter()
         if opts.via_mavlink:
             h.deadline_misses += len(need_acts - acts.keys())
-        h.step(cmds, acts if opts.via_mavlink else None)
+        if opts.via_mavlink:
+            h.step(cmds, acts, chunks=self.telemetry_chunks, on_chunk=self._publish_truth)
+        else:
+            h.step(cmds)
         t_end = time.perf_counter()
         self._timing(tick_start, t_phys, t_end, cmds)
         self._progress()

@@ -118,10 +118,12 @@ class World:
 
     # --- stepping -------------------------------------------------------------------------------------------
     def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None,
-             wind_m_s=None) -> TickResult:
+             wind_m_s=None, chunks: int = 1, on_chunk=None) -> TickResult:
         """Advance one control tick. rotor_forces_n (N, 4) [N] in `ids` order, clipped to each drone's [0, max]
         (actuator saturation); external_force_n (N, 3) [N; world ENU], constant over the tick; wind_m_s (3,)
-        [m/s; world ENU] the air's velocity over the tick (drag on every body from its velocity relative to it)."""
+        [m/s; world ENU] the air's velocity over the tick (drag on every body from its velocity relative to it).
+        chunks > 1 (a divisor of the substeps) calls on_chunk(t_s) inside the tick after each but the last chunk,
+        the states then being those of t_s (a vehicle's telemetry between ticks)."""
         n = len(self.ids)
         u = np.asarray(rotor_forces_n, dtype=float).reshape(n, 4)
         if not np.all(np.isfinite(u)):
@@ -136,10 +138,21 @@ class World:
         wind = (0.0, 0.0, 0.0) if wind_m_s is None else tuple(float(w) for w in wind_m_s)
         rho = self.air_density or 0.0
         air = np.array([*wind, rho, p.cd_area_m2 if p else 0.0])
-        step_system(self.states, self.box, np.ascontiguousarray(u), ext, self._mass, self._inertia, self._arm,
-                    self._kappa, p is not None, p.mass if p else 1.0, self._hook_mask,
-                    p.rope_length if p else 1.0, p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0,
-                    self.gravity, air, self._cd_area, self.physics_dt, self.substeps, rope_mean, rope_end, drag)
+        u = np.ascontiguousarray(u)
+        if self.substeps % chunks:
+            raise ValueError(f"chunks: {chunks} does not divide the {self.substeps} substeps of a tick")
+        part, part_rope, part_drag = self.substeps // chunks, np.zeros((n, 3)), np.zeros((n, 3))
+        for c in range(chunks):
+            step_system(self.states, self.box, u, ext, self._mass, self._inertia, self._arm, self._kappa,
+                        p is not None, p.mass if p else 1.0, self._hook_mask, p.rope_length if p else 1.0,
+                        p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0, self.gravity, air,
+                        self._cd_area, self.physics_dt, part, part_rope if chunks > 1 else rope_mean, rope_end,
+                        part_drag if chunks > 1 else drag)
+            if chunks > 1:
+                rope_mean += part_rope / chunks
+                drag += part_drag / chunks
+                if c < chunks - 1 and on_chunk is not None:
+                    on_chunk(self.t_s + (c + 1) * part * self.physics_dt)
         self.tick += 1
         self.t_s = self.tick * self.control_dt
         return TickResult(self.t_s, rope_mean, rope_end, drag)

@@ -9,6 +9,7 @@ import json
 import math
 import os
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -380,6 +381,9 @@ def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path):
     assert any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
     assert {"vehicle-d4", "bridge-d4", "agent-d4"} <= set(doc["processes"])
     assert doc["deadline_misses"] == 0 and doc["rejected_messages"] == 0
-    log = next(tmp_path.rglob("bridge-d4.log"))
-    assert "vehicle armed, mode offboard" in log.read_text()
+    log = next(tmp_path.rglob("bridge-d4.log")).read_text()
+    assert "vehicle armed, mode offboard" in log
+    first = next(tmp_path.rglob("bridge-d1.log")).read_text()  # d1 flies from t = 0
+    samples, t_s = re.search(r"took (\d+) position samples up to t = ([\d.]+) s", first).groups()
+    assert int(samples) / float(t_s) >= 50 * 0.95, "telemetry at >= 50 Hz of simulated time"
     assert not processes_of(run)
