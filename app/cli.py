@@ -132,6 +132,9 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run a scenario (one process per drone over Zenoh unless --local)")
     run.add_argument("scenario")
     run.add_argument("--local", action="store_true", help="one process, same math")
+    run.add_argument("--external", action="append", default=[], metavar="ID",
+                     help="fly this drone as a vehicle the simhost does not own: an emulated PX4 with physics of its "
+                          "own behind a bridge, as a real aircraft would be (realtime clock, no payload); repeatable")
     run.add_argument("--via-mavlink", action="store_true",
                      help="a MAVLink bridge and an emulated PX4-style vehicle between every agent and its drone")
     _run_flags(run)
@@ -155,6 +158,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--join-timeout", type=_positive, default=60.0,
                      help="lockstep: seconds the clock waits at a scheduled join for that joiner to ask")
     sim.add_argument("--quiet", action="store_true", help="no closing table")
+    sim.add_argument("--external", action="append", default=[], metavar="ID",
+                     help="a drone the simhost does not fly (a real aircraft: its bridge publishes its state; "
+                          "realtime clock, no payload); repeatable")
     sim.add_argument("--via-mavlink", action="store_true",
                      help="every drone is flown by an emulated vehicle over MAVLink: truth to drone/<id>/truth, rotor "
                           "forces from drone/<id>/actuators")
@@ -285,7 +291,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
          clock: str = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
          rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice(),
-         via_mavlink: bool = False) -> int:
+         via_mavlink: bool = False, external: tuple[str, ...] = ()) -> int:
     """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
     the viewer watches it live."""
     from app.display import output_problem
@@ -317,7 +323,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
             return _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
                                      shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
                                      trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms,
-                                     via_mavlink=via_mavlink)
+                                     via_mavlink=via_mavlink, external=external)
     except ViewerError as exc:
         raise _BadInput(str(exc)) from None
 
@@ -354,7 +360,7 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
             speed: float | None,
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
             rrd: Path | None = None, stream: str | None = None,
-            via_mavlink: bool = False) -> tuple[dict | None, dict | None]:
+            via_mavlink: bool = False, external: tuple[str, ...] = ()) -> tuple[dict | None, dict | None]:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked)."""
     from app.display import fly_distributed, fly_local
@@ -369,7 +375,7 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     trace_path = folder / "trace.npz" if trace else None
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
                     deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
-                    via_mavlink=via_mavlink,
+                    via_mavlink=via_mavlink, external=external,
                     **({"run": run} if run else {}))
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
@@ -438,10 +444,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     scenario = _load(args.scenario)  # validate before anything starts
-    if args.via_mavlink and args.local:
-        return _bad("--via-mavlink needs the distributed run (one process per role); drop --local")
+    if (args.via_mavlink or args.external) and args.local:
+        return _bad("--via-mavlink and --external need the distributed run (one process per role); drop --local")
+    _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
     return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
-                via_mavlink=args.via_mavlink,
+                via_mavlink=args.via_mavlink, external=tuple(args.external),
                 speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
                 deadline_ms=args.deadline_ms, rrd=args.rrd, viewer=ViewerChoice.of(args))
 
@@ -452,6 +459,7 @@ def _sim(args: argparse.Namespace) -> int:
     from simhost.process import SimOptions, SimProcess
 
     scenario = _load(args.scenario)
+    _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
     report_path = Path(args.report) if args.report else None
     if report_path is not None:
         from app.display import make_folder, output_problem
@@ -461,7 +469,7 @@ def _sim(args: argparse.Namespace) -> int:
             return _bad(f"--report: {problem}")
     opts = SimOptions(zenoh=_zenoh(args), clock=args.clock, speed=args.speed, deadline_s=args.deadline_ms / 1e3,
                       start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace),
-                      via_mavlink=args.via_mavlink)
+                      via_mavlink=args.via_mavlink, external=tuple(args.external))
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
     if report_path is not None:
@@ -551,6 +559,23 @@ def _link_args(args: argparse.Namespace) -> bytes | None:
         return load_key(args.signing_key) if args.signing_key else None
     except LinkError as exc:
         raise _BadInput(str(exc)) from None
+
+
+def _check_external(scenario: Scenario, external: list[str], clock: str, via_mavlink: bool,
+                    speed: float | None) -> None:
+    if not external:
+        return
+    unknown = sorted(set(external) - {d.id for d in scenario.drones})
+    if unknown:
+        raise _BadInput(f"--external: {', '.join(unknown)} is not a drone of the scenario")
+    if scenario.payload is not None:
+        raise _BadInput("--external needs a scenario without a payload: a simulated rope cannot pull a real aircraft")
+    if clock != "realtime":
+        raise _BadInput("--external needs --clock realtime: a real aircraft does not wait for the simulation")
+    if speed not in (None, 1.0):
+        raise _BadInput("--external needs --speed 1: a real aircraft flies in real time")
+    if via_mavlink:
+        raise _BadInput("--external and --via-mavlink do not combine (one drone owned by the simhost, or not)")
 
 
 def _bridge(args: argparse.Namespace) -> int:

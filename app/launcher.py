@@ -62,6 +62,8 @@ class Launch:
     rrd_path: Path | None = None  # a `cooplift view` process records the run here,
     stream_url: str | None = None  # and/or streams it to the rerun viewer listening here
     via_mavlink: bool = False  # each agent flies its drone through a bridge and an emulated vehicle on MAVLink
+    external: tuple[str, ...] = ()  # drones the simhost does not fly: each an emulated vehicle with its own physics
+    # (the stand-in for a real aircraft), reached through a bridge that stamps its states with the mission's ticks
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -87,6 +89,8 @@ class Launch:
             args += ["--trace", str(self.trace_path)]
         if self.via_mavlink:
             args += ["--via-mavlink"]
+        for drone_id in self.external:
+            args += ["--external", drone_id]
         return self._spawn("sim", *args)
 
     def start_planner(self) -> Child:
@@ -99,7 +103,13 @@ class Launch:
 
     def start_drone(self, drone_id: str, start=None) -> None:
         """A drone's agent and, --via-mavlink, its emulated vehicle and its bridge on a UDP port of their own."""
-        if self.via_mavlink:
+        if drone_id in self.external:
+            port = _free_udp_port()
+            self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
+                        "--standalone", str(self.scenario_path))
+            self._spawn(f"bridge-{drone_id}", "bridge", "--id", drone_id, "--mavlink", f"udpout:127.0.0.1:{port}",
+                        "--arm", "--stamp", "ref", *self._zenoh_args())
+        elif self.via_mavlink:
             port, sysid = _free_udp_port(), len([c for c in self.children if c.name.startswith("vehicle-")]) + 1
             wait_ms = 500.0 if self.clock == "lockstep" else \
                 500.0 * self.scenario.sim.control_dt / (self.speed or 1.0)

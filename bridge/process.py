@@ -372,10 +372,14 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
         if stamp == "ref":
             keep.append(z.declare_subscriber(keys.ref(drone_id), lambda smp: inbox.put(("ref",
                                                                                       smp.payload.to_bytes()))))
+        token = None
         try:
             while True:
                 now = time.monotonic()
                 bridge.tick(now)
+                if stamp == "ref" and token is None and bridge.flying:  # a vehicle the simhost does not own:
+                    token = z.liveliness().declare_token(keys.alive_vehicle(drone_id))  # the clock may start
+                    log("vehicle flying in offboard: ready")
                 try:
                     kind, item = inbox.get(timeout=1.0 / STREAM_HZ / 2)
                 except queue.Empty:

@@ -31,6 +31,7 @@ LAND_SPEED_M_S = 0.5  # PX4 MPC_LAND_SPEED
 LANDED_Z_M = 0.05
 MAX_HOLD_TILT_RAD = math.radians(20.0)  # the hold and land controllers' tilt limit
 HOLD_OMEGA = 2.0  # rad/s, natural frequency of the hold/land position loop (critically damped)
+HISTORY_MS = 2000  # states kept for the setpoints that answer them
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms in the air (PX4, ArduPilot)
 
 
@@ -43,11 +44,19 @@ class Setpoint:
     rates_flu_rad_s: np.ndarray  # (3,) body rates feed-forward (zero if the mask ignores them)
     stamp_ms: int  # its time_boot_ms: the telemetry time it answers (link.NO_TICK_MS: none)
 
+    def same_as(self, other: Setpoint | None) -> bool:
+        """The same setpoint (a stream re-sends it until the next one)."""
+        return other is not None and self.thrust_n == other.thrust_n and np.array_equal(self.q_enu_flu,
+                                                                                         other.q_enu_flu) \
+            and np.array_equal(self.rates_flu_rad_s, other.rates_flu_rad_s)
 
-def attitude_forces(vehicle: Vehicle, dt: float, state: np.ndarray, rpy_sp: np.ndarray, rates_sp: np.ndarray,
-                    thrust_n: float) -> np.ndarray:
-    """(4,) rotor forces [N] for one tick of dt [s] that bring the drone's (roll, pitch, yaw) [rad; ENU Z-Y-X] and
-    body rates [rad/s; FLU] to the setpoint at the tick's end (least squares per axis), with this collective."""
+
+def attitude_forces(vehicle: Vehicle, horizon_s: float, state: np.ndarray, rpy_sp: np.ndarray,
+                    rates_sp: np.ndarray, thrust_n: float) -> tuple[np.ndarray, np.ndarray]:
+    """((4,) rotor forces [N], (3,) the body torque asked of them [N m; FLU]): with this collective, the constant
+    angular acceleration that would bring the drone's (roll, pitch, yaw) [rad; ENU Z-Y-X] and body rates [rad/s;
+    FLU] to the setpoint in horizon_s [s] (least squares per axis, the rate weighted by horizon_s / 2)."""
+    dt = horizon_s
     x = to_linear(state)
     angle, rate = x[L_ANG], x[L_RATE]
     target = rpy_sp.copy()
@@ -57,7 +66,7 @@ def attitude_forces(vehicle: Vehicle, dt: float, state: np.ndarray, rpy_sp: np.n
     c_rate = (dt / 2) * (rate - rates_sp)
     accel = -(c_angle + c_rate) / (2 * alpha)  # rad/s^2
     torque = np.asarray(vehicle.inertia) * accel
-    return _allocate(vehicle, thrust_n, torque)
+    return _allocate(vehicle, thrust_n, torque), torque
 
 
 def _allocate(vehicle: Vehicle, thrust_n: float, torque_nm: np.ndarray) -> np.ndarray:
@@ -109,8 +118,14 @@ class Autopilot:
     """The vehicle's flight modes and controllers. Times: `now_s` is the vehicle's own clock (the simulation's),
     `wall_s` the link's (the freshness of the offboard signal)."""
 
-    def __init__(self, vehicle: Vehicle, gravity: float, control_dt: float) -> None:
-        self.vehicle, self.gravity, self.dt = vehicle, gravity, control_dt
+    def __init__(self, vehicle: Vehicle, gravity: float, horizon_s: float, loop_dt_s: float | None = None) -> None:
+        """horizon_s: when a setpoint is due, from its arrival (the agent's control tick: its setpoint is the attitude
+        it planned one tick ahead); loop_dt_s: how often actuate runs (default: once per horizon). Between the two
+        the attitude controller re-aims each loop at the setpoint over the time left (a shrinking horizon, so the
+        drone follows the very path the agent planned), and at a held setpoint over one loop (deadbeat in two)."""
+        self.vehicle, self.gravity, self.dt = vehicle, gravity, horizon_s
+        self.loop_dt = loop_dt_s or horizon_s
+        self._due_s = -math.inf  # when the setpoint in use is due
         self.armed = False
         self.mode = "auto.loiter"  # PX4 boots in hold (no RC)
         self.failsafe = False  # the mode is the loss-of-offboard failsafe's, not the operator's
@@ -122,6 +137,9 @@ class Autopilot:
         self._hold: np.ndarray | None = None  # position the hold keeps [m; ENU]
         self._land_from: tuple[np.ndarray, float] | None = None  # (position, time) the landing began
         self._failsafe_at_s = 0.0
+        self._flying: Setpoint | None = None  # the setpoint the attitude controller aims at
+        self._torque: np.ndarray | None = None  # the body torque it holds [N m; FLU]
+        self._history: dict[int, np.ndarray] = {}  # recent states by their telemetry time [ms]
         self.rejected_setpoints = 0
 
     # --- the link side ----------------------------------------------------------------------------------------
@@ -192,6 +210,9 @@ class Autopilot:
         """(4,) rotor forces [N] over the tick starting at t_s [s] from state (13,); setpoint: the one that answers
         this tick's telemetry, or None if none came."""
         self.state, self.now_s = np.asarray(state, dtype=float), t_s
+        t_ms = round(t_s * 1000)
+        self._history[t_ms] = self.state
+        self._history.pop(t_ms - HISTORY_MS, None)  # (stamps older than this answer nothing)
         if self.mode == "offboard":
             if setpoint is not None:
                 self.setpoint_used_s = t_s
@@ -205,12 +226,27 @@ class Autopilot:
         if not self.armed:
             return np.zeros(4)
         if self.mode == "offboard":
-            sp = setpoint or self.setpoint  # PX4 flies the last setpoint until the loss timeout
-            if sp is None:
-                return np.zeros(4)
-            rpy = quat_to_euler(sp.q_enu_flu)
-            return attitude_forces(self.vehicle, self.dt, self.state, rpy, sp.rates_flu_rad_s, sp.thrust_n)
+            return self._offboard(setpoint, t_s)
         return self._position_mode()
+
+    def _offboard(self, setpoint: Setpoint | None, t_s: float) -> np.ndarray:
+        """Attitude and thrust control. A new setpoint is turned back into the torque the agent planned: the one
+        that takes the state it answers (its stamp) to it in one tick. That torque is held until the next setpoint,
+        as the agent's rotor forces would be, so a late setpoint only delays the plan; one more than a tick past
+        due is held deadbeat (two loops) instead."""
+        sp = setpoint or self.setpoint  # PX4 flies the last setpoint until the loss timeout
+        if sp is None:
+            return np.zeros(4)
+        if setpoint is not None and not setpoint.same_as(self._flying):  # a re-sent one is not new
+            start = self._history.get(setpoint.stamp_ms, self.state)
+            rpy = quat_to_euler(setpoint.q_enu_flu)
+            self._torque = attitude_forces(self.vehicle, self.dt, start, rpy, setpoint.rates_flu_rad_s,
+                                           setpoint.thrust_n)[1]
+            self._flying, self._due_s = setpoint, t_s + self.dt
+        if self._torque is not None and t_s < self._due_s + self.dt - 1e-9:
+            return _allocate(self.vehicle, sp.thrust_n, self._torque)
+        rpy = quat_to_euler(sp.q_enu_flu)
+        return attitude_forces(self.vehicle, self.loop_dt, self.state, rpy, np.zeros(3), sp.thrust_n)[0]
 
     def _position_mode(self) -> np.ndarray:
         yaw = float(to_linear(self.state)[YAW])
@@ -221,7 +257,8 @@ class Autopilot:
         else:
             ref, vel = self._hold, np.zeros(3)
         rpy, thrust = position_attitude(self.vehicle, self.gravity, self.state, ref, vel, yaw)
-        return attitude_forces(self.vehicle, self.dt, self.state, rpy, np.zeros(3), thrust)
+        self._torque = None
+        return attitude_forces(self.vehicle, self.loop_dt, self.state, rpy, np.zeros(3), thrust)[0]
 
 
 def decode_setpoint(msg, vehicle: Vehicle, gravity: float) -> Setpoint | None:

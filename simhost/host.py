@@ -182,6 +182,10 @@ class SimHost:
         self._snap = None
 
     # --- one tick -------------------------------------------------------------------------------------------
+    def refresh(self) -> None:
+        """The world was changed from outside (an external drone's measured state): rebuild the snapshot."""
+        self._snap = None
+
     def snapshot(self) -> Snapshot:
         """The world at the start of this tick, with the join and leave events applied before it."""
         if self._snap is None:

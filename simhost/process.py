@@ -39,6 +39,8 @@ class SimOptions:
     start_timeout_s: float = 120.0  # the planner and the initial team must be up within this
     join_timeout_s: float = 60.0  # lockstep: a scheduled joiner must ask within this
     trace: bool = False
+    external: tuple[str, ...] = ()  # drones the simhost does not fly: real aircraft whose states their bridges
+    # publish on drone/<id>/state (realtime only, no payload); the simhost only mirrors them in its world
     via_mavlink: bool = False  # every drone is flown through a MAVLink bridge and an emulated vehicle: its truth goes
     # to drone/<id>/truth, its rotor forces come from drone/<id>/actuators, and the clock waits for its vehicle
 
@@ -65,6 +67,7 @@ class SimProcess:
         self.dead_tokens: set[str] = set()
         self.planner_alive = False
         self.vehicles_ready: set[str] = set()  # --via-mavlink: drones whose emulated vehicle is armed in offboard
+        self.external_states: dict[str, np.ndarray] = {}  # the latest measured state of each external drone
         self.autopilot_left: dict[str, str] = {}  # drones whose vehicle left offboard, and its flight mode
         self.planner_lost = False
         self.last_plan: Plan | None = None
@@ -94,6 +97,8 @@ class SimProcess:
             z.declare_subscriber(k.all_cmds, lambda s: put(("cmd", str(s.key_expr),
                                                                            s.payload.to_bytes()))),
             z.declare_subscriber(k.plan, lambda s: put(("plan", s.payload.to_bytes()))),
+            *[z.declare_subscriber(k.state(i), lambda s: put(("ext", str(s.key_expr), s.payload.to_bytes())))
+              for i in self.opts.external],
             *([z.declare_subscriber(k.all_actuators, lambda s: put(("act", str(s.key_expr), s.payload.to_bytes())))]
               if self.opts.via_mavlink else []),
             z.liveliness().declare_subscriber(k.alive_all, lambda s: put(
@@ -103,7 +108,7 @@ class SimProcess:
     def _publish(self) -> wire.Snapshot:
         snap = self.host.snapshot()
         self.pub_world.put(wire.encode(snap))
-        states = self.host.states()
+        states = [m for m in self.host.states() if m.id not in self.opts.external]  # theirs come from bridges
         if self.opts.via_mavlink:  # each vehicle's truth, failsafe or not: its autopilot flies it either way
             states = [wire.DroneState(tick=snap.tick, t_s=snap.t_s, id=i, state=x)
                       for i, x in zip(snap.ids, snap.states, strict=True) if i in self.vehicles_ready]
@@ -162,6 +167,10 @@ class SimProcess:
             self._plan(item[1], tick)
         elif kind == "act":
             self._actuators(item[1], item[2], tick, acts)
+        elif kind == "ext":
+            msg = self.gate.accept(wire.DroneState, item[1], item[2], drone_id=Keys.drone_of(item[1]))
+            if msg is not None:
+                self.external_states[msg.id] = np.array(msg.state)
         return kind
 
     def _join_request(self, query) -> None:
@@ -314,7 +323,7 @@ class SimProcess:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")
             initial = set(h.initial)
-            vehicles = initial if opts.via_mavlink else set()
+            vehicles = initial if opts.via_mavlink else set(opts.external)
             if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,
                               opts.start_timeout_s):
                 missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"]) + \
@@ -349,6 +358,10 @@ class SimProcess:
             h.interrupt("the planner vanished")
             return
         tick_start = time.perf_counter()
+        for drone_id, x in self.external_states.items():  # a real aircraft is where it says it is
+            if drone_id in h.team:
+                h.world.set_state(drone_id, x)
+                h.refresh()
         snap = self._publish()
         k, need, cmds, acts = snap.tick, set(h.team), {}, {}
         need_acts = set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else set()
@@ -426,6 +439,8 @@ class SimProcess:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))
         report = h.report(self.wall_s, mode="distributed", clock=self.opts.clock)
         report["late_commands"] = self.late_commands
+        if self.opts.external:
+            report["external"] = list(self.opts.external)  # flown by their own autopilots, mirrored here
         report["timing"] = {k: _p50(v) for k, v in self.timing.items()}
         self._progress(force=True)
         return report

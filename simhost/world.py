@@ -158,6 +158,13 @@ class World:
         return TickResult(self.t_s, rope_mean, rope_end, drag)
 
     # --- views ----------------------------------------------------------------------------------------------
+    def set_state(self, drone_id: str, x13: np.ndarray) -> None:
+        """Put a drone where a measurement says it is (a real aircraft in the loop)."""
+        x = np.asarray(x13, dtype=float)
+        if x.shape != (DRONE_DIM,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"drone {drone_id!r}: state must be {DRONE_DIM} finite numbers")
+        self.states[self.index(drone_id)] = x
+
     def state(self, drone_id: str) -> np.ndarray:
         """(13,) copy of a drone's state."""
         return self.states[self.index(drone_id)].copy()

@@ -256,7 +256,8 @@ def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_
         pump(bridge, inbox, px4, 3.0, command=hover_command)
         first_sp = px4.setpoints[0][0]
         mode = next(t for t, c in px4.commands if c.command == mavlink.MAV_CMD_DO_SET_MODE)
-        assert mode - first_sp > 1.0, "OFFBOARD only after more than a second of setpoints"
+        assert mode - first_sp > 1.0 - 0.02, "OFFBOARD only after more than a second of setpoints (arrival times " \
+                                             "jitter by milliseconds)"
         arm = next(c for _, c in px4.commands if c.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
         assert arm.param1 == 1 and arm.target_system == 1 and arm.target_component == 1
         times = np.array([t for t, _ in px4.setpoints])
@@ -386,4 +387,43 @@ def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path):
     first = next(tmp_path.rglob("bridge-d1.log")).read_text()  # d1 flies from t = 0
     samples, t_s = re.search(r"took (\d+) position samples up to t = ([\d.]+) s", first).groups()
     assert int(samples) / float(t_s) >= 50 * 0.95, "telemetry at >= 50 Hz of simulated time"
+    assert not processes_of(run)
+
+
+EXTERNAL = """name = "external"
+[sim]
+control_dt = 0.1
+duration = 40.0
+[[drones]]
+id = "d1"
+start = [0.0, 0.6, 0.0]
+[[drones]]
+id = "d2"
+start = [-0.52, -0.3, 0.0]
+[[drones]]
+id = "d3"
+start = [0.52, -0.3, 0.0]
+[plan]
+waypoints = [[0.0, 0.0, 0.8], [0.4, 0.0, 0.8]]
+land = false
+"""
+
+
+@pytest.mark.timeout(120)
+def test_an_agent_flies_a_vehicle_the_simhost_does_not_own(tmp_path):
+    """--external d1: d1 is an emulated PX4 with physics of its own (the stand-in for a real aircraft) behind a
+    bridge whose states carry the mission's ticks; the simhost only mirrors it. It flies in formation."""
+    scenario = tmp_path / "external.toml"
+    scenario.write_text(EXTERNAL)
+    port = free_port()
+    run = f"x{os.getpid()}-{port}"
+    report = tmp_path / "report.json"
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(scenario), "--clock", "realtime",
+                           "--external", "d1", "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run,
+                           "--report", str(report)], capture_output=True, text=True, timeout=110)
+    assert done.returncode == 0, done.stderr[-2000:]
+    doc = json.loads(report.read_text())
+    assert doc["ok"] and doc["external"] == ["d1"] and {"vehicle-d1", "bridge-d1"} <= set(doc["processes"])
+    track = {i: d["tracking_rmse_m"] for i, d in doc["drones"].items()}
+    assert track["d1"] < 0.05 and track["d1"] < 3 * max(track["d2"], track["d3"]), track
     assert not processes_of(run)
