@@ -233,6 +233,17 @@ class Bridge:
 
     # --- from the vehicle -----------------------------------------------------------------------------------
     def on_frame(self, frame: Frame, wall_s: float) -> None:
+        """One frame from the vehicle; one that breaks the handling is ignored and counted, never fatal."""
+        try:
+            self._on_frame(frame, wall_s)
+        except BridgeError:
+            raise
+        except Exception as exc:  # a hostile frame must not end the bridge
+            self.tel.ignored += 1
+            if self.tel.ignored <= 5:
+                self.log(f"ignored {frame.kind}: {type(exc).__name__}: {exc}")
+
+    def _on_frame(self, frame: Frame, wall_s: float) -> None:
         msg, kind = frame.msg, frame.kind
         if kind == "HEARTBEAT":
             if frame.compid != AUTOPILOT_COMPONENT or msg.type == mavlink.MAV_TYPE_GCS:
@@ -377,9 +388,10 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
             while True:
                 now = time.monotonic()
                 bridge.tick(now)
-                if stamp == "ref" and token is None and bridge.flying:  # a vehicle the simhost does not own:
-                    token = z.liveliness().declare_token(keys.alive_vehicle(drone_id))  # the clock may start
-                    log("vehicle flying in offboard: ready")
+                # a vehicle the simhost does not own: the mission's clock may start once it is armed in offboard
+                if stamp == "ref" and token is None and bridge.in_mode and bridge.armed:
+                    token = z.liveliness().declare_token(keys.alive_vehicle(drone_id))
+                    log("vehicle armed in offboard: ready")
                 try:
                     kind, item = inbox.get(timeout=1.0 / STREAM_HZ / 2)
                 except queue.Empty:

@@ -159,7 +159,11 @@ class Autopilot:
         return self.state is None or self.state[2] < LANDED_Z_M
 
     def command(self, cmd: int, params: tuple[float, ...], wall_s: float) -> int:
-        """A COMMAND_LONG -> its MAV_RESULT (the caller acks it)."""
+        """A COMMAND_LONG -> its MAV_RESULT (the caller acks it). A NaN parameter means "default" (MAVLink's
+        convention: MAVSDK sends them), read here as 0; an infinite one makes the command unfit."""
+        if any(math.isinf(p) for p in params):
+            return mavlink.MAV_RESULT_DENIED
+        params = tuple(0.0 if math.isnan(p) else p for p in params)
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             return self._arm(params[0] > 0.5, int(params[1]) == FORCE_DISARM, wall_s)
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
@@ -238,7 +242,9 @@ class Autopilot:
         if sp is None:
             return np.zeros(4)
         if setpoint is not None and not setpoint.same_as(self._flying):  # a re-sent one is not new
-            start = self._history.get(setpoint.stamp_ms, self.state)
+            answered = setpoint.stamp_ms / 1000.0  # a stamp not from our recent clock answers nothing of ours
+            recent = t_s - 2 * self.dt - 1e-9 <= answered <= t_s + 1e-9
+            start = self._history.get(setpoint.stamp_ms, self.state) if recent else self.state
             rpy = quat_to_euler(setpoint.q_enu_flu)
             self._torque = attitude_forces(self.vehicle, self.dt, start, rpy, setpoint.rates_flu_rad_s,
                                            setpoint.thrust_n)[1]
@@ -255,6 +261,8 @@ class Autopilot:
             z = max(start[2] - LAND_SPEED_M_S * (self.now_s - t0), -0.1)  # a little below: it surely touches
             ref, vel = np.array([start[0], start[1], z]), np.array([0.0, 0.0, -LAND_SPEED_M_S if z > -0.1 else 0.0])
         else:
+            if self._hold is None:  # armed in the mode it booted in: hold where it is
+                self._hold = self.state[POS].copy()
             ref, vel = self._hold, np.zeros(3)
         rpy, thrust = position_attitude(self.vehicle, self.gravity, self.state, ref, vel, yaw)
         self._torque = None

@@ -36,6 +36,15 @@ class VehicleNode:
         self.peers: set[int] = set()  # system ids heard from
 
     def handle(self, frame: Frame, wall_s: float) -> None:
+        """One frame from the link; one that breaks the handling is dropped, counted and logged, never fatal."""
+        try:
+            self._handle(frame, wall_s)
+        except Exception as exc:  # a hostile frame must not end the vehicle
+            self.rejected += 1
+            if self.rejected <= 5:
+                _log(self.id, f"refused {frame.kind}: {type(exc).__name__}: {exc}")
+
+    def _handle(self, frame: Frame, wall_s: float) -> None:
         msg, kind = frame.msg, frame.kind
         if kind == "HEARTBEAT" and frame.sysid not in self.peers:  # a new peer: show ourselves at once
             self.peers.add(frame.sysid)
