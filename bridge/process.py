@@ -38,7 +38,7 @@ from bridge.link import (
 )
 from cooplift import wire
 from cooplift.scenario import Vehicle
-from cooplift.state import euler_to_quat
+from cooplift.state import euler_to_quat, quat_to_rotation
 from cooplift.wire import Command, DroneState, Keys, Reference
 
 STREAM_HZ = 50.0  # setpoint stream rate while a fresh command exists (PX4 needs > 2 Hz; we promise >= 20)
@@ -136,7 +136,8 @@ class Bridge:
         if self.stale:
             self.log(f"commands are back (tick {cmd.tick}): setpoints resume")
             self.stale = False
-        self._send_setpoint(sp, self.stamp_ms, wall_s)
+        if self.seen_vehicle:  # nothing goes out to a vehicle that has not shown itself (nor been authenticated)
+            self._send_setpoint(sp, self.stamp_ms, wall_s)
 
     def _refuse(self, why: str) -> None:
         self.refused_commands += 1
@@ -288,12 +289,23 @@ class Bridge:
                 t.ignored += 1
                 return
             t.att = (msg.time_boot_ms, frames.quat_ned_frd_to_enu_flu(np.array(q)), frames.frd_to_flu(rates))
-        else:  # ODOMETRY in LOCAL_FRD/NED with body-frame velocity is not what we ask for: position + attitude only
-            q, pos = tuple(msg.q), (msg.x, msg.y, msg.z)
-            if not _sane(q + pos) or abs(math.fsum(c * c for c in q) - 1.0) > 1e-3:
+        else:  # ODOMETRY: pose in LOCAL_NED, velocity in BODY_FRD (PX4's choice) or LOCAL_NED
+            q = tuple(msg.q)
+            values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            if msg.frame_id != mavlink.MAV_FRAME_LOCAL_NED or not _sane(q + values) \
+                    or abs(math.fsum(c * c for c in q) - 1.0) > 1e-3:
                 t.ignored += 1
                 return
-            return
+            q_enu = frames.quat_ned_frd_to_enu_flu(np.array(q))
+            vel = np.array(values[3:6])
+            if msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD:  # body FRD -> world ENU
+                vel = quat_to_rotation(q_enu) @ frames.frd_to_flu(vel)
+            else:
+                vel = frames.ned_to_enu(vel)
+            t_ms = msg.time_usec // 1000
+            t.pos = (t_ms, frames.ned_to_enu(values[:3]), vel)
+            t.att = (t_ms, q_enu, frames.frd_to_flu(values[6:9]))
+            t.positions += 1
         t.at_wall = wall_s
         sample = t.state()
         if sample is not None and self.stamp == "vehicle":

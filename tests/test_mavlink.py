@@ -19,9 +19,10 @@ import numpy as np
 import pytest
 
 from bridge import frames
-from bridge.link import NO_TICK_MS, Reader, mavlink, open_link, px4_custom_mode, px4_mode_name
-from bridge.process import STREAM_HZ, WATCHDOG_S, Bridge
+from bridge.link import NO_TICK_MS, Reader, mavlink, open_link, px4_custom_mode, px4_mode_name, refused_frames
+from bridge.process import STREAM_HZ, WATCHDOG_S, Bridge, BridgeError
 from cooplift.scenario import Vehicle
+from cooplift.state import quat_to_rotation
 from cooplift.wire import Command
 from tests.conftest import ROOT
 from tests.helpers import free_port
@@ -176,8 +177,9 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
 class FakePx4:
     """A vehicle end for the bridge written in plain pymavlink: PX4 heartbeats, acks, and a record of setpoints."""
 
-    def __init__(self, port: int) -> None:
-        self.peer = Peer(f"udpin:127.0.0.1:{port}", 1, 1)
+    def __init__(self, port: int, key: bytes | None = None, deny: tuple[int, ...] = ()) -> None:
+        self.peer = Peer(f"udpin:127.0.0.1:{port}", 1, 1, key)
+        self.deny = deny  # commands it refuses
         self.armed, self.mode = False, px4_custom_mode("posctl")
         self.setpoints: list[tuple[float, object]] = []
         self.commands: list[tuple[float, object]] = []
@@ -194,6 +196,10 @@ class FakePx4:
                     self.setpoints.append((t, f.msg))
                 elif f.kind == "COMMAND_LONG":
                     self.commands.append((t, f.msg))
+                    if f.msg.command in self.deny:
+                        self.peer.conn.mav.command_ack_send(f.msg.command, mavlink.MAV_RESULT_DENIED, 0, 0, f.sysid,
+                                                            f.compid)
+                        continue
                     if f.msg.command == mavlink.MAV_CMD_DO_SET_MODE:
                         self.mode = px4_custom_mode("offboard")
                     elif f.msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -210,9 +216,9 @@ class FakePx4:
                                           1 | (128 if self.armed else 0), self.mode, 3)
 
 
-def make_bridge(port: int, published: list) -> tuple[Bridge, queue.SimpleQueue]:
+def make_bridge(port: int, published: list, key: bytes | None = None) -> tuple[Bridge, queue.SimpleQueue]:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    conn = open_link(f"udpout:127.0.0.1:{port}", 1, 191)
+    conn = open_link(f"udpout:127.0.0.1:{port}", 1, 191, key)
     Reader(conn, 1, inbox.put, peer_sysid=1).start()
     bridge = Bridge(conn, "d1", target=1, arm=True, log=lambda m: published.append(("log", m)))
     bridge.fly(Vehicle(), G, 0.1, publish=lambda m: published.append(("state", m)))
@@ -252,6 +258,7 @@ def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_
     px4 = FakePx4(port)
     log: list = []
     bridge, inbox = make_bridge(port, log)
+    bridge.on_stale = "land"
     try:
         pump(bridge, inbox, px4, 3.0, command=hover_command)
         first_sp = px4.setpoints[0][0]
@@ -281,6 +288,7 @@ def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_
         after = [t - last for t, _ in px4.setpoints if t > last]
         assert after and max(after) < WATCHDOG_S + 0.1, f"a setpoint {max(after):.2f} s after the last command"
         assert any("watchdog" in m for k, m in log if k == "log")
+        assert any(c.command == mavlink.MAV_CMD_NAV_LAND and t > last for t, c in px4.commands), "--on-stale land"
     finally:
         px4.peer.close()
 
@@ -312,6 +320,13 @@ def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_igno
         assert np.allclose(s.state[6:10], q_enu, atol=1e-6)
         assert np.allclose(s.state[10:13], (0.1, -0.2, -0.3), atol=1e-6)
         assert bridge.tel.ignored == 2
+        # ODOMETRY (PX4's pose in LOCAL_NED, velocity in BODY_FRD): the same state from one message
+        v_frd = frames.flu_to_frd(quat_to_rotation(q_enu).T @ np.array([0.0, 0.5, 0.1]))
+        mav.odometry_send(400_000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, 2.0, 1.0, -3.0,
+                          list(q_ned), *v_frd, 0.1, 0.2, 0.3, [math.nan] * 21, [math.nan] * 21)
+        pump(bridge, inbox, px4, 0.3)
+        odo = [m for k, m in out if k == "state"][-1]
+        assert odo.tick == 4 and np.allclose(odo.state, s.state, atol=1e-6)
     finally:
         stranger.close()
         px4.peer.close()
@@ -427,3 +442,31 @@ def test_an_agent_flies_a_vehicle_the_simhost_does_not_own(tmp_path):
     track = {i: d["tracking_rmse_m"] for i, d in doc["drones"].items()}
     assert track["d1"] < 0.05 and track["d1"] < 3 * max(track["d2"], track["d3"]), track
     assert not processes_of(run)
+
+
+def test_the_bridge_ends_with_the_reason_when_the_vehicle_refuses_offboard():
+    port = free_udp_port()
+    px4 = FakePx4(port, deny=(mavlink.MAV_CMD_DO_SET_MODE,))
+    bridge, inbox = make_bridge(port, [])
+    try:
+        with pytest.raises(BridgeError, match="refused OFFBOARD: MAV_RESULT_DENIED"):
+            pump(bridge, inbox, px4, 5.0, command=hover_command)
+    finally:
+        px4.peer.close()
+
+
+def test_a_signed_bridge_talks_only_to_a_signed_vehicle():
+    key = os.urandom(32)
+    for vehicle_key, talks in ((key, True), (None, False), (os.urandom(32), False)):
+        port = free_udp_port()
+        px4 = FakePx4(port, key=vehicle_key)
+        bridge, inbox = make_bridge(port, [], key=key)
+        try:
+            pump(bridge, inbox, px4, 0.5, command=hover_command)  # the bridge's heartbeats: the vehicle learns
+            px4.beat()  # where it is, and shows itself (even if it could not check their signature)
+            pump(bridge, inbox, px4, 1.0, command=hover_command)
+            assert bridge.seen_vehicle is talks and bool(px4.setpoints) is talks
+            if not talks:
+                assert refused_frames(bridge.conn) > 0, "its heartbeats were refused, and counted"
+        finally:
+            px4.peer.close()
