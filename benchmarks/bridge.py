@@ -45,6 +45,7 @@ def _pair():
     bconn = open_link(f"udpout:127.0.0.1:{port}", 1, ONBOARD_COMPONENT)
     bridge = Bridge(bconn, "d1", target=1, log=lambda m: None)
     bridge.fly(vehicle, G, DT, publish=None)
+    bridge.seen_vehicle = True  # paired directly: no heartbeat exchange to wait for
     return bridge, node, inbox, reader, (vconn, bconn)
 
 
