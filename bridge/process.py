@@ -103,6 +103,9 @@ class Bridge:
     sent_at: float = -math.inf
     pending: Pending | None = None
     stale: bool = False
+    beat_at: float = -math.inf  # wall time of our last HEARTBEAT
+    asked_mode: bool = False  # OFFBOARD / GUIDED_NOGPS requested (once)
+    asked_arm: bool = False
     tel: Telemetry = field(default_factory=Telemetry)
     tick_ms: dict = field(default_factory=dict)  # tick -> the telemetry time_boot_ms its state was made of
     vehicle: Vehicle | None = None  # known once the mission is found (fly): until then only the preflight stream
@@ -147,8 +150,8 @@ class Bridge:
     # --- the clock ------------------------------------------------------------------------------------------
     def tick(self, wall_s: float) -> None:
         """Called at least at STREAM_HZ: heartbeat, the setpoint stream and its watchdog, mode and arming."""
-        if wall_s - getattr(self, "_beat_at", -math.inf) >= HEARTBEAT_S:
-            self._beat_at = wall_s
+        if wall_s - self.beat_at >= HEARTBEAT_S:
+            self.beat_at = wall_s
             self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                          mavlink.MAV_STATE_ACTIVE)
         if not self.seen_vehicle:
@@ -193,14 +196,14 @@ class Bridge:
                 self._command(p, wall_s)
             return
         streaming = self.stream_since is not None and wall_s - self.stream_since > STREAM_BEFORE_MODE_S
-        if not self.in_mode and streaming and not self.stale and getattr(self, "_asked_mode", 0) == 0:
-            self._asked_mode = 1  # once: a pilot who takes over is not overruled
+        if not self.in_mode and streaming and not self.stale and not self.asked_mode:
+            self.asked_mode = True  # once: a pilot who takes over is not overruled
             main = PX4_MAIN["offboard"] if self.autopilot == "px4" else ARDUPILOT_GUIDED_NOGPS
             what = "OFFBOARD" if self.autopilot == "px4" else "GUIDED_NOGPS"
             self._command(Pending(mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, 0, 0,
                                                                0, 0, 0), what), wall_s)
-        elif self.in_mode and self.arm and not self.armed and getattr(self, "_asked_arm", 0) == 0:
-            self._asked_arm = 1
+        elif self.in_mode and self.arm and not self.armed and not self.asked_arm:
+            self.asked_arm = True
             self._command(Pending(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), "arming"), wall_s)
 
     def _command(self, p: Pending, wall_s: float) -> None:
