@@ -217,9 +217,10 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_parser(role, help=f"the {role} role alone (not built yet)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
-    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge"])
+    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge", "faults"])
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
+    bench.add_argument("--trials", type=int, help="faults: trials per fault (20; --quick: 1)")
     return p
 
 
@@ -640,6 +641,12 @@ def _bench(args: argparse.Namespace) -> int:
         from benchmarks.bridge import run
 
         run(args.json_path, quick=args.quick)
+    elif args.name == "faults":
+        from benchmarks.faults import run
+
+        if args.trials is not None and not 1 <= args.trials <= 1000:
+            return _bad(f"--trials: {args.trials} must be 1-1000")
+        run(args.json_path, quick=args.quick, trials=args.trials)
     else:
         from benchmarks.swarm import run
 

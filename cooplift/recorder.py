@@ -74,6 +74,7 @@ class Recorder:
     soft_limit_ticks: int = 0
     min_sep: float = np.inf
     box_max_z: float = 0.0
+    box_min_cruise_z: float | None = None  # the box's lowest point in the cruise phase [m]
     waypoint_errors: list[float] = field(default_factory=list)
     segments: dict[tuple[str, ...], dict] = field(default_factory=dict)  # load shares per hooked team
     max_ref_speed: float = 0.0
@@ -157,6 +158,9 @@ class Recorder:
         if not payload:
             return
         self.box_max_z = max(self.box_max_z, float(after.box[2]))
+        if plan.phase == Phase.CRUISE:
+            z = float(after.box[2])
+            self.box_min_cruise_z = z if self.box_min_cruise_z is None else min(self.box_min_cruise_z, z)
         team = [k for k, f in enumerate(after.failsafe) if not f]
         ids = tuple(after.ids[k] for k in team)
         total = tension[team].sum()
@@ -196,7 +200,8 @@ class Recorder:
         final_state = {i: list(x) for i, x in zip(final.ids, final.states, strict=True)}
         if s.payload is not None:
             final_state = {"box": list(final.box), **final_state}
-            box = {"max_height_m": self.box_max_z, "final_position_m": list(final.box[:3]),
+            box = {"max_height_m": self.box_max_z, "min_height_cruise_m": self.box_min_cruise_z,
+                   "final_position_m": list(final.box[:3]),
                    "waypoint_errors_m": self.waypoint_errors, "landed": bool(final.box[2] <= 0.01)}
         else:
             box = {"virtual": True, "waypoint_errors_m": self.waypoint_errors}
