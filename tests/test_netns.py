@@ -1,0 +1,124 @@
+"""Several machines, for real: the simhost, the planner and the agents each in a network namespace of their own
+(made and removed here with `ip netns` and veth pairs on private test addresses), reachable only through the
+simhost's Zenoh router, flying the paper mission with its scheduled hot-join across them. Skipped, with the reason,
+where namespaces cannot be made (not root, no iproute2)."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT
+from tests.test_mission import assert_same_report
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True)
+
+
+def _can_make_namespaces() -> str | None:
+    if shutil.which("ip") is None:
+        return "iproute2's ip is not installed"
+    if os.geteuid() != 0:
+        return "making network namespaces needs root"
+    probe = f"clprobe{os.getpid()}"
+    made = _ip("netns", "add", probe)
+    _ip("netns", "del", probe)
+    return None if made.returncode == 0 else f"ip netns add failed: {made.stderr.strip()}"
+
+
+class Hosts:
+    """A 'sim' namespace wired to each other namespace by its own veth pair: 10.77.<k>.1 (sim side) <->
+    10.77.<k>.2; no other route exists between them."""
+
+    def __init__(self, names: list[str]) -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.ns = {n: f"cl{tag}{n}" for n in ["sim", *names]}
+        self.addr: dict[str, tuple[str, str]] = {}
+        self.procs: list[subprocess.Popen] = []
+        for ns in self.ns.values():
+            self._check(_ip("netns", "add", ns))
+            self._check(_ip("-n", ns, "link", "set", "lo", "up"))
+        for k, name in enumerate(names, start=1):
+            a, b = f"v{tag}s{k}", f"v{tag}h{k}"
+            self._check(_ip("link", "add", a, "netns", self.ns["sim"], "type", "veth", "peer", "name", b, "netns",
+                            self.ns[name]))
+            sim_ip, host_ip = f"10.77.{k}.1", f"10.77.{k}.2"
+            for ns, dev, ip in ((self.ns["sim"], a, sim_ip), (self.ns[name], b, host_ip)):
+                self._check(_ip("-n", ns, "addr", "add", f"{ip}/24", "dev", dev))
+                self._check(_ip("-n", ns, "link", "set", dev, "up"))
+            self.addr[name] = (sim_ip, host_ip)
+
+    @staticmethod
+    def _check(done: subprocess.CompletedProcess) -> None:
+        assert done.returncode == 0, done.stderr
+
+    def start(self, host: str, *args: str, log: Path) -> subprocess.Popen:
+        out = open(log, "wb")
+        proc = subprocess.Popen(["ip", "netns", "exec", self.ns[host], sys.executable, *args], stdout=out,
+                                stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        for ns in self.ns.values():
+            _ip("netns", "del", ns)
+
+
+@pytest.mark.skipif(_can_make_namespaces() is not None, reason=str(_can_make_namespaces()))
+def test_the_mission_flies_across_network_namespaces_through_the_router_with_its_hot_join(tmp_path):
+    hosts = Hosts(["planner", "agents"])
+    port, run = 7447, f"ns{os.getpid()}"
+    sim_for = {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in ("planner", "agents")}
+    zenoh = ["--run", run]
+    report = tmp_path / "report.json"
+    try:
+        sim = hosts.start("sim", "-m", "app.cli", "sim", str(ROOT / "scenarios" / "paper.toml"), *zenoh,
+                          "--listen", sim_for["planner"], "--listen", sim_for["agents"], "--report", str(report),
+                          "--quiet", log=tmp_path / "sim.log")
+        # nothing else crosses: the agents' namespace has no route to the planner's
+        assert _ip("-n", hosts.ns["agents"], "route", "get", hosts.addr["planner"][1]).returncode != 0
+        watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns["agents"], sys.executable, "-m",
+                                  "tests.netns_watch", run, sim_for["agents"]], stdout=subprocess.PIPE, text=True,
+                                 start_new_session=True, cwd=ROOT)
+        hosts.procs.append(watch)
+        lines: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=lambda: [lines.put(ln) for ln in watch.stdout], daemon=True).start()
+        hosts.start("planner", "-m", "app.cli", "planner", *zenoh, "--connect", sim_for["planner"],
+                    log=tmp_path / "planner.log")
+        for d in ("d1", "d2", "d3"):
+            hosts.start("agents", "-m", "app.cli", "agent", "--id", d, *zenoh, "--connect", sim_for["agents"],
+                        log=tmp_path / f"agent-{d}.log")
+        joined = False
+        while True:
+            progress = json.loads(lines.get(timeout=120))
+            if "d4" in progress.get("awaiting", ()) and not joined:  # the clock waits for the scheduled joiner
+                hosts.start("agents", "-m", "app.cli", "agent", "--id", "d4", *zenoh, "--connect",
+                            sim_for["agents"], log=tmp_path / "agent-d4.log")
+                joined = True
+            if progress.get("ended"):
+                break
+        assert sim.wait(timeout=60) == 0, (tmp_path / "sim.log").read_text()[-2000:]
+    finally:
+        hosts.close()
+    doc = json.loads(report.read_text())
+    assert doc["ok"] and joined and any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
+    want = json.loads((ROOT / "tests" / "golden" / "paper.json").read_text())
+    for field in ("waypoints_reached", "box", "events", "final_state"):  # lockstep: the very numbers of one machine
+        assert_same_report({"x": doc[field]}, {"x": want[field]}, path=field)
+    assert not [n for n in _ip("netns", "list").stdout.split() if n.startswith(f"cl{os.getpid() % 100000}")]
