@@ -217,10 +217,11 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_parser(role, help=f"the {role} role alone (not built yet)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
-    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge", "faults"])
+    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge", "faults", "soak"])
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
     bench.add_argument("--trials", type=int, help="faults: trials per fault (20; --quick: 1)")
+    bench.add_argument("--minutes", type=_positive, help="soak: how long to fly (30; --quick: 1)")
     return p
 
 
@@ -647,6 +648,10 @@ def _bench(args: argparse.Namespace) -> int:
         if args.trials is not None and not 1 <= args.trials <= 1000:
             return _bad(f"--trials: {args.trials} must be 1-1000")
         run(args.json_path, quick=args.quick, trials=args.trials)
+    elif args.name == "soak":
+        from benchmarks.soak import run
+
+        run(args.json_path, quick=args.quick, minutes=args.minutes)
     else:
         from benchmarks.swarm import run
 

@@ -64,6 +64,7 @@ class Launch:
     via_mavlink: bool = False  # each agent flies its drone through a bridge and an emulated vehicle on MAVLink
     external: tuple[str, ...] = ()  # drones the simhost does not fly: each an emulated vehicle with its own physics
     # (the stand-in for a real aircraft), reached through a bridge that stamps its states with the mission's ticks
+    agent_endpoints: dict[str, str] = field(default_factory=dict)  # an agent that connects elsewhere (a bad link)
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -120,7 +121,8 @@ class Launch:
         self.start_agent(drone_id, start)
 
     def start_agent(self, drone_id: str, start=None) -> Child:
-        args = ["agent", "--id", drone_id, *self._zenoh_args()]
+        args = ["agent", "--id", drone_id, "--run", self.run, "--connect",
+                self.agent_endpoints.get(drone_id, self.endpoint)]
         if start is not None:
             args += ["--start", ",".join(repr(float(c)) for c in start)]
         return self._spawn(f"agent-{drone_id}", *args)

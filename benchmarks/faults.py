@@ -24,7 +24,7 @@ from cooplift.wire import Phase
 
 FAULTS = {"sigkill": signal.SIGKILL, "sigstop": signal.SIGSTOP}
 TARGETS = {"sigkill": "detected <= 0.5 s, >= 19 of 20 complete with the box never below 0.5 m",
-           "sigstop": "detected <= 1.25 s"}
+           "sigstop": "detected <= 1.25 s", "lossy": "mission ok, tracking <= 1.5x the clean run's"}
 
 
 def _port() -> int:
@@ -69,10 +69,43 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = 4.0, window_
             "drones_lost": sum(1 for d in report["drones"].values() if d.get("left_at_s") is not None)}
 
 
+def lossy(seed: int, scenario_path: Path, link: dict | None = None) -> dict:
+    """One agent's link through a BadLink (5 % of chunks stall a retransmission, 50 +- 20 ms each way) against the
+    same mission clean, both on the realtime clock at 1x: completion and that drone's tracking, bad over clean."""
+    from app.launcher import Launch, fly
+    from benchmarks.proxy import BadLink
+    from cooplift.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path)
+    victim = random.Random(seed).choice([d.id for d in scenario.drones])
+    out: dict = {"fault": "lossy", "seed": seed, "victim": victim}
+    for name in ("clean", "bad"):
+        port = _port()
+        with tempfile.TemporaryDirectory() as tmp, BadLink(port, seed=seed, **(link or {})) as bad:
+            launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs", clock="realtime",
+                            endpoint=f"tcp/127.0.0.1:{port}", run=f"faults-lossy-{name}-{seed}-{port}",
+                            agent_endpoints={victim: f"tcp/127.0.0.1:{bad.port}"} if name == "bad" else {})
+            report, why = fly(launch)
+        if report is None:
+            return {**out, "completed": False, "failure": why}
+        out[f"{name}_ok"] = bool(report["ok"])
+        out[f"failure_{name}"] = report["failure"]
+        out[f"tracking_{name}_m"] = report["drones"][victim]["tracking_rmse_m"]
+        out[f"deadline_misses_{name}"] = report["deadline_misses"]
+        if name == "bad":
+            out["stalls"] = bad.stalls
+            out["min_box_height_m"] = report["box"].get("min_height_cruise_m") if "box" in report else None
+    out["completed"] = out["bad_ok"]
+    out["tracking_ratio"] = out["tracking_bad_m"] / out["tracking_clean_m"]
+    out["drones_lost"] = 0
+    return out
+
+
 def summarise(kind: str, trials: list[dict]) -> dict:
     det = [t["detected_s"] for t in trials if t.get("detected_s") is not None]
     low = [t["min_box_height_m"] for t in trials if t.get("min_box_height_m") is not None]
-    return {"fault": kind, "trials": len(trials), "completed": sum(t["completed"] for t in trials),
+    extra = {"tracking_ratio_max": max(t.get("tracking_ratio", 0.0) for t in trials)} if kind == "lossy" else {}
+    return {"fault": kind, "trials": len(trials), "completed": sum(t["completed"] for t in trials), **extra,
             "detected_p50_s": float(np.median(det)) if det else None, "detected_max_s": max(det, default=None),
             "undetected": len(trials) - len(det), "min_box_height_m": min(low, default=None),
             "drones_lost_max": max((t.get("drones_lost", 0) for t in trials), default=0), "target": TARGETS[kind]}
@@ -87,10 +120,16 @@ def run(json_path: str | None = None, quick: bool = False, trials: int | None = 
         results = [trial(kind, seed, DEFAULT_SCENARIO) for seed in range(n)]
         details += results
         rows.append(summarise(kind, results))
+    scenario = DEFAULT_SCENARIO.parent / ("drones-only.toml" if quick else "paper-three.toml")
+    results = [lossy(seed, scenario) for seed in range(1 if quick else max(1, n // 5))]
+    details += results
+    rows.append(summarise("lossy", results))
     return emit("faults", rows, json_path, notes={
-        "setup": f"paper.toml (the hot-join included), realtime clock at 4x, one fault per trial at a seeded moment "
-                 f"2-30 s into the cruise on a seeded agent; detection = the simhost's leave event minus the fault, "
-                 f"in wall seconds; lease {_lease_ms()} ms",
+        "setup": f"sigkill, sigstop: paper.toml (the hot-join included), realtime clock at 4x, one fault per trial "
+                 f"at a seeded moment 2-30 s into the cruise on a seeded agent; detection = the simhost's leave event "
+                 f"minus the fault, in wall seconds; lease {_lease_ms()} ms. lossy: paper-three.toml at 1x, one "
+                 f"agent's TCP link through benchmarks/proxy.py (50 +- 20 ms each way, 5 % of chunks stall 200 ms), "
+                 f"against the same run clean",
         "trials": details})
 
 

@@ -88,6 +88,7 @@ class SimHost:
         self.wind = Gusts(scenario.wind, scenario.sim.control_dt, scenario.sim.seed) if scenario.wind else None
         self._plan: Plan | None = None
         self._held: dict[str, np.ndarray] = {}  # each drone's last rotor forces
+        self._held_tick: dict[str, int] = {}  # and the tick of the command they came with
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
 
     # --- between ticks --------------------------------------------------------------------------------------
@@ -243,6 +244,7 @@ class SimHost:
                 forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
             elif i in commands:
                 forces[k] = self._held[i] = np.asarray(commands[i].rotor_forces_n)
+                self._held_tick[i] = commands[i].tick
                 self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
             else:
                 self.deadline_misses += 1
@@ -262,6 +264,13 @@ class SimHost:
         elif w.tick >= self.n_ticks:
             self.outcome = (False, self._timeout())
         return after
+
+    def hold_late(self, drone_id: str, cmd: Command) -> None:
+        """A command that came after its tick: the drone holds it from the next tick on, if it is newer than what
+        it holds (a slow link then delays the commands instead of losing them)."""
+        if cmd.tick > self._held_tick.get(drone_id, -1):
+            self._held[drone_id] = np.asarray(cmd.rotor_forces_n)
+            self._held_tick[drone_id] = cmd.tick
 
     def interrupt(self, why: str = "interrupted") -> None:
         if self.outcome is None:

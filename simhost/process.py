@@ -214,7 +214,9 @@ class SimProcess:
         if drone_id in self.host.joined:  # a stranger's count is not ours to report
             self.agent_rejected[drone_id] = cmd.rejected
         if tick is None or cmd.tick < tick:
-            self.late_commands += 1  # a command that missed its tick: dropped, not replayed
+            self.late_commands += 1  # missed its tick: never replayed for it, but the newest word of its agent is
+            if drone_id in self.host.joined:  # what the drone flies until the next one comes (as an autopilot
+                self.host.hold_late(drone_id, cmd)  # flies the last setpoint it got)
         elif cmd.tick > tick or drone_id not in self.host.joined:
             self.gate.reject(key, f"Command: tick {cmd.tick} or drone {drone_id!r} is not expected now")
         else:
