@@ -68,6 +68,8 @@ def _zenoh_flags(p: argparse.ArgumentParser, run_default: str) -> None:
                    help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (default tcp/127.0.0.1:7447)")
     z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh's own JSON5 config, the base for the flags")
     z.add_argument("--multicast", action="store_true", help="turn Zenoh's multicast scouting on (off by default)")
+    z.add_argument("--secure", metavar="DIR", help="Zenoh over TLS with mutual authentication and access rules, "
+                                                  "with the certificates `cooplift certs DIR` made")
 
 
 def _port(text: str) -> int:
@@ -147,6 +149,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="also save per-tick time series to OUT/trace.npz and a plot to OUT/summary.png")
     run.add_argument("--listen", metavar="ENDPOINT", help="the simhost's endpoint (default tcp/127.0.0.1:7447)")
     run.add_argument("--run", type=_run_id, help="run id (default run-<time>-<pid>)")
+    run.add_argument("--secure", metavar="DIR", help="every role over TLS with mutual authentication and access "
+                                                    "rules, with the certificates `cooplift certs DIR` made")
 
     sim = sub.add_parser("sim", help="the simulation host alone: world, clock, join desk (a Zenoh router)")
     sim.add_argument("scenario")
@@ -213,6 +217,13 @@ def _parser() -> argparse.ArgumentParser:
                          help="how long a tick waits for the setpoint that answers its telemetry (500)")
     _zenoh_flags(vehicle, "*")
 
+    certs = sub.add_parser("certs", help="a CA and one certificate per role for --secure (TLS + access rules)")
+    certs.add_argument("folder")
+    certs.add_argument("--scenario", help="a certificate for each of its drones and joiners (default: d1..d8)")
+    certs.add_argument("--drone", action="append", default=[], metavar="ID", help="and for this drone (repeatable)")
+    certs.add_argument("--host", action="append", default=[], metavar="NAME",
+                       help="an address or name the simhost is reached at, besides 127.0.0.1 (repeatable)")
+
     for role in NOT_BUILT:
         sub.add_parser(role, help=f"the {role} role alone (not built yet)")
 
@@ -241,13 +252,28 @@ def _check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _identity(args: argparse.Namespace) -> str:
+    """Whose certificate a role shows with --secure."""
+    role = {"sim": "sim", "planner": "planner", "view": "view", "agent": "agent", "bridge": "bridge",
+            "vehicle": "vehicle"}.get(args.command, "user")
+    return f"{role}-{args.id}" if role in ("agent", "bridge", "vehicle") else role
+
+
 def _zenoh(args: argparse.Namespace, run: str | None = None):
+    from cooplift.security import SecurityError, material
     from cooplift.zconfig import ZenohOptions
 
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise _BadInput(f"--zenoh-config: {args.zenoh_config} is not a file")
+    secure = getattr(args, "secure", None)
+    if secure:
+        try:
+            material(secure, _identity(args))
+        except SecurityError as exc:
+            raise _BadInput(str(exc)) from None
     return ZenohOptions(run=run or args.run, listen=tuple(args.listen), connect=tuple(args.connect),
-                        multicast=args.multicast, config_file=args.zenoh_config)
+                        multicast=args.multicast, config_file=args.zenoh_config, secure=secure,
+                        identity=_identity(args))
 
 
 class _BadInput(Exception):
@@ -293,7 +319,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
          clock: str = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
          rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice(),
-         via_mavlink: bool = False, external: tuple[str, ...] = ()) -> int:
+         via_mavlink: bool = False, external: tuple[str, ...] = (), secure: str | None = None) -> int:
     """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
     the viewer watches it live."""
     from app.display import output_problem
@@ -315,6 +341,19 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
     problem = viewer_problem(viewer.kind, viewer.web_port, viewer.grpc_port)
     if problem:
         raise _BadInput(problem)
+    if secure:
+        from cooplift.security import SecurityError, identities, material
+
+        try:
+            for who in ("sim", "planner", "user", *(f"agent-{i}" for i in scenario.vehicles())):
+                material(secure, who)
+        except SecurityError as exc:
+            raise _BadInput(str(exc)) from None
+        if local:
+            raise _BadInput("--secure secures the network between processes; drop --local")
+        if viewer.kind != "none" or rrd is not None or rrd_in_folder:
+            if "view" not in identities(secure):
+                raise _BadInput(f"--secure {secure}: no certificate for the viewer (view.pem)")
     folder, path = _outputs(out, report_path, trace or rrd_in_folder)
     rrd_path = folder / "recording.rrd" if rrd_in_folder else (Path(rrd) if rrd else None)
     logs = _logs(folder, path)
@@ -325,7 +364,7 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
             return _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
                                      shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
                                      trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms,
-                                     via_mavlink=via_mavlink, external=external)
+                                     via_mavlink=via_mavlink, external=external, secure=secure)
     except ViewerError as exc:
         raise _BadInput(str(exc)) from None
 
@@ -362,7 +401,8 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
             speed: float | None,
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
             rrd: Path | None = None, stream: str | None = None,
-            via_mavlink: bool = False, external: tuple[str, ...] = ()) -> tuple[dict | None, dict | None]:
+            via_mavlink: bool = False, external: tuple[str, ...] = (),
+            secure: str | None = None) -> tuple[dict | None, dict | None]:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked)."""
     from app.display import fly_distributed, fly_local
@@ -377,7 +417,7 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     trace_path = folder / "trace.npz" if trace else None
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
                     deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
-                    via_mavlink=via_mavlink, external=external,
+                    via_mavlink=via_mavlink, external=external, secure=secure,
                     **({"run": run} if run else {}))
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
@@ -450,7 +490,7 @@ def _run(args: argparse.Namespace) -> int:
         return _bad("--via-mavlink and --external need the distributed run (one process per role); drop --local")
     _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
     return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
-                via_mavlink=args.via_mavlink, external=tuple(args.external),
+                via_mavlink=args.via_mavlink, external=tuple(args.external), secure=args.secure,
                 speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
                 deadline_ms=args.deadline_ms, rrd=args.rrd, viewer=ViewerChoice.of(args))
 
@@ -561,6 +601,28 @@ def _link_args(args: argparse.Namespace) -> bytes | None:
         return load_key(args.signing_key) if args.signing_key else None
     except LinkError as exc:
         raise _BadInput(str(exc)) from None
+
+
+def _certs(args: argparse.Namespace) -> int:
+    import re
+
+    from cooplift.security import make_certs
+
+    drones = list(args.drone)
+    if args.scenario:
+        s = _load(args.scenario)
+        drones += [d.id for d in s.drones] + [e.join.id for e in s.events]
+    drones = sorted(set(drones)) or [f"d{k}" for k in range(1, 9)]
+    bad = [d for d in drones if not re.match(r"^[a-z0-9_-]{1,32}$", d)]
+    if bad:
+        return _bad(f"--drone: {bad[0]!r} must match [a-z0-9_-]{{1,32}}")
+    folder = Path(args.folder)
+    if folder.exists() and not folder.is_dir():
+        return _bad(f"{folder} is not a folder")
+    written = make_certs(folder, drones, args.host)
+    print(f"{len(written)} files in {folder}: ca.pem and a certificate and key per role (sim, planner, view, user, "
+          f"and agent-, bridge-, vehicle- for {', '.join(drones)}); keep the .key files private")
+    return EXIT_OK
 
 
 def _check_external(scenario: Scenario, external: list[str], clock: str, via_mavlink: bool,
@@ -683,7 +745,8 @@ def main(argv: list[str] | None = None) -> int:
         die_with_parent()
     for sig in (signal.SIGTERM, signal.SIGHUP):  # end like Ctrl-C: a run still writes its report
         signal.signal(sig, _interrupt)
-    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, **ROLES}.get(args.command, _not_built)
+    handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, "certs": _certs,
+               **ROLES}.get(args.command, _not_built)
     try:
         return handler(args)
     except ScenarioError as exc:

@@ -64,6 +64,7 @@ class Launch:
     via_mavlink: bool = False  # each agent flies its drone through a bridge and an emulated vehicle on MAVLink
     external: tuple[str, ...] = ()  # drones the simhost does not fly: each an emulated vehicle with its own physics
     # (the stand-in for a real aircraft), reached through a bridge that stamps its states with the mission's ticks
+    secure: str | None = None  # TLS with mutual authentication and access rules, with these certificates
     agent_endpoints: dict[str, str] = field(default_factory=dict)  # an agent that connects elsewhere (a bad link)
     children: list[Child] = field(default_factory=list)
 
@@ -79,10 +80,14 @@ class Launch:
         return child
 
     def _zenoh_args(self) -> list[str]:
-        return ["--run", self.run, "--connect", self.endpoint]
+        return ["--run", self.run, "--connect", self.endpoint, *self._secure_args()]
+
+    def _secure_args(self) -> list[str]:
+        return ["--secure", self.secure] if self.secure else []
 
     def start_sim(self) -> Child:
-        args = ["sim", str(self.scenario_path), "--run", self.run, "--listen", self.endpoint, "--clock", self.clock,
+        args = ["sim", str(self.scenario_path), "--run", self.run, "--listen", self.endpoint, *self._secure_args(),
+                "--clock", self.clock,
                 "--deadline-ms", repr(self.deadline_ms), "--report", str(self.report_path), "--quiet"]
         if self.speed is not None:
             args += ["--speed", repr(self.speed)]
@@ -122,7 +127,7 @@ class Launch:
 
     def start_agent(self, drone_id: str, start=None) -> Child:
         args = ["agent", "--id", drone_id, "--run", self.run, "--connect",
-                self.agent_endpoints.get(drone_id, self.endpoint)]
+                self.agent_endpoints.get(drone_id, self.endpoint), *self._secure_args()]
         if start is not None:
             args += ["--start", ",".join(repr(float(c)) for c in start)]
         return self._spawn(f"agent-{drone_id}", *args)
@@ -193,7 +198,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     try:
         sim = launch.start_sim()
-        with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,))) as z:
+        with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,), secure=launch.secure)) as z:
             keys = Keys(launch.run)
             keep = [  # noqa: F841 (kept for the session's life)
                 z.declare_subscriber(keys.progress, lambda s: progress.put(("progress", s.payload.to_bytes()))),

@@ -29,6 +29,8 @@ class ZenohOptions:
     connect: tuple[str, ...] = ()
     multicast: bool = False
     config_file: str | None = None
+    secure: str | None = None  # a folder from `cooplift certs`: TLS with mutual authentication and access rules
+    identity: str = "user"  # whose certificate this session shows (see cooplift/security.py)
 
 
 def config_dict(opts: ZenohOptions, router: bool) -> dict:
@@ -38,17 +40,38 @@ def config_dict(opts: ZenohOptions, router: bool) -> dict:
         "scouting": {"multicast": {"enabled": opts.multicast}, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": 4}}},
     }
+    ends = (lambda e: [_tls(x) for x in e]) if opts.secure else list
     if router:
-        conf["listen"] = {"endpoints": list(opts.listen or (DEFAULT_ENDPOINT,))}
+        conf["listen"] = {"endpoints": ends(opts.listen or (DEFAULT_ENDPOINT,))}
         if opts.connect:
-            conf["connect"] = {"endpoints": list(opts.connect)}
+            conf["connect"] = {"endpoints": ends(opts.connect)}
     else:
-        conf["connect"] = {"endpoints": list(opts.connect or (DEFAULT_ENDPOINT,)),
+        conf["connect"] = {"endpoints": ends(opts.connect or (DEFAULT_ENDPOINT,)),
                            "timeout_ms": CONNECT_TIMEOUT_MS, "exit_on_failure": True,
                            "retry": {"period_init_ms": 50, "period_max_ms": 500}}
         if opts.listen:
-            conf["listen"] = {"endpoints": list(opts.listen)}
+            conf["listen"] = {"endpoints": ends(opts.listen)}
+    if opts.secure:
+        _secure(conf, opts, router)
     return conf
+
+
+def _tls(endpoint: str) -> str:
+    """--secure: a tcp/ endpoint is reached over TLS on the same address."""
+    return "tls/" + endpoint[4:] if endpoint.startswith("tcp/") else endpoint
+
+
+def _secure(conf: dict, opts: ZenohOptions, router: bool) -> None:
+    """Mutual TLS with the folder's CA, this session's certificate, and on the router the access rules."""
+    from cooplift.security import access_control, material
+
+    m = material(opts.secure, "sim" if router else opts.identity)
+    side = "listen" if router else "connect"
+    conf["transport"]["link"]["tls"] = {"root_ca_certificate": m["ca"], "enable_mtls": True,
+                                        "verify_name_on_connect": True, f"{side}_certificate": m["cert"],
+                                        f"{side}_private_key": m["key"]}
+    if router:
+        conf["access_control"] = access_control(opts.run, opts.secure)
 
 
 def open_session(opts: ZenohOptions, router: bool = False):
@@ -75,7 +98,7 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
         path = f"{prefix}/{k}" if prefix else k
-        if isinstance(v, dict) and k != "retry":
+        if isinstance(v, dict) and k not in ("retry", "access_control"):
             out.update(_flatten(v, path))
         else:
             out[path] = v

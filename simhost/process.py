@@ -323,7 +323,11 @@ class SimProcess:
         self._warm()
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
-            _log(f"run {self.keys.run!r} listening on {', '.join(opts.zenoh.listen) or 'the default endpoint'}")
+            from cooplift.zconfig import config_dict
+
+            where = ", ".join(config_dict(opts.zenoh, router=True)["listen"]["endpoints"])
+            _log(f"run {self.keys.run!r} listening on {where}"
+                 + (f" (mutual TLS and access rules, {opts.zenoh.secure})" if opts.zenoh.secure else ""))
             initial = set(h.initial)
             vehicles = initial if opts.via_mavlink else set(opts.external)
             if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,

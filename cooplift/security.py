@@ -1,0 +1,167 @@
+"""A locked-down network, one flag away (`--secure DIR`): Zenoh over TLS with mutual authentication, and access
+rules on the simhost's router that give every role only the keys its job needs.
+
+`cooplift certs DIR` makes the material: a CA and, per role, a certificate whose common name is the role's identity
+("sim", "planner", "view", "user", "agent-<id>", "bridge-<id>", "vehicle-<id>"); ECDSA P-256 keys in PKCS#8, mode
+0600. The rules are built from the identities present in DIR and the run id (zenoh 1.10's access control: default
+deny, flows seen from the router: ingress = from that client, egress = to it; the router's own session, the
+simhost's, is not subject to them).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import ipaddress
+import os
+from pathlib import Path
+
+CA = "ca"
+FIXED_ROLES = ("sim", "planner", "view", "user")
+
+
+class SecurityError(RuntimeError):
+    """Missing or unusable security material; str() says which file."""
+
+
+def material(folder: str | Path, identity: str) -> dict[str, str]:
+    """The CA, certificate and key paths of an identity, checked to exist."""
+    d = Path(folder)
+    files = {"ca": d / f"{CA}.pem", "cert": d / f"{identity}.pem", "key": d / f"{identity}.key"}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise SecurityError(f"--secure {folder}: no {', '.join(missing)} (make them with `cooplift certs {folder}`)")
+    return {k: str(p) for k, p in files.items()}
+
+
+def identities(folder: str | Path) -> list[str]:
+    """Every identity with a certificate in the folder."""
+    return sorted(p.stem for p in Path(folder).glob("*.pem") if p.stem != CA)
+
+
+def make_certs(folder: str | Path, drones: list[str], hosts: list[str] = ()) -> list[Path]:
+    """A CA and a certificate per role (each drone its agent, bridge and vehicle) into folder; hosts: the names or
+    addresses the simhost is reached at besides localhost/127.0.0.1 (they go into its certificate)."""
+    from cryptography.hazmat.primitives import serialization
+
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    ca_key, ca_cert = _ca()
+    written = [_write(d / f"{CA}.pem", ca_cert.public_bytes(serialization.Encoding.PEM))]
+    names = [*FIXED_ROLES, *(f"{role}-{i}" for i in drones for role in ("agent", "bridge", "vehicle"))]
+    for cn in names:
+        key, cert = _leaf(ca_key, ca_cert, cn, hosts if cn == "sim" else ())
+        written.append(_write(d / f"{cn}.pem", cert.public_bytes(serialization.Encoding.PEM)))
+        written.append(_write(d / f"{cn}.key", key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()), 0o600))
+    return written
+
+
+def _write(path: Path, data: bytes, mode: int = 0o644) -> Path:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, mode)
+    return path
+
+
+def _ca():
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "cooplift-ca")])
+    now = dt.datetime.now(dt.UTC)
+    usage = x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                          key_encipherment=False, data_encipherment=False, key_agreement=False, encipher_only=False,
+                          decipher_only=False)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=3650))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(usage, critical=True).sign(key, hashes.SHA256()))
+    return key, cert
+
+
+def _leaf(ca_key, ca_cert, cn: str, hosts):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = dt.datetime.now(dt.UTC)
+    alt: list = [x509.DNSName("localhost"), x509.DNSName(cn), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    for h in hosts:
+        try:
+            alt.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            alt.append(x509.DNSName(h))
+    cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=825))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName(alt), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    return key, cert
+
+
+# --- the access rules -------------------------------------------------------------------------------------------
+def _rules_of(cn: str, p: str) -> list[tuple[str, str, list[str]]]:
+    """(flow, messages, keys) that identity cn may use in run prefix p; every client also gets _COMMON."""
+    sub = lambda *keys: [("ingress", "declare_subscriber", list(keys)), ("egress", "put delete", list(keys))]  # noqa: E731
+    put = lambda *keys: [("ingress", "put delete", list(keys))]  # noqa: E731
+    token = lambda *keys: [("ingress", "liveliness_token", list(keys))]  # noqa: E731
+    role, _, i = cn.partition("-")
+    if role == "agent":
+        return [*put(f"{p}/drone/{i}/cmd"), *sub(f"{p}/drone/{i}/state", f"{p}/drone/{i}/ref"),
+                ("ingress", "query", [f"{p}/sim/join"]), ("egress", "reply", [f"{p}/sim/join"]),
+                *token(f"{p}/alive/agent/{i}/*")]
+    if role == "bridge":
+        return [*put(f"{p}/drone/{i}/state"), *sub(f"{p}/drone/{i}/cmd", f"{p}/drone/{i}/ref"),
+                *token(f"{p}/alive/vehicle/{i}")]
+    if role == "vehicle":
+        return [*put(f"{p}/drone/{i}/actuators"), *sub(f"{p}/drone/{i}/truth"), *token(f"{p}/alive/vehicle/{i}")]
+    if role == "planner":
+        return [*sub(f"{p}/sim/world"), *put(f"{p}/drone/*/ref", f"{p}/planner/plan"),
+                ("ingress", "declare_queryable", [f"{p}/planner/goal"]), ("egress", "query", [f"{p}/planner/goal"]),
+                ("ingress", "reply", [f"{p}/planner/goal"]), *token(f"{p}/alive/planner")]
+    if role == "view":
+        return [*sub(f"{p}/sim/world"), *token(f"{p}/alive/view/*")]
+    if role == "user":  # the launcher, `cooplift goal`, a watcher: progress, liveliness, goals
+        return [*sub(f"{p}/sim/progress"), ("ingress", "declare_liveliness_subscriber liveliness_query",
+                                            [f"{p}/alive/**"]), ("egress", "liveliness_token", [f"{p}/alive/**"]),
+                ("ingress", "query", [f"{p}/planner/goal"]), ("egress", "reply", [f"{p}/planner/goal"])]
+    return []
+
+
+def _common(p: str) -> list[tuple[str, str, list[str]]]:
+    """What every client needs: find and watch the simhost, read the scenario, and learn that its publications
+    have subscribers (a publisher that is told of none sends nothing; this reveals that subscriptions exist, never
+    data)."""
+    return [("ingress", "declare_liveliness_subscriber liveliness_query", ["cooplift/*/alive/sim"]),
+            ("egress", "liveliness_token", ["cooplift/*/alive/sim"]),
+            ("ingress", "query", [f"{p}/sim/scenario"]), ("egress", "reply", [f"{p}/sim/scenario"]),
+            ("egress", "declare_subscriber declare_queryable", ["cooplift/**"])]
+
+
+def access_control(run: str, folder: str | Path) -> dict:
+    """The router's access_control config for this run and the identities in folder."""
+    p = f"cooplift/{run}"
+    rules, subjects, policies = [], [], []
+    for cn in identities(folder):
+        if cn == "sim":
+            continue  # the router's own session
+        ids = []
+        for k, (flow, messages, keys) in enumerate([*_common(p), *_rules_of(cn, p)]):
+            rid = f"{cn}-{k}"
+            rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages.split(),
+                          "key_exprs": keys})
+            ids.append(rid)
+        subjects.append({"id": f"s-{cn}", "cert_common_names": [cn]})
+        policies.append({"rules": ids, "subjects": [f"s-{cn}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
