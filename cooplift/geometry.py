@@ -68,6 +68,51 @@ MIN_SEPARATION_M = 0.5  # neighbouring slots at least this far apart
 ROPE_ANGLE_DEG = 25.0  # the loaded ropes' angle from the vertical, widened only if the ring needs it
 
 
+TILT_BUDGET = 0.55  # a drone holding its share of the box at rest tilts at most this fraction of its tilt limit
+# (a little over half: the heavy class's 3 kg box under 2.5 kg quads hangs them at 7.6 of 15 deg on 25 deg ropes)
+
+
+@dataclass(frozen=True)
+class Lift:
+    """What the formation must leave the team's drones: the lightest drone's mass and the controller's tilt limit."""
+
+    drone_mass_kg: float
+    max_tilt_deg: float
+
+
+def lift_of(s: Scenario) -> Lift:
+    """The scenario's Lift: its lightest vehicle (the one a given rope pull tilts most) and its tilt limit."""
+    masses = [s.vehicle.mass] + [d.vehicle(s.vehicle).mass for d in s.drones]
+    return Lift(min(masses), s.controller.max_tilt_deg)
+
+
+def max_rope_angle_deg(n: int, payload: Payload, lift: Lift) -> float:
+    """The widest rope angle from the vertical at which a drone holding its share at rest tilts by no more than
+    TILT_BUDGET of its limit. A rope at angle a pulls its drone sideways by (M g / n) tan a against a thrust of
+    (m + M / n) g, so the drone tilts by atan(tan a (M / n) / (m + M / n))."""
+    share = payload.mass / n
+    budget = np.tan(np.deg2rad(TILT_BUDGET * lift.max_tilt_deg))
+    return float(np.rad2deg(np.arctan(budget * (lift.drone_mass_kg + share) / share)))
+
+
+def static_tilt_deg(f: Formation, payload: Payload, lift: Lift | None) -> float:
+    """How far a drone of the formation tilts at rest, holding its share of the box (0 without a Lift)."""
+    if lift is None or payload.mass <= 0.0:
+        return 0.0
+    share = payload.mass / f.n
+    return float(np.rad2deg(np.arctan(np.tan(f.rope_angle_rad) * share / (lift.drone_mass_kg + share))))
+
+
+def rope_angle_deg(n: int, payload: Payload, lift: Lift | None = None) -> float:
+    """The loaded ropes' angle from the vertical: ROPE_ANGLE_DEG, or narrower where a drone would hang at rest
+    tilted by more than TILT_BUDGET of its tilt limit (max_rope_angle_deg). At 25 deg a box several times the
+    drones' weight leaves them no tilt to hold their places (a 2.4 kg box under three 0.6 kg quads: 14.9 of 15 deg;
+    the MPC rides its limit and the drones track 2.8x worse than with no box)."""
+    if lift is None or n < 2 or payload.mass <= 0.0:
+        return ROPE_ANGLE_DEG
+    return min(ROPE_ANGLE_DEG, max_rope_angle_deg(n, payload, lift))
+
+
 def separation_m(s: Scenario) -> float:
     """How far apart neighbouring slots must be for this scenario's drones: MIN_SEPARATION_M, or 1.5 rotor spans
     of its largest vehicle (a 2.5 kg quad needs more room than a 27 g one)."""
@@ -75,13 +120,24 @@ def separation_m(s: Scenario) -> float:
     return max(MIN_SEPARATION_M, 1.5 * max(spans))
 
 
-def team_problem(n: int, payload: Payload, gravity: float,
-                 min_separation_m: float = 0.5) -> tuple[str, str] | None:  # default: MIN_SEPARATION_M
-    """(field to blame, reason) if a team of n drones cannot carry this payload in formation; None if it can."""
+def team_problem(n: int, payload: Payload, gravity: float, min_separation_m: float = 0.5,
+                 lift: Lift | None = None) -> tuple[str, str] | None:  # default: MIN_SEPARATION_M
+    """(field to blame, reason) if a team of n drones cannot carry this payload in formation; None if it can.
+    lift (the lightest drone and the tilt limit) also bounds the ropes' angle (rope_angle_deg)."""
     try:
-        f = formation(n, payload, gravity, min_separation_m=min_separation_m)
+        f = formation(n, payload, gravity, rope_angle_deg(n, payload, lift), min_separation_m)
     except ValueError as exc:
         return "payload.rope_length", str(exc)
+    tilt = static_tilt_deg(f, payload, lift)
+    if lift is not None and n > 1 and tilt > TILT_BUDGET * lift.max_tilt_deg + 1e-9:  # widened past the budget
+        steepest = np.deg2rad(max_rope_angle_deg(n, payload, lift))
+        need = f.separation_m / (2 * np.sin(np.pi / n)) / np.sin(steepest) - f.tension_n / payload.rope_stiffness
+        return "payload.mass", (
+            f"a box of {payload.mass:g} kg tilts each of {n} drones of {lift.drone_mass_kg:g} kg by {tilt:.1f} deg at "
+            f"rest (ropes {np.rad2deg(f.rope_angle_rad):.1f} deg from vertical to keep {f.separation_m:.2f} m between "
+            f"slots), more than {TILT_BUDGET:.0%} of max_tilt_deg = {lift.max_tilt_deg:g}, which leaves the drones "
+            f"too little tilt to hold their places; lighten the box, add drones or lengthen payload.rope_length to "
+            f">= {need:.2f} m")
     if n > 1 and f.radius_m >= payload.rope_length - SLACK_M:
         stretch = f.tension_n / payload.rope_stiffness
         if stretch > 0.5 * payload.rope_length:  # the ropes are long enough; they stretch too much
@@ -110,8 +166,8 @@ def carried(s: Scenario, n: int) -> Payload:
 
 
 def team_problem_of(s: Scenario, n: int) -> tuple[str, str] | None:
-    """team_problem for a team of n in this scenario (its box or the virtual one, its drones' size)."""
-    return team_problem(n, carried(s, n), s.sim.gravity, separation_m(s))
+    """team_problem for a team of n in this scenario (its box or the virtual one, its drones' size and tilt)."""
+    return team_problem(n, carried(s, n), s.sim.gravity, separation_m(s), lift_of(s) if s.payload else None)
 
 
 def check_formations(s: Scenario, source: str) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cooplift.geometry import separation_m
+from cooplift.geometry import lift_of, separation_m
 from cooplift.scenario import Scenario
 from cooplift.state import POS, VEL
 from cooplift.wire import EventKind, Goal, GoalReply, Plan, Reference, Snapshot
@@ -27,7 +27,7 @@ class PlannerNode:
         self.s = scenario
         self.planner = Planner(scenario.plan, scenario.payload, scenario.sim.gravity, scenario.sim.control_dt,
                                box_start(scenario), {d.id: np.array(d.start) for d in scenario.drones},
-                               separation_m(scenario))
+                               separation_m(scenario), lift_of(scenario))
         self.rejected = 0  # messages the process around it has rejected (reported in every Plan)
 
     def step(self, snap: Snapshot) -> Plan:

@@ -26,13 +26,25 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from cooplift.geometry import MIN_SEPARATION_M, SLACK_M, Formation, formation, slack_offset, virtual_payload
+from cooplift.geometry import (
+    MIN_SEPARATION_M,
+    SLACK_M,
+    Formation,
+    Lift,
+    formation,
+    rope_angle_deg,
+    slack_offset,
+    virtual_payload,
+)
 from cooplift.scenario import Payload, Plan
 from cooplift.wire import Event, EventKind, Phase
 from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
+LOAD_RATE = 0.05  # ... and at most this fraction of its drone's weight per second (slower for a heavy box: the
+# observer's error, and with it the drone's sag, grows with the load's rate; the shipped classes' shares of
+# 0.37-0.44 of a drone's weight keep LOAD_S)
 SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference and the box
 # drifting slower than that per second, both on average over settle_s (the paper's 0.15 m: 3 cm and 3 cm/s). The
 # box's drift is its mean velocity, not its mean speed: a box that swings in gusts about a point is on station.
@@ -45,6 +57,8 @@ TRACK_WINDOW_S = 5.0  # the tracking error is measured over about this long (exp
 CREEP_MARGIN_M = 0.02  # while the box is on the ground its reference creeps (stretch + this) per LOAD_S
 HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
 HEIGHT_LIMIT_M = 0.3
+SWING_SHARE = 0.5  # the planner damps the box's swing once each drone's share of it is this fraction of its mass
+SWING_ZETA = 0.2  # ... to this damping ratio of the box's pendulum
 
 
 @dataclass(frozen=True)
@@ -71,11 +85,13 @@ class PlanStep:
 
 class Planner:
     def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
-                 drone_starts_m: dict[str, np.ndarray], min_separation_m: float = MIN_SEPARATION_M) -> None:
+                 drone_starts_m: dict[str, np.ndarray], min_separation_m: float = MIN_SEPARATION_M,
+                 lift: Lift | None = None) -> None:
         """min_separation_m: neighbouring slots at least this far apart (geometry.separation_m: from the vehicles'
-        size)."""
+        size); lift: the lightest drone and the tilt limit, which bound the ropes' angle (geometry.lift_of)."""
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
         self.separation_m = min_separation_m
+        self.lift = lift
         self.settle_radius_m = plan.settle_radius or SETTLE_FRACTION * plan.tolerance
         self.hook_radius_m = plan.hook_radius or min(HOOK_RADIUS_M, plan.tolerance)
         self.landing_radius_m = max(LANDING_RADIUS_M, min_separation_m)
@@ -97,6 +113,9 @@ class Planner:
         self._track_ms = 0.0  # mean square tracking error of the team [m^2], averaged over ~TRACK_WINDOW_S
         self._window: deque = deque(maxlen=max(1, round(plan.settle_s / dt) + 1))  # (worst error, box velocity)
         self._z_corr = 0.0
+        self._sw, self._sw_v = np.zeros(3), np.zeros(3)  # the whole formation's swing-damping offset [m], its rate
+        self._sw_lp: np.ndarray | None = None  # the box's swing, low-passed (what the damper leaves alone)
+        self._sw_ref_vel = np.zeros(3)  # the box reference's velocity at the last tick
         self._box_left_ground = payload is None
         self._released = False
         self._await_settle = False  # after a team change: hold the box until the team has settled
@@ -115,8 +134,7 @@ class Planner:
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
-        formation(len(self.ids) + 1, self._geometry(len(self.ids) + 1), self.gravity,  # raises before any change
-                  min_separation_m=self.separation_m)
+        self._formation(len(self.ids) + 1)  # raises before any change
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
@@ -149,12 +167,17 @@ class Planner:
         self._refs.pop(drone_id, None)
         if self.ids:
             carrying = self.phase not in (Phase.GATHER, Phase.LANDING, Phase.DONE) and self._box_left_ground
-            self._reform(set(self.ids) - self.pending if carrying else set(), min_s=LOAD_S)
+            self._reform(set(self.ids) - self.pending if carrying else set(), min_s=self.load_s)
             self._await_settle = True
 
     def _geometry(self, n: int) -> Payload:
         """The payload whose formation n drones fly (without a box: a virtual one, sized for the ring)."""
         return self.payload if self.payload is not None else virtual_payload(n, self.gravity, self.separation_m)
+
+    def _formation(self, n: int) -> Formation:
+        payload = self._geometry(n)
+        lift = self.lift if self.payload is not None else None
+        return formation(n, payload, self.gravity, rope_angle_deg(n, payload, lift), self.separation_m)
 
     @property
     def geometry_payload(self) -> Payload:
@@ -162,8 +185,7 @@ class Planner:
 
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
-        self.formation = formation(len(self.ids), self.geometry_payload, self.gravity,
-                                   min_separation_m=self.separation_m)
+        self.formation = self._formation(len(self.ids))
         goals = self.formation.offsets()
         now = self._current_offsets()
         slot = assign(np.array([now[i] for i in self.ids]), goals)
@@ -186,7 +208,7 @@ class Planner:
 
     def _current_offsets(self) -> dict[str, np.ndarray]:
         lift = np.array([0.0, 0.0, self._z_corr])
-        return {i: self._refs[i] - self.box.pos - lift for i in self.ids}
+        return {i: self._refs[i] - self.box.pos - lift - self._sw for i in self.ids}
 
     def _take_up(self, loaded: dict[str, np.ndarray]) -> None:
         """The ropes take the load over LOAD_S of tension, not of travel: first to where each rope is just taut
@@ -194,7 +216,7 @@ class Planner:
         its last centimetre of stretch, which a single move would cross in a fraction of a second."""
         l0 = self.geometry_payload.rope_length
         self._move_to({i: slack_offset(loaded[i], l0, 0.0) for i in self.ids})
-        self._then = ({i: loaded[i] for i in self.ids}, LOAD_S)
+        self._then = ({i: loaded[i] for i in self.ids}, self.load_s)
 
     def _move_to(self, targets: dict[str, np.ndarray], min_s: float = 1.0) -> None:
         """Synchronised straight-line moves of every drone's offset to its target (one smoothstep for all)."""
@@ -242,19 +264,64 @@ class Planner:
             self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
                                          HEIGHT_LIMIT_M))
         lift = np.array([0.0, 0.0, self._z_corr])
-        self._refs = {i: self.box.pos + self._offset(i) + lift for i in self.ids}
+        self._damp_swing(box_obs)
+        self._refs = {i: self.box.pos + self._offset(i) + lift + self._sw for i in self.ids}
         hooked = self._hook(obs, box_obs)
         self._measure_tracking(obs)
         settled = self._settled(obs, box_vel)
         if self._await_settle and settled and not self.moving:
             self._await_settle = False
         self._advance(obs, box_obs, settled and not holding and not hooked)
-        vels = {i: self.box.vel + self._offset_rate(i) for i in self.ids}
+        vels = {i: self.box.vel + self._offset_rate(i) + self._sw_v for i in self.ids}
         refs = {i: r.copy() for i, r in self._refs.items()}
         for i, p in self.parked.items():
             refs[i], vels[i] = p.copy(), np.zeros(3)
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == Phase.DONE, not (self.pending or self.moving))
+
+    @property
+    def swing_damping(self) -> bool:
+        """Whether the planner damps the box's swing: when each drone's share of the box is at least SWING_SHARE of
+        its own mass (below that the drones' closed loop damps it themselves)."""
+        if self.payload is None or self.lift is None or self.formation is None:
+            return False
+        return self.payload.mass / self.formation.n >= SWING_SHARE * self.lift.drone_mass_kg
+
+    def _damp_swing(self, box_obs: np.ndarray) -> None:
+        """Move the whole formation with the box's swing, as a crane operator does: the ring's velocity is
+        c = 2 SWING_ZETA w0 times the box's swing about it (w0 = sqrt(g / h), the pendulum of the ring's height h),
+        so the ring accelerates with the box's velocity relative to it, which damps the pendulum. The swing is the
+        box's horizontal offset from its reference, less the quasi-static lag a h / g the reference's acceleration a
+        causes and high-passed over one period (so a steady offset moves nothing); the ring's offset leaks back to
+        zero over one period. Without it the mode loses its damping as the box outweighs the drones (F450 with a
+        2.4 kg box: it grows with a time constant of ~20 s; racer250 on 13 deg ropes: to 0.5 m of swing)."""
+        vel = self.box.vel.copy()
+        acc, self._sw_ref_vel = (vel - self._sw_ref_vel) / self.dt, vel
+        if not self.swing_damping:
+            return
+        h = self.formation.height_m
+        w0 = np.sqrt(self.gravity / h)
+        period = 2 * np.pi / w0
+        if not self._box_left_ground or self._released or box_obs[2] < 2 * LANDED_Z_M:  # no swing: let go smoothly
+            self._sw_lp = None
+            self._sw_v = -self._sw / period
+            self._sw = self._sw + self._sw_v * self.dt
+            return
+        swing = box_obs - self.box.pos + acc * h / self.gravity - self._sw
+        swing[2] = 0.0
+        self._sw_lp = swing.copy() if self._sw_lp is None else self._sw_lp + min(self.dt / period, 1.0) * (
+            swing - self._sw_lp)
+        self._sw_v = 2 * SWING_ZETA * w0 * (swing - self._sw_lp) - self._sw / period
+        self._sw = self._sw + self._sw_v * self.dt
+
+    @property
+    def load_s(self) -> float:
+        """How long a rope takes to take up (or give up) its load: LOAD_S, or longer where that would change its
+        tension faster than LOAD_RATE of its drone's weight per second."""
+        if self.payload is None or self.lift is None or self.formation is None:
+            return LOAD_S
+        weight_n = self.lift.drone_mass_kg * self.gravity
+        return max(LOAD_S, self.formation.tension_n / (LOAD_RATE * weight_n))
 
     @property
     def _stretch_m(self) -> float:
@@ -265,7 +332,7 @@ class Planner:
         """How fast the box reference moves while the box is on the ground and the ropes bear on it: the stretch
         that carries the box over LOAD_S, so the ropes take up (or give up) its weight gently however stiff they
         are (a few millimetres of tracking error are most of a stiff rope's stretch)."""
-        return min(self.plan.speed, (self._stretch_m + CREEP_MARGIN_M) / LOAD_S)
+        return min(self.plan.speed, (self._stretch_m + CREEP_MARGIN_M) / self.load_s)
 
     def _box_speed(self) -> float:
         if self.payload is None:
@@ -315,7 +382,7 @@ class Planner:
             self._events.append(Event(t=self._t, kind=EventKind.HOOKED, id=i))
         if ready and not self.pending and self.phase != Phase.GATHER:  # while gathering all are at slack slots already
             self._assign_slots()  # from where the drones are now, so the synchronised paths do not cross
-            self._move_to({i: self._slot[i] for i in self.ids}, min_s=LOAD_S)
+            self._move_to({i: self._slot[i] for i in self.ids}, min_s=self.load_s)
             self._await_settle = True
         return bool(ready)
 
@@ -366,7 +433,7 @@ class Planner:
             if not self._released and settled and self.box.at_rest and on_ground:
                 self._events.append(Event(t=self._t, kind=EventKind.BOX_LANDED))
                 self._released = True
-                self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=LOAD_S)
+                self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=self.load_s)
             elif self._released and settled:
                 self._start_landing()
         elif self.phase == Phase.LANDING:

@@ -97,3 +97,38 @@ def test_observer_time_constants_keep_their_meaning_at_any_control_dt():
         np.testing.assert_allclose([taus[0], taus[-1]], cfg.observer_time_constants_s, rtol=1e-12)
     explicit = ControllerConfig(observer_poles=tuple(0.5 + 0.01 * k for k in range(18)))
     assert explicit.poles(0.02) == explicit.poles(0.1) == explicit.observer_poles
+
+
+def test_a_box_too_heavy_for_the_formation_is_refused_naming_the_mass_and_the_rope():
+    """The ropes narrow until a drone holding its share tilts at most geometry.TILT_BUDGET of its limit; when the
+    slots' spacing will not let them, the team is refused (the scenario check and the join desk share this rule)."""
+    import msgspec
+
+    from cooplift.geometry import lift_of, separation_m, team_problem
+
+    racer = load_scenario(CLASSES / "racer250.toml")
+    short = msgspec.structs.replace(racer.payload, rope_length=0.6)
+    field, why = team_problem(3, short, racer.sim.gravity, separation_m(racer), lift_of(racer))
+    assert field == "payload.mass" and re.search(r"a box of 2\.4 kg tilts .* lengthen payload\.rope_length to >= "
+                                                 r"1\.\d+ m", why), why
+    assert team_problem(3, racer.payload, racer.sim.gravity, separation_m(racer), lift_of(racer)) is None
+
+
+def test_a_heavy_box_narrows_the_ropes_slows_the_load_transfers_and_damps_the_swing():
+    from cooplift.geometry import TILT_BUDGET, lift_of, rope_angle_deg
+    from planner.planner import LOAD_RATE, LOAD_S, Planner
+
+    racer, paper = load_scenario(CLASSES / "racer250.toml"), load_scenario(ROOT / "scenarios" / "paper-three.toml")
+    lift = lift_of(racer)
+    angle = rope_angle_deg(3, racer.payload, lift)
+    share = racer.payload.mass / 3
+    tilt = math.degrees(math.atan(math.tan(math.radians(angle)) * share / (lift.drone_mass_kg + share)))
+    assert angle < 25.0 and tilt == pytest.approx(TILT_BUDGET * racer.controller.max_tilt_deg, rel=1e-6)
+    assert rope_angle_deg(3, paper.payload, lift_of(paper)) == 25.0  # a light box keeps the default
+    for s, slow in ((racer, True), (paper, False)):
+        p = Planner(s.plan, s.payload, s.sim.gravity, s.sim.control_dt, s.payload.start,
+                    {d.id: np.array(d.start) for d in s.drones}, lift=lift_of(s))
+        p._assign_slots()
+        want = p.formation.tension_n / (LOAD_RATE * lift_of(s).drone_mass_kg * s.sim.gravity)
+        assert p.load_s == (pytest.approx(want) if slow else LOAD_S)
+        assert p.swing_damping is slow
