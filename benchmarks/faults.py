@@ -9,6 +9,7 @@ how many drones the team lost.
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -33,8 +34,9 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def trial(kind: str, seed: int, scenario_path: Path, speed: float = 4.0, window_s: tuple = (2.0, 30.0)) -> dict:
-    """One seeded trial of a fault: its measured outcome."""
+def trial(kind: str, seed: int, scenario_path: Path, speed: float = 4.0, window_s: tuple = (2.0, 30.0),
+          keep: Path | None = None) -> dict:
+    """One seeded trial of a fault: its measured outcome (keep: write the run's report there too)."""
     from app.launcher import Launch, fly
     from cooplift.scenario import load_scenario
 
@@ -46,7 +48,8 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = 4.0, window_
     with tempfile.TemporaryDirectory() as tmp:
         port = _port()
         launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs", clock="realtime",
-                        speed=speed, endpoint=f"tcp/127.0.0.1:{port}", run=f"faults-{kind}-{seed}-{port}")
+                        speed=speed, endpoint=f"tcp/127.0.0.1:{port}", run=f"faults-{kind}-{seed}-{port}",
+                        trace_path=keep.with_suffix(".npz") if keep is not None else None)
 
         def on_progress(p) -> None:
             if "t_s" in hit or p.phase != Phase.CRUISE:
@@ -59,6 +62,8 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = 4.0, window_
             hit.update(t_s=p.t_s, wall=time.perf_counter())
 
         report, why = fly(launch, on_progress)
+    if keep is not None and report is not None:
+        keep.write_text(json.dumps(report, indent=1))
     if report is None:
         return {"fault": kind, "seed": seed, "victim": victim, "completed": False, "failure": why}
     left = report["drones"].get(victim, {}).get("left_at_s")

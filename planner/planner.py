@@ -279,6 +279,26 @@ class Planner:
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == Phase.DONE, not (self.pending or self.moving))
 
+    def _within_reach(self, box_obs: np.ndarray) -> bool:
+        """A joiner's slack slot is placed about the box as planned; where the box hangs lower than planned (the
+        team that carries it lost a drone, and its ropes stretch more) that slot can be beyond the rope's reach, and
+        the joiner would wait there forever: it moves in to a slack rope's length from the box as it hangs. True if
+        it had to."""
+        if self.payload is None or not self._box_left_ground:
+            return False
+        reach = self.geometry_payload.rope_length - self.slack_m
+        now = self._current_offsets()
+        targets, far = dict(now), False
+        for i in self.pending:
+            d = self._refs[i] - box_obs
+            r = float(np.linalg.norm(d))
+            if r > reach + self.hook_radius_m:
+                targets[i] = now[i] + (box_obs + d * (reach / r)) - self._refs[i]
+                far = True
+        if far:
+            self._move_to(targets)
+        return far
+
     @property
     def swing_damping(self) -> bool:
         """Whether the planner damps the box's swing: when each drone's share of the box is at least SWING_SHARE of
@@ -371,7 +391,7 @@ class Planner:
         """Hook pending joiners that wait at their slack slot with the rope slack; then (unless still gathering,
         when all wait at slack slots anyway) the whole team moves to its loaded slots over LOAD_S, and the box
         waits until it has settled."""
-        if self.moving:
+        if self.moving or self._within_reach(box_obs):
             return False
         reach = self.geometry_payload.rope_length
         ready = [i for i in sorted(self.pending)
