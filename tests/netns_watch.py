@@ -14,9 +14,9 @@ from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
 
 
-def main(run: str, endpoint: str) -> None:
+def main(run: str, endpoint: str, secure: str | None = None) -> None:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    with open_session(ZenohOptions(run=run, connect=(endpoint,))) as z:
+    with open_session(ZenohOptions(run=run, connect=(endpoint,), secure=secure, identity="user")) as z:
         _sub = z.declare_subscriber(Keys(run).progress, lambda s: inbox.put(s.payload.to_bytes()))  # noqa: F841
         while True:
             msg, _ = wire.decode(Progress, inbox.get())
@@ -27,4 +27,4 @@ def main(run: str, endpoint: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(*sys.argv[1:4])

@@ -1,7 +1,8 @@
 """Several machines, for real: the simhost, the planner and the agents each in a network namespace of their own
 (made and removed here with `ip netns` and veth pairs on private test addresses), reachable only through the
 simhost's Zenoh router, flying the paper mission with its scheduled hot-join across them. Skipped, with the reason,
-where namespaces cannot be made (not root, no iproute2)."""
+where namespaces cannot be made (not root, no iproute2). With --secure: TLS with mutual authentication and the access
+rules, the simhost's certificate naming its two addresses."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from cooplift.security import make_certs
 from tests.conftest import ROOT
 from tests.test_mission import assert_same_report
 
@@ -81,11 +83,13 @@ class Hosts:
 
 
 @pytest.mark.skipif(_can_make_namespaces() is not None, reason=str(_can_make_namespaces()))
-def test_the_mission_flies_across_network_namespaces_through_the_router_with_its_hot_join(tmp_path):
+def test_the_mission_flies_across_network_namespaces_through_a_secured_router_with_its_hot_join(tmp_path):
     hosts = Hosts(["planner", "agents"])
     port, run = 7447, f"ns{os.getpid()}"
     sim_for = {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in ("planner", "agents")}
-    zenoh = ["--run", run]
+    certs = tmp_path / "certs"
+    make_certs(certs, ["d1", "d2", "d3", "d4"], hosts=[hosts.addr["planner"][0], hosts.addr["agents"][0]])
+    zenoh = ["--run", run, "--secure", str(certs)]
     report = tmp_path / "report.json"
     try:
         sim = hosts.start("sim", "-m", "app.cli", "sim", str(ROOT / "scenarios" / "paper.toml"), *zenoh,
@@ -94,8 +98,8 @@ def test_the_mission_flies_across_network_namespaces_through_the_router_with_its
         # nothing else crosses: the agents' namespace has no route to the planner's
         assert _ip("-n", hosts.ns["agents"], "route", "get", hosts.addr["planner"][1]).returncode != 0
         watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns["agents"], sys.executable, "-m",
-                                  "tests.netns_watch", run, sim_for["agents"]], stdout=subprocess.PIPE, text=True,
-                                 start_new_session=True, cwd=ROOT)
+                                  "tests.netns_watch", run, sim_for["agents"], str(certs)], stdout=subprocess.PIPE,
+                                 text=True, start_new_session=True, cwd=ROOT)
         hosts.procs.append(watch)
         lines: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=lambda: [lines.put(ln) for ln in watch.stdout], daemon=True).start()
