@@ -355,6 +355,17 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         good.conn.mav.send(arm)
         assert good.wait("COMMAND_ACK", 2.0, lambda m: m.command == 400).result == mavlink.MAV_RESULT_ACCEPTED
         signed_arm = bytes(arm.get_msgbuf())
+        # armed in offboard on the ground: an unsigned stream of climb setpoints beside the signed idle one
+        intruder = Peer(f"udpout:127.0.0.1:{port}", 1, 191)
+        good.drain()
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            level_setpoint(good, 0.0)
+            level_setpoint(intruder, 0.9)
+            time.sleep(0.02)  # the streams' pace
+        seen = [f.msg for peer in (good, intruder) for _, f in peer.drain() if f.kind == "LOCAL_POSITION_NED"]
+        intruder.close()  # (a udpin vehicle answers whoever sent last: both peers get some of its telemetry)
+        assert len(seen) > 50 and all(m.z > -0.005 for m in seen), "an unsigned setpoint moved a signed vehicle"
         assert command(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, stream=lambda: level_setpoint(good, 0.0)) \
             .result == mavlink.MAV_RESULT_ACCEPTED  # disarmed on the ground
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # the captured arm frame, replayed
