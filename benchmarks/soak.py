@@ -3,7 +3,7 @@ than the lease, so the agent stays in the team): the resident memory of every pr
 growth), and the report complete (every waypoint reached, every drone in it, no drone lost).
 
 The mission is paper-three's team with no box flying a circuit of waypoints, repeated to fill the time (how many
-circuits: measured first by flying one circuit in one process)."""
+circuits: measured first by flying one and two circuits in one process)."""
 
 from __future__ import annotations
 
@@ -43,9 +43,9 @@ def run(json_path: str | None = None, quick: bool = False, minutes: float | None
     from cooplift.scenario import parse_scenario
 
     minutes = minutes or (1.0 if quick else 30.0)
-    one = run_local(parse_scenario(scenario_text(1, 600.0), "soak.toml"))
-    circuits = max(1, round(minutes * 60.0 / one["sim_time_s"]))
-    text = scenario_text(circuits, circuits * one["sim_time_s"] * 1.5 + 60.0)
+    one, two = (run_local(parse_scenario(scenario_text(k, 600.0), "soak.toml"))["sim_time_s"] for k in (1, 2))
+    circuits = max(1, 1 + round((minutes * 60.0 - one) / (two - one)))  # the first includes the climb
+    text = scenario_text(circuits, (one + (circuits - 1) * (two - one)) * 1.5 + 60.0)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
