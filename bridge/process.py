@@ -38,7 +38,7 @@ from bridge.link import (
 )
 from cooplift import wire
 from cooplift.scenario import Vehicle
-from cooplift.state import euler_to_quat, quat_to_rotation
+from cooplift.state import euler_to_quat, quat_to_euler, quat_to_rotation
 from cooplift.wire import Command, DroneState, Keys, Reference
 
 STREAM_HZ = 50.0  # setpoint stream rate while a fresh command exists (PX4 needs > 2 Hz; we promise >= 20)
@@ -162,12 +162,8 @@ class Bridge:
                 self._send_setpoint(self.setpoint, self.stamp_ms, wall_s)
         elif self.setpoint is not None:  # the commands stopped: stop, never replay an old setpoint
             self._stale(wall_s)
-        elif not self.flying:  # preflight: a neutral setpoint (level, no thrust) proves the link's life
-            yaw = 0.0
-            if self.tel.att is not None:
-                yaw = float(np.arctan2(2 * (self.tel.att[1][0] * self.tel.att[1][3] + self.tel.att[1][1]
-                                            * self.tel.att[1][2]), 1 - 2 * (self.tel.att[1][2] ** 2
-                                                                            + self.tel.att[1][3] ** 2)))
+        elif not self.flying:  # preflight: a neutral setpoint (level, no thrust, its heading) proves the link's life
+            yaw = float(quat_to_euler(self.tel.att[1])[2]) if self.tel.att is not None else 0.0
             if wall_s - self.sent_at >= 1.0 / STREAM_HZ:
                 self._send_setpoint(frames.AttitudeSetpoint(
                     tuple(frames.quat_enu_flu_to_ned_frd(euler_to_quat(np.array([0.0, 0.0, yaw]))).tolist()),

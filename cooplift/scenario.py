@@ -98,6 +98,8 @@ class Vehicle(_Config):
         super().__post_init__()
         ref = self.mass * self.arm**2
         lo, hi = INERTIA_RATIO
+        if ref <= 0.0:  # both positive, yet their product underflows
+            raise ValueError(f"arm: {self.arm:g} m with a mass of {self.mass:g} kg is too small to be a quadrotor")
         for axis, j in zip("xyz", self.inertia, strict=True):
             if not lo * ref <= j <= hi * ref:
                 raise ValueError(f"inertia: J_{axis}{axis} = {j:g} kg m^2 is {j / ref:.3g} x mass * arm^2; a "
