@@ -46,7 +46,7 @@ class LinkError(RuntimeError):
 
 
 URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT",
-             "/dev/ttyXXX,BAUD")
+             "/dev/ttyACM0,BAUD")
 
 
 def url_problem(url: str) -> str | None:

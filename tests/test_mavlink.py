@@ -225,10 +225,12 @@ def make_bridge(port: int, published: list, key: bytes | None = None) -> tuple[B
     return bridge, inbox
 
 
-def pump(bridge: Bridge, inbox: queue.SimpleQueue, px4: FakePx4, seconds: float, command=None) -> None:
-    """Run bridge and vehicle for this long; command() gives the agent's command every 50 ms (None: none)."""
+def pump(bridge: Bridge, inbox: queue.SimpleQueue, px4: FakePx4 | None, seconds: float, command=None,
+         until=None) -> None:
+    """Run bridge (and the fake vehicle, if any) for this long or until until() holds; command() gives the agent's
+    command every 50 ms (None: none)."""
     end, next_cmd = time.monotonic() + seconds, 0.0
-    while time.monotonic() < end:
+    while time.monotonic() < end and not (until and until()):
         now = time.monotonic()
         if command is not None and now >= next_cmd:
             bridge.on_command(command(), now)
@@ -240,7 +242,8 @@ def pump(bridge: Bridge, inbox: queue.SimpleQueue, px4: FakePx4, seconds: float,
             except queue.Empty:
                 break
             bridge.on_frame(frame, time.monotonic())
-        px4.serve()
+        if px4 is not None:
+            px4.serve()
         time.sleep(1.0 / STREAM_HZ / 4)
 
 
@@ -299,17 +302,20 @@ def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_igno
     out: list = []
     bridge, inbox = make_bridge(port, out)
     bridge.stamp = "vehicle"
-    stranger = Peer(f"udpout:127.0.0.1:{port}", 99, 1)
+    stranger = None
     try:
         pump(bridge, inbox, px4, 0.3)
         assert bridge.seen_vehicle
+        bridge_port = bridge.conn.port.getsockname()[1]  # another system writes to the bridge itself
+        stranger = Peer(f"udpout:127.0.0.1:{bridge_port}", 99, 1)
         q_enu = np.array([math.cos(0.2), 0.0, 0.0, math.sin(0.2)])  # yawed 0.4 rad
         q_ned = frames.quat_enu_flu_to_ned_frd(q_enu)
         mav = px4.peer.conn.mav
         mav.local_position_ned_send(300, math.nan, 0, 0, 0, 0, 0)  # NaN: ignored
         mav.attitude_quaternion_send(300, 0.9, 0.1, 0.1, 0.1, 0, 0, 0)  # not a unit quaternion: ignored
-        stranger.conn.mav.local_position_ned_send(300, 5, 5, -5, 0, 0, 0)  # another system: ignored
         mav.local_position_ned_send(300, 2.0, 1.0, -3.0, 0.5, 0.0, -0.1)  # north 2, east 1, up 3
+        stranger.conn.mav.local_position_ned_send(300, 5, 5, -5, 0, 0, 0)  # another system: ignored (else it
+        pump(bridge, inbox, px4, 0.1)  # would be the position the next attitude completes)
         mav.attitude_quaternion_send(300, *q_ned, 0.1, 0.2, 0.3)
         pump(bridge, inbox, px4, 0.3)
         states = [m for k, m in out if k == "state"]
@@ -328,7 +334,8 @@ def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_igno
         odo = [m for k, m in out if k == "state"][-1]
         assert odo.tick == 4 and np.allclose(odo.state, s.state, atol=1e-6)
     finally:
-        stranger.close()
+        if stranger is not None:
+            stranger.close()
         px4.peer.close()
 
 

@@ -17,7 +17,7 @@ import pytest
 from bridge import frames
 from cooplift.scenario import Vehicle, load_scenario
 from tests.conftest import ROOT
-from tests.test_mavlink import free_udp_port, hover_command, start_vehicle, stop
+from tests.test_mavlink import free_udp_port, hover_command, pump, start_vehicle, stop
 
 mavsdk = pytest.importorskip("mavsdk.asyncio", reason="MAVSDK (pip install mavsdk) is the third-party judge")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -111,17 +111,7 @@ def test_mavsdk_as_the_autopilot_receives_the_bridges_arm_mode_switch_and_exact_
         bridge = Bridge(conn, "d1", target=1, arm=True, log=log.append)
         bridge.fly(v, G, 0.1, publish=None)
         try:
-            while not done.is_set():
-                now = time.monotonic()
-                bridge.on_command(cmd, now)
-                bridge.tick(now)
-                while True:
-                    try:
-                        _, frame = inbox.get_nowait()
-                    except queue.Empty:
-                        break
-                    bridge.on_frame(frame, time.monotonic())
-                time.sleep(0.02)  # the agent's 50 Hz, not a synchronisation
+            pump(bridge, inbox, None, 30.0, command=lambda: cmd, until=done.is_set)
         finally:
             reader.stop()
             conn.close()
