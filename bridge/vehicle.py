@@ -31,6 +31,7 @@ LAND_SPEED_M_S = 0.5  # PX4 MPC_LAND_SPEED
 LANDED_Z_M = 0.05
 MAX_HOLD_TILT_RAD = math.radians(20.0)  # the hold and land controllers' tilt limit
 HOLD_OMEGA = 2.0  # rad/s, natural frequency of the hold/land position loop (critically damped)
+MAX_RATE_RAD_S = 100.0  # a body-rate feed-forward beyond this is nonsense
 HISTORY_MS = 2000  # states kept for the setpoints that answer them
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms in the air (PX4, ArduPilot)
 
@@ -271,18 +272,15 @@ class Autopilot:
 
 def decode_setpoint(msg, vehicle: Vehicle, gravity: float) -> Setpoint | None:
     """A SET_ATTITUDE_TARGET as a Setpoint, or None if it is unfit to fly (non-finite, not a unit quaternion,
-    thrust outside 0..1, or a mask that leaves out the attitude or the thrust): PX4 refuses those too."""
-    q = np.array(msg.q, dtype=float)
-    rates = np.array([msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate], dtype=float)
-    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(rates)) and math.isfinite(msg.thrust)):
+    thrust outside 0..1, a mask that leaves out the attitude or the thrust, absurd rates): PX4 refuses those too."""
+    rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+    try:  # bit 32 (THRUST_BODY_SET) names a field pymavlink 2.4.50 lacks: the collective is `thrust` either way
+        sp = frames.AttitudeSetpoint(tuple(msg.q), msg.thrust, rates, int(msg.type_mask) & ~32)
+        q_enu, force, rates_flu = frames.setpoint_to_enu(sp, vehicle.mass, gravity, vehicle.hover_thrust)
+    except (ValueError, TypeError):
         return None
-    if abs(np.linalg.norm(q) - 1.0) > 1e-3 or not 0.0 <= msg.thrust <= 1.0 or msg.type_mask & (64 | 128):
+    if np.any(np.abs(rates_flu) > MAX_RATE_RAD_S):
         return None
-    if np.any(np.abs(rates) > 100.0):
-        return None
-    q_enu = frames.quat_ned_frd_to_enu_flu(q / np.linalg.norm(q))
-    rates_flu = frames.frd_to_flu(rates) if not msg.type_mask & 7 else np.zeros(3)
-    force = frames.thrust_force_n(msg.thrust, vehicle.mass, gravity, vehicle.hover_thrust)
     return Setpoint(q_enu, force, rates_flu, int(msg.time_boot_ms))
 
 
