@@ -103,6 +103,8 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
         hosts.procs.append(watch)
         lines: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=lambda: [lines.put(ln) for ln in watch.stdout], daemon=True).start()
+        first = json.loads(lines.get(timeout=120))  # the router is up (a loaded machine may take seconds): now the
+        assert not first.get("ended")  # roles, whose connect gives up after 10 s
         hosts.start("planner", "-m", "app.cli", "planner", *zenoh, "--connect", sim_for["planner"],
                     log=tmp_path / "planner.log")
         for d in ("d1", "d2", "d3"):
@@ -117,7 +119,8 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
                 joined = True
             if progress.get("ended"):
                 break
-        assert sim.wait(timeout=60) == 0, (tmp_path / "sim.log").read_text()[-2000:]
+        logs = {p.name: p.read_text()[-500:] for p in tmp_path.glob("*.log")}
+        assert sim.wait(timeout=60) == 0, logs
     finally:
         hosts.close()
     doc = json.loads(report.read_text())
