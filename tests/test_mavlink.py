@@ -117,11 +117,16 @@ def frames_euler_enu(roll_deg: float, yaw_ned_rad: float) -> np.ndarray:
     return euler_to_quat(frames.euler_ned_to_enu(rpy_ned))
 
 
-def command(peer: Peer, cmd: int, *params: float, stream=None):
-    """COMMAND_LONG to system 1 and its COMMAND_ACK (None if none came within 2 s)."""
+def command(peer: Peer, cmd: int, *params: float, stream=None, tries: int = 4):
+    """COMMAND_LONG to system 1 and its COMMAND_ACK (None if none came). Sent again every 0.5 s, up to `tries`
+    times with the confirmation count, as ground stations do (MAVSDK: 4 x 0.5 s): a datagram can be lost."""
     p = list(params) + [0.0] * (7 - len(params))
-    peer.conn.mav.command_long_send(1, 1, cmd, 0, *p)
-    return peer.wait("COMMAND_ACK", 2.0, lambda m: m.command == cmd, during=stream)
+    for k in range(tries):
+        peer.conn.mav.command_long_send(1, 1, cmd, k, *p)
+        ack = peer.wait("COMMAND_ACK", 0.5, lambda m: m.command == cmd, during=stream)
+        if ack is not None:
+            return ack
+    return None
 
 
 def stream_for(peer: Peer, seconds: float, thrust: float, roll_deg: float = 0.0) -> None:
