@@ -195,9 +195,9 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
             node.beat(time.monotonic())
             node.latest = None
             due = t0 + world.t_s + loop_dt_s
-            while (left := due - time.monotonic()) > 0:
+            while True:  # what has come, always (a loop running late must not starve the link), then wait
                 try:
-                    kind, item = inbox.get(timeout=left)
+                    kind, item = inbox.get(timeout=max(due - time.monotonic(), 0.0))
                 except queue.Empty:
                     break
                 node.handle(item, time.monotonic())
