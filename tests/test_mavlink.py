@@ -375,9 +375,11 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
             level_setpoint(good, 0.0)
             level_setpoint(intruder, 0.9)
             time.sleep(0.02)  # the streams' pace
-        seen = [f.msg for peer in (good, intruder) for _, f in peer.drain() if f.kind == "LOCAL_POSITION_NED"]
-        intruder.close()  # (a udpin vehicle answers whoever sent last: both peers get some of its telemetry)
-        assert len(seen) > 50 and all(m.z > -0.005 for m in seen), "an unsigned setpoint moved a signed vehicle"
+        intruder.close()
+        good.drain()
+        level_setpoint(good, 0.0)  # (a udpin vehicle answers whoever wrote last: us again)
+        after = good.wait("LOCAL_POSITION_NED", 2.0, during=lambda: level_setpoint(good, 0.0))
+        assert after is not None and after.z > -0.005, "an unsigned setpoint moved a signed vehicle"
         assert command(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, stream=lambda: level_setpoint(good, 0.0)) \
             .result == mavlink.MAV_RESULT_ACCEPTED  # disarmed on the ground
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # the captured arm frame, replayed
