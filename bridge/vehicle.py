@@ -141,7 +141,6 @@ class Autopilot:
         self._flying: Setpoint | None = None  # the setpoint the attitude controller aims at
         self._torque: np.ndarray | None = None  # the body torque it holds [N m; FLU]
         self._history: dict[int, np.ndarray] = {}  # recent states by their telemetry time [ms]
-        self.rejected_setpoints = 0
 
     # --- the link side ----------------------------------------------------------------------------------------
     def take_setpoint(self, sp: Setpoint, wall_s: float) -> None:
