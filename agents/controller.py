@@ -38,6 +38,8 @@ class ControlOutput:
     status: str
     fallback: bool  # the QP failed and the previous plan (or hover) was used
     soft_violation: float  # largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
+    planned_u_n: np.ndarray | None = None  # (N, 4) the plan's rotor forces u_0..u_{N-1} [N] (u_0 = rotor_forces_n):
+    # the simhost flies the rest of it while no newer command comes
 
 
 class DroneController(Protocol):
@@ -46,7 +48,11 @@ class DroneController(Protocol):
     def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
              ref_vel_m_s=None) -> ControlOutput:
         """Measured state (13,), reference position (3,) [m; world ENU], time [s], reference velocity (3,)
-        [m/s; world ENU] or None -> ControlOutput."""
+        [m/s; world ENU] or None -> ControlOutput.
+
+        On a late link the agent also passes, as keywords, flown_u_n (the rotor forces the drone flew, tick by tick,
+        since the last step) and pending_u_n (those it will fly before this command does); a controller without
+        them still flies, only without latency compensation (see Controller.step)."""
         ...
 
 
@@ -67,6 +73,17 @@ def weights(cfg: ControllerConfig, vehicle: Vehicle, gravity: float) -> tuple[np
     force unless absolute)."""
     q = np.repeat([cfg.q_pos, cfg.q_vel, cfg.q_angle, cfg.q_rate], 3)
     return np.diag(q), cfg.input_weight(vehicle, gravity) * np.eye(N_INPUTS)
+
+
+def _inputs(name: str, value) -> np.ndarray:
+    """(n, 4) rotor forces [N], finite."""
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1, 4)
+    except (TypeError, ValueError) as exc:
+        raise ControllerInputError(f"{name}: expected (n, 4) rotor forces [N]") from exc
+    if not np.all(np.isfinite(arr)):
+        raise ControllerInputError(f"{name}: must be finite")
+    return arr
 
 
 class Controller:
@@ -93,14 +110,21 @@ class Controller:
         self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
 
     def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
-             ref_vel_m_s=None) -> ControlOutput:
+             ref_vel_m_s=None, *, flown_u_n=None, pending_u_n=None) -> ControlOutput:
         """Measured drone state (13,) (layout cooplift.state), reference position [m; world ENU], time [s],
         optionally the reference's velocity [m/s; world ENU] (a moving reference is then tracked without lag) ->
-        rotor forces and diagnostics. Non-finite or wrongly shaped input raises ControllerInputError."""
+        rotor forces and diagnostics. Non-finite or wrongly shaped input raises ControllerInputError.
+
+        Latency (both default to an on-time link): flown_u_n (g, 4) [N] the rotor forces the drone flew over each
+        of the g ticks since the last step (default: this controller's last output, once), for the observer;
+        pending_u_n (d, 4) [N] those it will fly over the next d ticks before this command takes effect: the plan
+        then starts from the state predicted d ticks ahead, against the reference d ticks ahead."""
         t0 = time.perf_counter()
         x13 = _vector("state", state, DRONE_DIM)
         ref = _vector("ref_pos_m", ref_pos_m, 3)
         ref_vel = np.zeros(3) if ref_vel_m_s is None else _vector("ref_vel_m_s", ref_vel_m_s, 3)
+        flown = None if flown_u_n is None else _inputs("flown_u_n", flown_u_n)
+        pending = np.zeros((0, 4)) if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
         t_s, ref_yaw = _vector("t_s", [t_s], 1)[0], _vector("ref_yaw_rad", [ref_yaw_rad], 1)[0]
         if t_s < self._t_s:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
@@ -115,25 +139,32 @@ class Controller:
             self.observer.reset(x)
         else:
             x_prev, q_prev, u_prev = self._last
-            self.observer.update(x_prev, u_prev, thrust_residual_n(x_prev, q_prev, u_prev.sum(), m, g))
+            flown = [u_prev] if flown is None or not len(flown) else flown
+            self.observer.update(x_prev, flown[0], thrust_residual_n(x_prev, q_prev, flown[0].sum(), m, g))
+            for u_gap in flown[1:]:  # ticks whose state never reached us: predicted, not corrected
+                self.observer.coast(u_gap, thrust_residual_n(x_prev, q_prev, u_gap.sum(), m, g))
         force = self.observer.force_n
-        u_last = self._last[2] if self._last is not None else self._hover
+        u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
         d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
+        x0 = x
+        for u_next in pending:  # what flies before this command does
+            x0 = self.model.step(x0, u_next, d_model)
+        ref = ref + ref_vel * self.dt * len(pending)
         x_inf, u_inf = self.target.solve(ref, ref_yaw, d_model)
-        w = pack_w(x, d_model, x_inf, u_inf, ref_vel)
+        w = pack_w(x0, d_model, x_inf, u_inf, ref_vel)
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)
         states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)
-        predicted = np.vstack([x, states])
+        predicted = np.vstack([x0, states])
 
-        self._last = (x, quat.copy(), u)
+        self._last = (x, quat.copy(), pending[0].copy() if len(pending) else u)
         self._t_s = t_s
         self.ticks += 1
         violation = float(np.max(sol.slack, initial=0.0)) if sol.ok else 0.0
         self.soft_active_ticks += violation > 1e-6
         return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
-                             sol.iterations, sol.status, fallback, violation)
+                             sol.iterations, sol.status, fallback, violation, plan)
 
     def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""

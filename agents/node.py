@@ -1,13 +1,27 @@
 """The agent's role step: its drone's DroneState and Reference in, a Command out. It knows its own vehicle (from
-the simhost's JoinReply) and nothing of the box or the other drones."""
+the simhost's JoinReply) and nothing of the box or the other drones.
+
+Latency: each state says which of the agent's commands the drone flew and when the newest one arrived. When
+commands arrive too late for the tick they answer (a slow link, a slow step), the agent sends each one `lead` ticks
+ahead, for the tick it will really fly, and its controller plans from the state predicted for that tick. Every
+command carries the rest of its plan, which the simhost flies while no newer one has come (packetized predictive
+control). On an on-time link (always so in lockstep) the lead is 0 and nothing changes.
+"""
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
+
+import numpy as np
 
 from agents.controller import Controller, DroneController
 from cooplift.state import L_ANG, L_RATE
-from cooplift.wire import Command, DroneState, JoinReply, Reference
+from cooplift.wire import MAX_LEAD_TICKS, Command, DroneState, JoinReply, Reference
+
+LAG_WINDOW_TICKS = 50  # the lead covers the lags seen over this many ticks (5 s at 10 Hz)
+LEAD_PERCENTILE = 90  # of those lags: the rare longer one is covered by the plan the simhost flies meanwhile
+KEEP_SENT = 16  # commands remembered (more than the largest lead plus a few skipped states)
 
 
 class AgentNode:
@@ -15,12 +29,29 @@ class AgentNode:
         self.id = reply.id
         self.controller = controller_factory(reply.vehicle, reply.gravity, reply.control_dt, reply.controller)
         self.rejected = 0  # messages the process around it has rejected (reported in every Command)
+        self.sent: dict[int, tuple[int, np.ndarray]] = {}  # tick a command is for -> (the state tick it answered,
+        # its rotor forces [N])
+        self.lags: deque[int] = deque(maxlen=LAG_WINDOW_TICKS)  # state tick -> first tick that could fly the answer
+        self.lead = 0  # ticks ahead of its state that a command is sent for
+        self.last_tick: int | None = None  # the state tick of the last step
+        self.max_lead, self.led_ticks = 0, 0  # for the log: the largest lead, and how many steps had one
 
     def step(self, state: DroneState, ref: Reference) -> Command:
+        k = state.tick
+        self.lead = self._lead(state)
+        self.max_lead = max(self.max_lead, self.lead)
+        self.led_ticks += self.lead > 0
         out = self.controller.step(state.state, ref.pos_m, state.t_s, ref_yaw_rad=ref.yaw_rad,
-                                   ref_vel_m_s=ref.vel_m_s)
+                                   ref_vel_m_s=ref.vel_m_s, **self._latency(state))
+        u_plan = getattr(out, "planned_u_n", None)  # (a controller of a user's may have no plan to give)
+        u_plan = np.asarray(out.rotor_forces_n, dtype=float)[None, :] if u_plan is None else np.asarray(u_plan)
+        self.sent[k + self.lead] = (k, u_plan.copy())
+        for old in sorted(self.sent)[:-KEEP_SENT]:
+            del self.sent[old]
+        self.last_tick = k
         plan = getattr(out, "predicted_states", None)
-        return Command(tick=state.tick, id=self.id, rotor_forces_n=tuple(out.rotor_forces_n.tolist()),
+        return Command(tick=k + self.lead, id=self.id, rotor_forces_n=tuple(out.rotor_forces_n.tolist()),
+                       plan_u_n=tuple(map(tuple, u_plan[1:].tolist())),
                        force_estimate_n=tuple(out.force_estimate_n.tolist()), solve_ms=out.solve_ms,
                        step_ms=out.step_ms, fallback=bool(out.fallback), soft_violation=float(out.soft_violation),
                        status=str(out.status)[:64],
@@ -28,3 +59,43 @@ class AgentNode:
                        next_att_rad=None if plan is None else tuple(plan[1, L_ANG].tolist()),
                        next_rate_rad_s=None if plan is None else tuple(plan[1, L_RATE].tolist()),
                        rejected=self.rejected)
+
+    def _lead(self, state: DroneState) -> int:
+        """Ticks ahead to send this command: the 90th percentile of the recent lags between a state and the first
+        tick that could fly its answer (at most MAX_LEAD_TICKS: a link slower than that is not one to fly on)."""
+        if state.heard_cmd is not None and state.heard_cmd[0] in self.sent:
+            cmd_tick, first = state.heard_cmd
+            self.lags.append(max(first - self.sent[cmd_tick][0], 0))
+        missed = self.sent.get(state.tick - 1)
+        if missed is not None and state.flew_cmd_tick is not None and state.flew_cmd_tick < state.tick - 1:
+            self.lags.append(state.tick - missed[0])  # the last tick's command came too late: it needed one more
+            # (a late one hides behind the newer ones that come with it, so heard_cmd alone can miss it)
+        if not self.lags:
+            return 0
+        return min(int(np.percentile(self.lags, LEAD_PERCENTILE, method="higher")), MAX_LEAD_TICKS)
+
+    def _flies(self, tick: int) -> np.ndarray | None:
+        """The rotor forces the drone flies over `tick` as far as its agent knows: the plan of its newest command
+        for it or before, at that tick (what the simhost flies until a newer one is due)."""
+        due = [t for t in self.sent if t <= tick]
+        if not due:
+            return None
+        plan = self.sent[max(due)][1]
+        return plan[min(tick - max(due), len(plan) - 1)]
+
+    def _latency(self, state: DroneState) -> dict:
+        """The controller's latency keywords, given only when the link is not on time (so that a controller of a
+        user's without them flies an on-time link unchanged)."""
+        k, prev = state.tick, self.last_tick
+        if prev is None or k <= prev:
+            return {}
+        flown = [self._flies(t) for t in range(prev, k)]
+        flew = state.flew_cmd_tick  # the command whose plan the simhost says the drone flew over the last tick
+        if flew is not None and flew in self.sent and flew <= k - 1:
+            plan = self.sent[flew][1]
+            flown[-1] = plan[min(k - 1 - flew, len(plan) - 1)]
+        pending = [self._flies(t) for t in range(k, k + self.lead)]
+        on_time = len(flown) == 1 and state.flew_cmd_tick == prev and self.sent.get(prev, (None,))[0] == prev
+        if on_time and not pending or any(u is None for u in flown + pending):
+            return {}
+        return {"flown_u_n": np.array(flown), "pending_u_n": np.array(pending).reshape(-1, 4)}

@@ -112,3 +112,7 @@ class DisturbanceObserver:
         innovation = self.z[:LIN_DIM] - x_lin
         innovation[L_ANG.stop - 1] = np.angle(np.exp(1j * innovation[L_ANG.stop - 1]))  # yaw error wrapped
         self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n - self.L @ innovation
+
+    def coast(self, u_n: np.ndarray, residual_n: np.ndarray) -> None:
+        """Predict one more tick without a measurement (a state that never arrived), from the applied input u_n."""
+        self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n

@@ -8,6 +8,7 @@ import queue
 import secrets
 import socket
 import sys
+import time
 
 from agents.node import AgentNode
 from cooplift import wire
@@ -30,8 +31,11 @@ def join(z, keys: Keys, req: JoinRequest, timeout_s: float) -> JoinReply:
     return reply
 
 
-def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: float = 30.0) -> int:
-    """Join the running mission and fly until the simhost goes away. Returns the exit code."""
+def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: float = 30.0,
+          slow_ms: float = 0.0) -> int:
+    """Join the running mission and fly until the simhost goes away. Returns the exit code.
+
+    slow_ms: fault injection (tests, `cooplift bench faults`): every step takes this much longer."""
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     with open_session(opts) as z:
         run = find_sim(z, opts.run, start_timeout_s)
@@ -56,6 +60,7 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         while True:
             kind, payload = inbox.get()
             if kind == "gone":
+                _log(drone_id, "the simhost is gone (its liveliness token vanished): stopping")
                 break
             msg = gate.accept(DroneState if kind == "state" else Reference, keys.state(drone_id)
                               if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
@@ -71,15 +76,20 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
                 state = msg
             else:
                 ref = msg
-            if state is None or ref is None or state.tick != ref.tick:
-                continue
+            if state is None or ref is None or state.tick != ref.tick or not inbox.empty():
+                continue  # (a step that fell behind answers the newest tick, not a backlog of old ones)
             node.rejected = gate.rejected
             try:
                 cmd = node.step(state, ref)
             except ValueError as exc:  # the controller refused its input: the simhost holds the last command
                 gate.reject(kind, f"controller: {exc}")
                 continue
+            if slow_ms > 0:
+                time.sleep(slow_ms / 1e3)  # the injected fault: a step this much slower
             last, sent = state.tick, wire.encode(cmd)
             pub.put(sent)
+        if node.led_ticks:
+            _log(drone_id, f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
+                           f"(at most {node.max_lead} ticks)")
         del keep
     return 0

@@ -38,6 +38,16 @@ def _vec3(text: str) -> tuple[float, float, float]:
     return v  # type: ignore[return-value]
 
 
+def _nonnegative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number >= 0")
+    return v
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -177,6 +187,8 @@ def _parser() -> argparse.ArgumentParser:
     agent = sub.add_parser("agent", help="one drone's controller; joins the running mission")
     agent.add_argument("--id", required=True, help="drone id, [a-z0-9_-]{1,32}")
     agent.add_argument("--start", type=_vec3, help="X,Y,Z [m] where the drone stands (a drone not in the scenario)")
+    agent.add_argument("--slow-ms", type=_nonnegative, default=0.0,
+                       help="fault injection: make every step this much slower [ms] (default 0)")
     _zenoh_flags(agent, "*")
 
     view = sub.add_parser("view", help="watch or record a running mission with the rerun viewer")
@@ -540,7 +552,7 @@ def _agent(args: argparse.Namespace) -> int:
     if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):  # the wire's DroneId
         return _bad(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
     try:
-        return serve(_zenoh(args), args.id, args.start)
+        return serve(_zenoh(args), args.id, args.start, slow_ms=args.slow_ms)
     except JoinRefused as exc:
         return _bad(f"join refused: {exc}")
 

@@ -148,7 +148,7 @@ def print_summary(report: dict, report_path: Path) -> None:
                       _num(d["joined_at_s"], ".1f"), _num(d["hooked_at_s"], ".1f"))
     console.print(table)
     box = report["box"]
-    if not box.get("virtual"):
+    if box.get("max_height_m") is not None:  # (a run whose simhost died has no box figures)
         errors = ", ".join(f"{e:.3f}" for e in box["waypoint_errors_m"])
         console.print(f"box: waypoint errors [{errors}] m, max height {box['max_height_m']:.2f} m, final "
                       f"({', '.join(f'{c:.2f}' for c in box['final_position_m'])}) m, landed {box['landed']}")

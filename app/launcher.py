@@ -66,6 +66,7 @@ class Launch:
     # (the stand-in for a real aircraft), reached through a bridge that stamps its states with the mission's ticks
     secure: str | None = None  # TLS with mutual authentication and access rules, with these certificates
     agent_endpoints: dict[str, str] = field(default_factory=dict)  # an agent that connects elsewhere (a bad link)
+    agent_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # more flags for an agent (a fault)
     children: list[Child] = field(default_factory=list)
 
     def _spawn(self, name: str, *args: str) -> Child:
@@ -130,7 +131,7 @@ class Launch:
                 self.agent_endpoints.get(drone_id, self.endpoint), *self._secure_args()]
         if start is not None:
             args += ["--start", ",".join(repr(float(c)) for c in start)]
-        return self._spawn(f"agent-{drone_id}", *args)
+        return self._spawn(f"agent-{drone_id}", *args, *self.agent_args.get(drone_id, ()))
 
     def stop(self) -> None:
         """Stop every child: the simhost first (SIGINT: it ends the run and writes its report), then the rest."""
@@ -196,6 +197,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     joiners = {e.join.id: e.join.start for e in launch.scenario.events}
     interrupted = None  # why the launcher was stopped (Ctrl-C, SIGTERM, SIGHUP)
     launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
+    last = None  # (the newest Progress, the wall time of the first)
     try:
         sim = launch.start_sim()
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,), secure=launch.secure)) as z:
@@ -229,6 +231,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 msg, _ = wire.decode(Progress, payload)
                 if msg is None:
                     continue
+                last = (msg, last[1] if last else time.perf_counter())
                 for drone_id in msg.awaiting:  # a scheduled joiner's time has come: its own agent process
                     if drone_id in joiners:
                         launch.start_drone(drone_id, joiners.pop(drone_id))
@@ -244,7 +247,9 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     finally:
         launch.stop()
     if not launch.report_path.is_file():
-        return None, ("interrupted before the run started" if interrupted else _died("the simhost", sim))
+        if last is None or interrupted:
+            return None, ("interrupted before the run started" if interrupted else _died("the simhost", sim))
+        return lost_sim_report(launch, sim, *last), None
     import json
 
     report = json.loads(launch.report_path.read_text())
@@ -252,6 +257,28 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     if interrupted and str(report["failure"]).startswith("interrupted"):  # the simhost saw only our SIGINT
         report["failure"] = interrupted + report["failure"][len("interrupted"):]
     return report, None
+
+
+def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float) -> dict:
+    """The report of a run whose simhost died before writing its own: what the launcher saw of it (the last
+    progress), the failure, and null for every figure only the simhost measured (nothing is made up)."""
+    code = sim.proc.poll()
+    how = f"killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exited (code {code})"
+    n = progress.waypoints_total
+    return {
+        "scenario": launch.scenario.name, "mode": "distributed", "clock": launch.clock, "ok": False,
+        "failure": (f"the simhost (pid {sim.proc.pid}) {how} at t = {progress.t_s:.1f} s, in {progress.phase}, "
+                    f"before waypoint {min(progress.waypoint + 1, n)} of {n}: the run ended there; every agent "
+                    f"left with it and no figure was measured after it (log: {sim.log})"),
+        "sim_time_s": progress.t_s, "wall_time_s": time.perf_counter() - wall0, "realtime_factor": None,
+        "waypoints_reached": progress.waypoint, "waypoints_total": n, "drones": {},
+        "box": {"virtual": True, "waypoint_errors_m": []} if launch.scenario.payload is None else
+               {"max_height_m": None, "final_position_m": None, "waypoint_errors_m": [], "landed": None},
+        "min_separation_m": None, "solve_ms": {"p50": None, "p99": None, "max": None}, "solver_fallbacks": None,
+        "deadline_misses": None,
+        "rejected_messages": None, "events": [], "final_state": None, "processes": launch.processes(),
+        "reported_by": "launcher",
+    }
 
 
 def _wait_for(q: queue.SimpleQueue, kind: str, proc: subprocess.Popen, timeout_s: float) -> bool:

@@ -37,6 +37,8 @@ from cooplift.scenario import ControllerConfig, DroneId, Vehicle
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
 MAX_DRONES = 1024
+MAX_LEAD_TICKS = 3  # an agent whose commands come late may send them this many ticks ahead of the state they
+                    # answer (its controller then plans from the state predicted at the tick they will fly)
 TICK_WINDOW = 1000  # a role accepts ticks at most this far ahead of the last it saw (a forged far-future tick
                     # would otherwise lock it out of every real one)
 RUN_PATTERN = r"^[a-z0-9_-]{1,32}$"
@@ -113,6 +115,10 @@ class DroneState(_Msg, frozen=True):
     t_s: SimTime
     id: DroneId
     state: State13  # pos [m], vel [m/s] world ENU, quat (w, x, y, z) body FLU -> ENU, body rates [rad/s]
+    # what became of the agent's commands (None: not known, e.g. from a MAVLink bridge), for its latency:
+    flew_cmd_tick: Tick | None = None  # the tick of the command this drone flew over the last tick
+    heard_cmd: tuple[Tick, Tick] | None = None  # (tick it is for, the first tick that could fly it) of the newest
+                                                # command heard from the agent
 
     def check(self) -> None:
         super().check()
@@ -137,11 +143,14 @@ class Reference(_Msg, frozen=True):
 
 
 class Command(_Msg, frozen=True):
-    """A drone's rotor forces for one tick, with the diagnostics the report and the viewer need."""
+    """A drone's rotor forces for one tick (and the rest of its plan), with the diagnostics the report and the
+    viewer need."""
 
     tick: Tick
     id: DroneId
     rotor_forces_n: Rotors4  # F1..F4 [N], applied over the tick
+    plan_u_n: Annotated[tuple[Rotors4, ...], msgspec.Meta(max_length=1000)] = ()  # the plan's rotor forces for the
+    # ticks after it [N]: flown tick by tick while no newer command has come (a late or lost one)
     force_estimate_n: Vec3 = (0.0, 0.0, 0.0)  # observer's external-force estimate [N; world ENU]
     solve_ms: Millis = 0.0
     step_ms: Millis = 0.0
@@ -158,6 +167,7 @@ class Command(_Msg, frozen=True):
         _bounded("rotor_forces_n", self.rotor_forces_n + self.force_estimate_n + (self.solve_ms, self.step_ms,
                                                                                   self.soft_violation))
         _bounded("plan_pos_m", _flat(self.plan_pos_m))
+        _bounded("plan_u_n", _flat(self.plan_u_n))
         _bounded("next_att_rad", (self.next_att_rad or ()) + (self.next_rate_rad_s or ()))
 
 

@@ -87,8 +87,10 @@ class SimHost:
         self._drag: dict[str, tuple] = {}  # the wind's drag on each drone, mean over the last tick [N; world ENU]
         self.wind = Gusts(scenario.wind, scenario.sim.control_dt, scenario.sim.seed) if scenario.wind else None
         self._plan: Plan | None = None
-        self._held: dict[str, np.ndarray] = {}  # each drone's last rotor forces
-        self._held_tick: dict[str, int] = {}  # and the tick of the command they came with
+        self._held: dict[str, np.ndarray] = {}  # each drone's last command: rotor forces (n, 4) [N] for its tick
+        self._held_tick: dict[str, int] = {}  # and the ticks after it, and the tick it is for
+        self._heard: dict[str, tuple[int, int]] = {}  # (tick it is for, first tick that could fly it) of the newest
+                                                       # command from each drone's agent (see heard)
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
 
     # --- between ticks --------------------------------------------------------------------------------------
@@ -205,8 +207,15 @@ class SimHost:
     def states(self) -> list[DroneState]:
         """Each team drone's own state message for this tick."""
         s = self.snapshot()
-        return [DroneState(tick=s.tick, t_s=s.t_s, id=i, state=x)
+        return [DroneState(tick=s.tick, t_s=s.t_s, id=i, state=x, flew_cmd_tick=self._held_tick.get(i),
+                           heard_cmd=self._heard.get(i))
                 for i, x, f in zip(s.ids, s.states, s.failsafe, strict=True) if not f]
+
+    def heard(self, drone_id: str, cmd_tick: int) -> None:
+        """A command for cmd_tick came from this drone's agent now (early, on time or late): the agent learns from
+        its state which tick could first fly it, so that it can send them early enough (its lead)."""
+        if cmd_tick >= self._heard.get(drone_id, (-1, 0))[0]:
+            self._heard[drone_id] = (cmd_tick, self.world.tick)
 
     def plan(self, plan: Plan) -> bool:
         """Take the planner's answer for this tick: record its events, hook the ropes it hooks. True if the plan
@@ -236,19 +245,20 @@ class SimHost:
         actuators = actuators or {}
         for k, i in enumerate(w.ids):
             if i in actuators:
-                forces[k] = self._held[i] = np.asarray(actuators[i].rotor_forces_n)
+                self._held[i] = np.asarray(actuators[i].rotor_forces_n)[None, :]
+                forces[k] = self._held[i][0]
                 if i in commands:
                     self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
             elif i in self.failsafes:
                 fs = self.failsafes[i]
                 forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
             elif i in commands:
-                forces[k] = self._held[i] = np.asarray(commands[i].rotor_forces_n)
-                self._held_tick[i] = commands[i].tick
+                self._hold(i, commands[i])
+                forces[k] = self._held[i][0]
                 self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
             else:
                 self.deadline_misses += 1
-                forces[k] = self._held.get(i, 0.0)
+                forces[k] = self._flies(i, w.tick)
         result = w.step(forces, wind_m_s=None if self.wind is None else self.wind.next(), chunks=chunks,
                         on_chunk=on_chunk)
         self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
@@ -266,11 +276,22 @@ class SimHost:
         return after
 
     def hold_late(self, drone_id: str, cmd: Command) -> None:
-        """A command that came after its tick: the drone holds it from the next tick on, if it is newer than what
-        it holds (a slow link then delays the commands instead of losing them)."""
+        """A command that came after its tick: the drone flies its plan from the next tick on, if it is newer than
+        what it holds (a slow link then delays the commands instead of losing them)."""
         if cmd.tick > self._held_tick.get(drone_id, -1):
-            self._held[drone_id] = np.asarray(cmd.rotor_forces_n)
-            self._held_tick[drone_id] = cmd.tick
+            self._hold(drone_id, cmd)
+
+    def _hold(self, drone_id: str, cmd: Command) -> None:
+        self._held[drone_id] = np.array((cmd.rotor_forces_n, *cmd.plan_u_n))
+        self._held_tick[drone_id] = cmd.tick
+
+    def _flies(self, drone_id: str, tick: int) -> np.ndarray:
+        """What a drone without a command for this tick flies: its last command's plan, at this tick (as packetized
+        predictive control does; its last entry past the plan's end); nothing before its first command."""
+        plan = self._held.get(drone_id)
+        if plan is None:
+            return np.zeros(4)
+        return plan[min(max(tick - self._held_tick.get(drone_id, tick), 0), len(plan) - 1)]
 
     def interrupt(self, why: str = "interrupted") -> None:
         if self.outcome is None:

@@ -75,6 +75,7 @@ class SimProcess:
         self.timing: dict[str, list[float]] = {"tick_ms": [], "physics_ms": [], "slowest_agent_ms": [],
                                                 "messaging_ms": []}
         self.late_commands = 0
+        self.early: dict[str, dict[int, Command]] = {}  # per drone, commands sent ahead of their tick, by tick
         self._progress_at = 0.0
         self.wall_s = 0.0
 
@@ -213,14 +214,19 @@ class SimProcess:
             return
         if drone_id in self.host.joined:  # a stranger's count is not ours to report
             self.agent_rejected[drone_id] = cmd.rejected
-        if tick is None or cmd.tick < tick:
-            self.late_commands += 1  # missed its tick: never replayed for it, but the newest word of its agent is
-            if drone_id in self.host.joined:  # what the drone flies until the next one comes (as an autopilot
-                self.host.hold_late(drone_id, cmd)  # flies the last setpoint it got)
-        elif cmd.tick > tick or drone_id not in self.host.joined:
+        now = self.host.world.tick  # the first tick that could fly it
+        if drone_id not in self.host.joined or cmd.tick > now + wire.MAX_LEAD_TICKS:
             self.gate.reject(key, f"Command: tick {cmd.tick} or drone {drone_id!r} is not expected now")
-        else:
+            return
+        self.host.heard(drone_id, cmd.tick)
+        if cmd.tick < now:
+            self.late_commands += 1  # missed its tick: never replayed for it, but the newest word of its agent is
+            self.host.hold_late(drone_id, cmd)  # what the drone flies until the next one comes (as an autopilot
+            # flies the last setpoint it got)
+        elif cmd.tick == tick:
             cmds[drone_id] = cmd
+        else:  # sent ahead (its agent's lead): kept for its tick
+            self.early.setdefault(drone_id, {})[cmd.tick] = cmd
 
     def _actuators(self, key: str, payload: bytes, tick: int | None, acts: dict | None) -> None:
         """An emulated vehicle's rotor forces for this tick; a vehicle that left offboard flies its own failsafe,
@@ -370,6 +376,12 @@ class SimProcess:
                 h.refresh()
         snap = self._publish()
         k, need, cmds, acts = snap.tick, set(h.team), {}, {}
+        for drone_id, ahead in self.early.items():  # commands sent ahead for this tick
+            cmd = ahead.pop(k, None)
+            if cmd is not None and drone_id in h.joined:
+                cmds[drone_id] = cmd
+            for t in [t for t in ahead if t < k]:
+                del ahead[t]
         need_acts = set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else set()
         self.last_plan = None
         # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)

@@ -49,3 +49,14 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def run_story(done, logs) -> str:
+    """Why a `cooplift run` subprocess failed: its summary and every process log's tail (for assertion messages:
+    a failure on a CI machine must be readable from the CI log alone)."""
+    from pathlib import Path
+
+    parts = [f"exit {done.returncode}", done.stdout[:600], done.stderr[-1500:]]
+    for log in sorted(Path(logs).glob("*.log")):
+        parts.append(f"--- {log.name}\n" + "\n".join(log.read_text(errors="replace").splitlines()[-12:]))
+    return "\n".join(parts)

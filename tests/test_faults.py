@@ -5,16 +5,43 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.faults import trial
+from benchmarks.faults import slow, trial
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.timeout(180)
+PAPER = ROOT / "scenarios" / "paper.toml"
 
 
 def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on():
     """SIGSTOP: nothing closes its link, only Zenoh's lease (1 s, keep-alive every 250 ms) can tell; the target is
     1.25 s. Its rope is released, its drone's failsafe lands it and the rest keep the box up."""
-    got = trial("sigstop", seed=3, scenario_path=ROOT / "scenarios" / "paper.toml")
+    got = trial("agent_freeze", seed=3, scenario_path=PAPER)
     assert got["completed"], got
     assert got["detected_s"] is not None and 0.5 <= got["detected_s"] <= 1.25, got
     assert got["drones_lost"] == 1 and got["min_box_height_m"] > 0.5, got
+    assert got["orphans"] == 0, got
+
+
+def test_a_killed_simhost_ends_the_run_with_a_clear_failure_and_the_launchers_report():
+    got = trial("sim_kill", seed=1, scenario_path=PAPER)
+    assert got["report"] and not got["completed"], got
+    assert got["failure"].startswith("the simhost (pid ") and "killed by SIGKILL at t = " in got["failure"], got
+    assert got["orphans"] == 0 and got["detected_s"] < 10.0, got
+
+
+def test_a_killed_planner_ends_the_run_with_a_clear_failure():
+    got = trial("planner_kill", seed=2, scenario_path=PAPER)
+    assert got["report"] and not got["completed"], got
+    assert got["failure"].startswith("the planner vanished at t = "), got
+    assert got["detected_s"] is not None and got["detected_s"] <= 0.5, got
+    assert got["orphans"] == 0, got
+
+
+@pytest.mark.parametrize("seed", [0, 1], ids=["lockstep", "realtime"])
+def test_a_slow_agent_misses_its_deadlines_and_the_team_still_carries_the_box(seed):
+    """Every step of one agent slower than the tick's deadline: its commands come late (misses, counted); it sends
+    them ahead of their tick, and meanwhile its drone flies the plan of the last one; the box stays up."""
+    got = slow(seed, PAPER)
+    assert got["completed"], got
+    assert got["deadline_misses"] > 50 and got["drones_lost"] == 0, got
+    assert got["min_box_height_m"] > 0.5 and got["orphans"] == 0, got

@@ -25,7 +25,7 @@ from cooplift.scenario import Vehicle
 from cooplift.state import quat_to_rotation
 from cooplift.wire import Command
 from tests.conftest import ROOT
-from tests.helpers import free_port
+from tests.helpers import free_port, run_story
 from tests.test_distributed import processes_of
 
 SCENARIOS = ROOT / "scenarios"
@@ -461,7 +461,7 @@ def test_an_agent_flies_a_vehicle_the_simhost_does_not_own(tmp_path):
     done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(scenario), "--clock", "realtime",
                            "--external", "d1", "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run,
                            "--report", str(report)], capture_output=True, text=True, timeout=110)
-    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.returncode == 0, run_story(done, tmp_path / "report-logs")
     doc = json.loads(report.read_text())
     assert doc["ok"] and doc["external"] == ["d1"] and {"vehicle-d1", "bridge-d1"} <= set(doc["processes"])
     track = {i: d["tracking_rmse_m"] for i, d in doc["drones"].items()}
