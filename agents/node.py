@@ -30,7 +30,7 @@ class AgentNode:
         self.controller = controller_factory(reply.vehicle, reply.gravity, reply.control_dt, reply.controller)
         self.rejected = 0  # messages the process around it has rejected (reported in every Command)
         self.sent: dict[int, tuple[int, np.ndarray]] = {}  # tick a command is for -> (the state tick it answered,
-        # its rotor forces [N])
+        # its plan's rotor forces (n, 4) [N] from that tick on)
         self.lags: deque[int] = deque(maxlen=LAG_WINDOW_TICKS)  # state tick -> first tick that could fly the answer
         self.lead = 0  # ticks ahead of its state that a command is sent for
         self.last_tick: int | None = None  # the state tick of the last step
@@ -95,7 +95,7 @@ class AgentNode:
             plan = self.sent[flew][1]
             flown[-1] = plan[min(k - 1 - flew, len(plan) - 1)]
         pending = [self._flies(t) for t in range(k, k + self.lead)]
-        on_time = len(flown) == 1 and state.flew_cmd_tick == prev and self.sent.get(prev, (None,))[0] == prev
+        on_time = len(flown) == 1 and state.flew_cmd_tick in (None, prev) and self.sent.get(prev, (None,))[0] == prev
         if on_time and not pending or any(u is None for u in flown + pending):
             return {}
         return {"flown_u_n": np.array(flown), "pending_u_n": np.array(pending).reshape(-1, 4)}

@@ -243,7 +243,9 @@ class Autopilot:
             return np.zeros(4)
         if setpoint is not None and not setpoint.same_as(self._flying):  # a re-sent one is not new
             answered = setpoint.stamp_ms / 1000.0  # a stamp not from our recent clock answers nothing of ours
-            recent = t_s - 2 * self.dt - 1e-9 <= answered <= t_s + 1e-9
+            # one that answers a state more than a loop and a half old (a slow link or machine) is flown from the
+            # state now: the plan a little late, not a torque meant for a past the drone has left (that diverged)
+            recent = t_s - 1.5 * self.loop_dt - 1e-9 <= answered <= t_s + 1e-9
             start = self._history.get(setpoint.stamp_ms, self.state) if recent else self.state
             rpy = quat_to_euler(setpoint.q_enu_flu)
             self._torque = attitude_forces(self.vehicle, self.dt, start, rpy, setpoint.rates_flu_rad_s,

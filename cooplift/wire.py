@@ -10,7 +10,8 @@ Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Ze
     sim/world            Snapshot per tick              simhost -> planner, recorder, viewer
     drone/<id>/state     DroneState per tick            simhost (or a bridge) -> that drone's agent
     drone/<id>/ref       Reference per tick             planner -> that drone's agent
-    drone/<id>/cmd       Command per tick               agent -> simhost (or a bridge)
+    drone/<id>/cmd       Command per tick (on a late link sent for a tick up to MAX_LEAD_TICKS ahead of its
+                         state's, see agents/node.py)   agent -> simhost (or a bridge)
     drone/<id>/truth     DroneState per tick            simhost -> the emulated MAVLink vehicle of a drone flown
                                                         through MAVLink (its agent's state then comes from its bridge)
     drone/<id>/actuators Command per tick (rotor forces, status = the vehicle's flight mode)   vehicle -> simhost

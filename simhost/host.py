@@ -87,8 +87,8 @@ class SimHost:
         self._drag: dict[str, tuple] = {}  # the wind's drag on each drone, mean over the last tick [N; world ENU]
         self.wind = Gusts(scenario.wind, scenario.sim.control_dt, scenario.sim.seed) if scenario.wind else None
         self._plan: Plan | None = None
-        self._held: dict[str, np.ndarray] = {}  # each drone's last command: rotor forces (n, 4) [N] for its tick
-        self._held_tick: dict[str, int] = {}  # and the ticks after it, and the tick it is for
+        self._held: dict[str, np.ndarray] = {}  # each drone's last command: its plan's rotor forces (n, 4) [N],
+        self._held_tick: dict[str, int] = {}  # row 0 for the tick it is for (this), the rest for the ticks after
         self._heard: dict[str, tuple[int, int]] = {}  # (tick it is for, first tick that could fly it) of the newest
                                                        # command from each drone's agent (see heard)
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
