@@ -38,22 +38,24 @@ def _vec3(text: str) -> tuple[float, float, float]:
     return v  # type: ignore[return-value]
 
 
-def _nonnegative(text: str) -> float:
+def _finite(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v >= 0):
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return v
+
+
+def _nonnegative(text: str) -> float:
+    if (v := _finite(text)) < 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be a number >= 0")
     return v
 
 
 def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
+    if (v := _finite(text)) <= 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive number")
     return v
 

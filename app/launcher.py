@@ -154,6 +154,12 @@ class Launch:
         return {c.name: {"pid": c.proc.pid, "peak_rss_mb": c.peak_rss_mb} for c in self.children}
 
 
+def processes_of(run: str) -> list[int]:
+    """Live processes started for this run (their command line names it): none may outlive it."""
+    out = subprocess.run(["pgrep", "-f", "--", f"--run {run}"], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split() if int(p) != os.getpid()]
+
+
 def _free_udp_port() -> int:
     """A UDP port on loopback that nothing holds now (the kernel's choice)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

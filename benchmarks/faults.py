@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.launcher import processes_of
 from benchmarks.common import emit
 from cooplift.wire import Phase
 
@@ -53,20 +54,9 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _orphans(run: str) -> int:
-    """Processes whose command line names this run, still alive."""
-    n = 0
-    for pid in os.listdir("/proc"):
-        if pid.isdigit() and int(pid) != os.getpid():
-            try:
-                n += f"{run}".encode() in Path(f"/proc/{pid}/cmdline").read_bytes()
-            except OSError:
-                pass
-    return n
-
-
 def _outcome(kind: str, seed: int, victim: str, report: dict | None, why: str | None, run: str) -> dict:
-    out = {"fault": kind, "seed": seed, "victim": victim, "report": report is not None, "orphans": _orphans(run)}
+    out = {"fault": kind, "seed": seed, "victim": victim, "report": report is not None,
+           "orphans": len(processes_of(run))}
     if report is None:
         return {**out, "completed": False, "failure": why, "crashes": 1}
     return {**out, "completed": bool(report["ok"]), "failure": report["failure"],

@@ -19,6 +19,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
+from app.launcher import processes_of
 from cooplift import wire
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
@@ -28,12 +29,6 @@ from tests.test_mission import assert_same_report
 
 SCENARIOS = ROOT / "scenarios"
 pytestmark = pytest.mark.timeout(240)
-
-
-def processes_of(run: str) -> list[int]:
-    """Live processes started for this run (their command line names it)."""
-    out = subprocess.run(["pgrep", "-f", "--", f"--run {run}"], capture_output=True, text=True).stdout
-    return [int(p) for p in out.split() if int(p) != os.getpid()]
 
 
 def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
