@@ -104,6 +104,7 @@ class Controller:
         self._plan: np.ndarray | None = None  # (N, 4) last successful plan
         self._plan_age = 0
         self._t_s = -np.inf
+        self._ref_vel: tuple[float, np.ndarray] | None = None  # (t_s, reference velocity) of the last step
         self.last_w: np.ndarray | None = None
         self.ticks = 0
         self.fallbacks = 0  # ticks on which the QP failed
@@ -118,7 +119,8 @@ class Controller:
         Latency (both default to an on-time link): flown_u_n (g, 4) [N] the rotor forces the drone flew over each
         of the g ticks since the last step (default: this controller's last output, once), for the observer;
         pending_u_n (d, 4) [N] those it will fly over the next d ticks before this command takes effect: the plan
-        then starts from the state predicted d ticks ahead, against the reference d ticks ahead."""
+        then starts from the state and force the observer's model predicts d ticks ahead, against the reference
+        extrapolated d ticks ahead (with its velocity and the acceleration between the last two)."""
         t0 = time.perf_counter()
         x13 = _vector("state", state, DRONE_DIM)
         ref = _vector("ref_pos_m", ref_pos_m, 3)
@@ -147,11 +149,15 @@ class Controller:
         u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
         d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
         x0 = x
-        for u_next in pending:  # what flies before this command does
-            x0 = self.model.step(x0, u_next, d_model)
-        ref = ref + ref_vel * self.dt * len(pending)
-        x_inf, u_inf = self.target.solve(ref, ref_yaw, d_model)
-        w = pack_w(x0, d_model, x_inf, u_inf, ref_vel)
+        if len(pending):  # what flies before this command does: plan from the state and force predicted after it
+            x0, force_ahead = self.observer.predict(x, pending, [thrust_residual_n(x, quat, u.sum(), m, g)
+                                                                 for u in pending])
+            d_model = force_ahead + thrust_residual_n(x, quat, u_last.sum(), m, g)
+        lead_s, ref_acc = self.dt * len(pending), self._ref_acc(ref_vel, t_s)  # the reference when it flies
+        ref_ahead = ref + ref_vel * lead_s + 0.5 * ref_acc * lead_s**2  # (with its velocity alone it lags a
+        vel_ahead = ref_vel + ref_acc * lead_s  # speeding reference by the lead: 1.74x the tracking error at 2 ticks)
+        x_inf, u_inf = self.target.solve(ref_ahead, ref_yaw, d_model)
+        w = pack_w(x0, d_model, x_inf, u_inf, vel_ahead)
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)
@@ -160,11 +166,18 @@ class Controller:
 
         self._last = (x, quat.copy(), pending[0].copy() if len(pending) else u)
         self._t_s = t_s
+        self._ref_vel = (t_s, ref_vel)
         self.ticks += 1
         violation = float(np.max(sol.slack, initial=0.0)) if sol.ok else 0.0
         self.soft_active_ticks += violation > 1e-6
         return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
                              sol.iterations, sol.status, fallback, violation, plan)
+
+    def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
+        """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step."""
+        if self._ref_vel is None or t_s <= self._ref_vel[0]:
+            return np.zeros(3)
+        return (ref_vel - self._ref_vel[1]) / (t_s - self._ref_vel[0])
 
     def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""

@@ -19,8 +19,10 @@ from agents.controller import Controller, DroneController
 from cooplift.state import L_ANG, L_RATE
 from cooplift.wire import MAX_LEAD_TICKS, Command, DroneState, JoinReply, Reference
 
-LAG_WINDOW_TICKS = 50  # the lead covers the lags seen over this many ticks (5 s at 10 Hz)
-LEAD_PERCENTILE = 90  # of those lags: the rare longer one is covered by the plan the simhost flies meanwhile
+LAG_WINDOW_S = 30.0  # the lead covers every lag seen over this long, not most of them: a command that misses its
+# tick leaves the drone flying an older plan than the ones sent after it assumed, and a torque off by a fraction of a
+# millinewton-metre tips a small drone within ticks; a lead one tick longer than needed costs little (the
+# controller predicts over it)
 KEEP_SENT = 16  # commands remembered (more than the largest lead plus a few skipped states)
 
 
@@ -31,12 +33,16 @@ class AgentNode:
         self.rejected = 0  # messages the process around it has rejected (reported in every Command)
         self.sent: dict[int, tuple[int, np.ndarray]] = {}  # tick a command is for -> (the state tick it answered,
         # its plan's rotor forces (n, 4) [N] from that tick on)
-        self.lags: deque[int] = deque(maxlen=LAG_WINDOW_TICKS)  # state tick -> first tick that could fly the answer
+        self.lags: deque[int] = deque(maxlen=max(1, round(LAG_WINDOW_S / reply.control_dt)))  # state tick -> first
+        # tick that could fly the answer
         self.lead = 0  # ticks ahead of its state that a command is sent for
+        self.late = False  # a command has been seen late
         self.last_tick: int | None = None  # the state tick of the last step
         self.max_lead, self.led_ticks = 0, 0  # for the log: the largest lead, and how many steps had one
 
-    def step(self, state: DroneState, ref: Reference) -> Command:
+    def step(self, state: DroneState, ref: Reference) -> Command | None:
+        """The command answering this state, or None when the lead has just shrunk and the tick it would be for
+        already has one on its way (two commands for one tick would leave the agent unsure which one flew)."""
         k = state.tick
         self.lead = self._lead(state)
         self.max_lead = max(self.max_lead, self.lead)
@@ -45,10 +51,12 @@ class AgentNode:
                                    ref_vel_m_s=ref.vel_m_s, **self._latency(state))
         u_plan = getattr(out, "planned_u_n", None)  # (a controller of a user's may have no plan to give)
         u_plan = np.asarray(out.rotor_forces_n, dtype=float)[None, :] if u_plan is None else np.asarray(u_plan)
+        self.last_tick = k
+        if self.sent and k + self.lead <= max(self.sent):
+            return None
         self.sent[k + self.lead] = (k, u_plan.copy())
         for old in sorted(self.sent)[:-KEEP_SENT]:
             del self.sent[old]
-        self.last_tick = k
         plan = getattr(out, "predicted_states", None)
         return Command(tick=k + self.lead, id=self.id, rotor_forces_n=tuple(out.rotor_forces_n.tolist()),
                        plan_u_n=tuple(map(tuple, u_plan[1:].tolist())),
@@ -61,18 +69,26 @@ class AgentNode:
                        rejected=self.rejected)
 
     def _lead(self, state: DroneState) -> int:
-        """Ticks ahead to send this command: the 90th percentile of the recent lags between a state and the first
-        tick that could fly its answer (at most MAX_LEAD_TICKS: a link slower than that is not one to fly on)."""
+        """Ticks ahead to send this command: the longest lag seen lately between a state and the first tick that
+        could fly its answer, at most MAX_LEAD_TICKS (a link slower than that is not one to fly on). The first sign
+        of a late link counts as the longest lag (a link that has been late once will be again, and the first
+        stall usually comes before its lags are known)."""
+        samples = []
         if state.heard_cmd is not None and state.heard_cmd[0] in self.sent:
             cmd_tick, first = state.heard_cmd
-            self.lags.append(max(first - self.sent[cmd_tick][0], 0))
+            samples.append(max(first - self.sent[cmd_tick][0], 0))
         missed = self.sent.get(state.tick - 1)
         if missed is not None and state.flew_cmd_tick is not None and state.flew_cmd_tick < state.tick - 1:
-            self.lags.append(state.tick - missed[0])  # the last tick's command came too late: it needed one more
+            samples.append(state.tick - missed[0])  # the last tick's command came too late: it needed one more
             # (a late one hides behind the newer ones that come with it, so heard_cmd alone can miss it)
-        if not self.lags:
-            return 0
-        return min(int(np.percentile(self.lags, LEAD_PERCENTILE, method="higher")), MAX_LEAD_TICKS)
+        unheard = [] if state.heard_cmd is None else [s for t, (s, _) in self.sent.items() if t > state.heard_cmd[0]]
+        waiting = state.tick - min(unheard) if unheard else 0  # not arrived when this state was taken: their lag is
+        # at least this (a stall, before it ends; no heard_cmd: nothing to tell, as from a MAVLink bridge)
+        if not self.late and max([*samples, waiting]) > 0:
+            self.late = True
+            self.lags.append(MAX_LEAD_TICKS)
+        self.lags.extend(samples)
+        return min(max(max(self.lags, default=0), waiting), MAX_LEAD_TICKS)
 
     def _flies(self, tick: int) -> np.ndarray | None:
         """The rotor forces the drone flies over `tick` as far as its agent knows: the plan of its newest command

@@ -113,6 +113,15 @@ class DisturbanceObserver:
         innovation[L_ANG.stop - 1] = np.angle(np.exp(1j * innovation[L_ANG.stop - 1]))  # yaw error wrapped
         self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n - self.L @ innovation
 
+    def predict(self, x_lin: np.ndarray, inputs_n, residuals_n) -> tuple[np.ndarray, np.ndarray]:
+        """The state (12,) and force (3,) after flying inputs_n (d, 4) [N] with these residual forces (d, 3) from
+        the measured x_lin, the force (and, ramp, its rate) carried along as the model has them: what a command
+        that takes effect d ticks from now must plan from. The estimate itself is unchanged."""
+        z = np.r_[x_lin, self.z[LIN_DIM:]]
+        for u_n, residual_n in zip(inputs_n, residuals_n, strict=True):
+            z = self.Aa @ z + self.Ba @ u_n + self.ba + self.Bda @ residual_n
+        return z[:LIN_DIM], z[LIN_DIM:AUG_DIM].copy()
+
     def coast(self, u_n: np.ndarray, residual_n: np.ndarray) -> None:
         """Predict one more tick without a measurement (a state that never arrived), from the applied input u_n."""
         self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n

@@ -66,8 +66,9 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
                               if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
             if msg is None:
                 continue
-            if msg.tick == last and sent is not None:  # the simhost started this tick again: same answer
-                pub.put(sent)
+            if msg.tick == last and state is not None:  # the simhost started this tick again: same answer
+                if sent is not None:
+                    pub.put(sent)
                 continue
             if msg.tick < last or msg.tick > last + wire.TICK_WINDOW:
                 gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} does not follow {last}")
@@ -86,8 +87,9 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
                 continue
             if slow_ms > 0:
                 time.sleep(slow_ms / 1e3)  # the injected fault: a step this much slower
-            last, sent = state.tick, wire.encode(cmd)
-            pub.put(sent)
+            last, sent = state.tick, None if cmd is None else wire.encode(cmd)
+            if sent is not None:  # (None: the lead shrank, and the tick it was for has a command on its way)
+                pub.put(sent)
         if node.led_ticks:
             _log(drone_id, f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
                            f"(at most {node.max_lead} ticks)")

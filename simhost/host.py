@@ -214,7 +214,7 @@ class SimHost:
     def heard(self, drone_id: str, cmd_tick: int) -> None:
         """A command for cmd_tick came from this drone's agent now (early, on time or late): the agent learns from
         its state which tick could first fly it, so that it can send them early enough (its lead)."""
-        if cmd_tick >= self._heard.get(drone_id, (-1, 0))[0]:
+        if cmd_tick > self._heard.get(drone_id, (-1, 0))[0]:  # (the first arrival of a tick's command counts)
             self._heard[drone_id] = (cmd_tick, self.world.tick)
 
     def plan(self, plan: Plan) -> bool:
@@ -253,6 +253,7 @@ class SimHost:
                 fs = self.failsafes[i]
                 forces[k] = fs.rotor_forces_n(w.states[k], t) if fs.controller is not None else 0.0
             elif i in commands:
+                self.heard(i, commands[i].tick)  # (a process that heard it arrive has already said when)
                 self._hold(i, commands[i])
                 forces[k] = self._held[i][0]
                 self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
