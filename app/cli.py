@@ -246,6 +246,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
     bench.add_argument("--trials", type=int, help="faults: trials per fault (20; --quick: 1)")
+    bench.add_argument("--fault", action="append", metavar="KIND",
+                       help="faults: only this fault (repeatable), --trials trials of it")
     bench.add_argument("--minutes", type=_positive, help="soak: how long to fly (30; --quick: 1)")
     return p
 
@@ -719,11 +721,14 @@ def _bench(args: argparse.Namespace) -> int:
 
         run(args.json_path, quick=args.quick)
     elif args.name == "faults":
-        from benchmarks.faults import run
+        from benchmarks.faults import TARGETS, run
 
         if args.trials is not None and not 1 <= args.trials <= 1000:
             return _bad(f"--trials: {args.trials} must be 1-1000")
-        run(args.json_path, quick=args.quick, trials=args.trials)
+        unknown = sorted(set(args.fault or ()) - TARGETS.keys())
+        if unknown:
+            return _bad(f"--fault: unknown {', '.join(unknown)} (one of {', '.join(TARGETS)})")
+        run(args.json_path, quick=args.quick, trials=args.trials, faults=args.fault)
     elif args.name == "soak":
         from benchmarks.soak import run
 

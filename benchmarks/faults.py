@@ -213,7 +213,9 @@ def summarise(kind: str, trials: list[dict]) -> dict:
     return row
 
 
-def run(json_path: str | None = None, quick: bool = False, trials: int | None = None) -> dict:
+def run(json_path: str | None = None, quick: bool = False, trials: int | None = None,
+        faults: list[str] | None = None) -> dict:
+    """Every fault (20 trials each; lossy_link a fifth, fuzz a tenth of that), or only `faults` (`trials` each)."""
     from app.cli import DEFAULT_SCENARIO
 
     n = trials or (1 if quick else 20)
@@ -222,6 +224,8 @@ def run(json_path: str | None = None, quick: bool = False, trials: int | None = 
     plan += [("slow_agent", lambda seed: slow(seed, DEFAULT_SCENARIO), n),
              ("lossy_link", lambda seed: lossy(seed, three), 1 if quick else max(1, n // 5)),
              ("fuzz", lambda seed: fuzz(seed, three), 1 if quick else max(1, n // 10))]
+    if faults:
+        plan = [(kind, one, trials or count) for kind, one, count in plan if kind in faults]
     rows, details = [], []
     for kind, one, count in plan:
         results = [one(seed) for seed in range(count)]

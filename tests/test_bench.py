@@ -63,3 +63,9 @@ def test_bench_bridge_writes_contract_json(tmp_path):
     assert 0 < rows["setpoint_latency"]["p50_ms"] <= rows["setpoint_latency"]["p99_ms"]
     assert rows["throughput"]["messages_per_s"] > 0 and rows["throughput"]["received"] <= rows["throughput"]["sent"]
     assert rows["mission"]["realtime_factor_direct"] > 0 and rows["mission"]["realtime_factor_mavlink"] > 0
+
+
+def test_bench_faults_refuses_an_unknown_fault_in_one_line(capsys):
+    assert main(["bench", "faults", "--fault", "lossy_link", "--fault", "meteor"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "meteor" in err and "lossy_link" in err and len(err.splitlines()) == 1
