@@ -86,6 +86,9 @@ def _inputs(name: str, value) -> np.ndarray:
     return arr
 
 
+MAX_REF_ACC_M_S2 = 0.5  # a reference accelerating faster than this jumped (the planner's are 0.1-0.3 m/s^2)
+
+
 class Controller:
     def __init__(self, vehicle: Vehicle, gravity: float, dt: float, cfg: ControllerConfig | None = None) -> None:
         cfg = cfg or ControllerConfig()
@@ -174,10 +177,12 @@ class Controller:
                              sol.iterations, sol.status, fallback, violation, plan)
 
     def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
-        """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step."""
+        """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step; none when
+        its velocity jumped (a planner's phase change is not a motion to extrapolate)."""
         if self._ref_vel is None or t_s <= self._ref_vel[0]:
             return np.zeros(3)
-        return (ref_vel - self._ref_vel[1]) / (t_s - self._ref_vel[0])
+        acc = (ref_vel - self._ref_vel[1]) / (t_s - self._ref_vel[0])
+        return acc if np.linalg.norm(acc) <= MAX_REF_ACC_M_S2 else np.zeros(3)
 
     def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""

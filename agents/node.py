@@ -23,6 +23,7 @@ LAG_WINDOW_S = 30.0  # the lead covers every lag seen over this long, not most o
 # tick leaves the drone flying an older plan than the ones sent after it assumed, and a torque off by a fraction of a
 # millinewton-metre tips a small drone within ticks; a lead one tick longer than needed costs little (the
 # controller predicts over it)
+LOCKSTEP_LAG_WINDOW_S = 5.0  # in lockstep (a slow agent): see _lead
 KEEP_SENT = 16  # commands remembered (more than the largest lead plus a few skipped states)
 
 
@@ -33,8 +34,10 @@ class AgentNode:
         self.rejected = 0  # messages the process around it has rejected (reported in every Command)
         self.sent: dict[int, tuple[int, np.ndarray]] = {}  # tick a command is for -> (the state tick it answered,
         # its plan's rotor forces (n, 4) [N] from that tick on)
-        self.lags: deque[int] = deque(maxlen=max(1, round(LAG_WINDOW_S / reply.control_dt)))  # state tick -> first
-        # tick that could fly the answer
+        self.realtime = reply.clock == "realtime"
+        window_s = LAG_WINDOW_S if self.realtime else LOCKSTEP_LAG_WINDOW_S
+        self.lags: deque[int] = deque(maxlen=max(1, round(window_s / reply.control_dt)))  # state tick -> first tick
+        # that could fly the answer
         self.lead = 0  # ticks ahead of its state that a command is sent for
         self.late = False  # a command has been seen late
         self.last_tick: int | None = None  # the state tick of the last step
@@ -72,7 +75,7 @@ class AgentNode:
         """Ticks ahead to send this command: the longest lag seen lately between a state and the first tick that
         could fly its answer, at most MAX_LEAD_TICKS (a link slower than that is not one to fly on). The first sign
         of a late link counts as the longest lag (a link that has been late once will be again, and the first
-        stall usually comes before its lags are known)."""
+        stall usually comes before its lags are known). That on the realtime clock; in lockstep, see below."""
         samples = []
         if state.heard_cmd is not None and state.heard_cmd[0] in self.sent:
             cmd_tick, first = state.heard_cmd
@@ -84,6 +87,9 @@ class AgentNode:
         unheard = [] if state.heard_cmd is None else [s for t, (s, _) in self.sent.items() if t > state.heard_cmd[0]]
         waiting = state.tick - min(unheard) if unheard else 0  # not arrived when this state was taken: their lag is
         # at least this (a stall, before it ends; no heard_cmd: nothing to tell, as from a MAVLink bridge)
+        if not self.realtime:  # the smallest lead that works: a longer one lets the clock stop waiting, run ahead
+            self.lags.extend(samples)  # of the agent and lengthen its lag (so the 90th percentile of 5 s)
+            return min(int(np.percentile(self.lags, 90, method="higher")) if self.lags else 0, MAX_LEAD_TICKS)
         if not self.late and max([*samples, waiting]) > 0:
             self.late = True
             self.lags.append(MAX_LEAD_TICKS)

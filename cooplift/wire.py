@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import re
 from enum import StrEnum
-from typing import Annotated, TypeVar
+from typing import Annotated, Literal, TypeVar
 
 import msgspec
 
@@ -265,6 +265,9 @@ class JoinReply(_Msg, frozen=True):
     controller: ControllerConfig | None = None
     gravity: float = 9.81
     control_dt: float = 0.1
+    clock: Literal["lockstep", "realtime"] = "lockstep"  # the simhost's: on the realtime clock an agent whose
+    # commands come late sends them ahead; in lockstep the clock waits for them instead (a lead would let it run
+    # ahead of a slow agent)
 
 
 class Goal(_Msg, frozen=True):

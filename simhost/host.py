@@ -67,6 +67,7 @@ class SimHost:
     def __init__(self, scenario: Scenario, run: str = "local", failsafe_factory: Callable | None = None,
                  trace: bool = False) -> None:
         self.s, self.run = scenario, run
+        self.clock = "lockstep"  # told to joining agents (the simhost process sets its own)
         self.world = World.from_scenario(scenario)
         self.rec = Recorder(scenario)
         self.trace = Trace() if trace else None
@@ -134,7 +135,7 @@ class SimHost:
             self.pids[req.id] = req.pid
         return JoinReply(ok=True, run=self.run, id=req.id, tick=self.world.tick, t_s=self.world.t_s,
                          vehicle=vehicle, controller=self.s.controller, gravity=self.s.sim.gravity,
-                         control_dt=self.s.sim.control_dt)
+                         control_dt=self.s.sim.control_dt, clock=self.clock)
 
     def _refusal(self, req: JoinRequest) -> str | None:
         if self.outcome is not None:

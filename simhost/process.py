@@ -54,6 +54,7 @@ class SimProcess:
         self.s, self.opts = scenario, opts
         self.keys = Keys(opts.zenoh.run)
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
+        self.host.clock = opts.clock
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.gate = wire.Gate(_log)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary

@@ -58,6 +58,7 @@ def fly(down: Link, up: Link, victim: str = "d2") -> tuple[dict, AgentNode, list
     Returns the report, the victim's agent and the ticks its commands were for."""
     s = load_scenario(THREE)
     host, planner = SimHost(s), PlannerNode(s)
+    host.clock = "realtime"  # (a command flies if it arrives before its tick's wait ends)
     agents = {d.id: AgentNode(host.admit(JoinRequest(id=d.id))) for d in s.drones}
     coming: list[tuple[float, object, object]] = []  # (arrival [s], state, reference) at the agent
     inflight: list[tuple[float, Command]] = []  # (arrival [s], command) at the simhost, in order
