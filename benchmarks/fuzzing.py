@@ -1,6 +1,6 @@
 """Random, mutated and hostile MessagePack payloads for the wire's message types (tests/test_fuzz.py and
 `cooplift bench faults`'s fuzz trial): random bytes, bit-flipped or cut valid messages, and well-formed messages with
-one hostile leaf (NaN, 1e308, huge arrays, wrong types)."""
+one hostile field, vector row or element (NaN, 1e308, huge arrays, wrong types) or one vector of the wrong length."""
 
 from __future__ import annotations
 
@@ -44,16 +44,21 @@ HOSTILE = [math.nan, math.inf, -math.inf, 1e308, -1e308, 2**64 - 1, -(2**63), "x
            "d" * 100_000]
 
 
-def leaves(obj, path=()):
-    """Every (path, value) leaf of a message as builtins."""
+def nodes(obj, path=()):
+    """Every (path, value) of a message as builtins, containers included. msgspec.to_builtins keeps tuples, and the
+    vectors (states, rotor forces, positions) are tuples: walking only lists would never reach inside one."""
+    yield path, obj
     if isinstance(obj, dict):
         for k, v in obj.items():
-            yield from leaves(v, path + (k,))
-    elif isinstance(obj, list):
+            yield from nodes(v, path + (k,))
+    elif isinstance(obj, (list, tuple)):
         for i, v in enumerate(obj):
-            yield from leaves(v, path + (i,))
-    else:
-        yield path, obj
+            yield from nodes(v, path + (i,))
+
+
+def leaves(obj):
+    """Every (path, value) leaf of a message as builtins (inside vectors too)."""
+    return ((p, v) for p, v in nodes(obj) if not isinstance(v, (dict, list, tuple)))
 
 
 def replaced(obj, path, value):
@@ -65,11 +70,20 @@ def replaced(obj, path, value):
     return [replaced(v, rest, value) if i == head else v for i, v in enumerate(obj)]
 
 
+def resized(rng: random.Random, vec) -> list:
+    """The vector a few rows too short or too long (the extra rows copies of its last, so only the length is wrong)."""
+    if vec and rng.random() < 0.5:
+        return list(vec[:rng.randrange(len(vec))])
+    return list(vec) + [vec[-1] if vec else 0.0] * rng.randint(1, 3)
+
+
 def hostile(rng: random.Random, msg) -> bytes:
-    """A well-formed MessagePack message of this shape with one leaf made hostile (or one array made huge)."""
+    """A well-formed MessagePack message of this shape with one field, vector, row or element made hostile, or one
+    vector or row cut short or made longer."""
     doc = msgspec.to_builtins(msg)
-    spots = list(leaves(doc))
-    path, _ = rng.choice(spots)
+    path, v = rng.choice([(p, v) for p, v in nodes(doc) if p])
+    if isinstance(v, (list, tuple)) and rng.random() < 0.5:
+        return msgspec.msgpack.encode(replaced(doc, path, resized(rng, v)))
     return msgspec.msgpack.encode(replaced(doc, path, rng.choice(HOSTILE)))
 
 

@@ -15,21 +15,45 @@ from app.cli import _parser
 from benchmarks.fuzzing import VALID, fuzz_mission, fuzzed, mutated, unfit
 from cooplift import wire
 from cooplift.scenario import ScenarioError, parse_scenario
-from cooplift.wire import Snapshot
+from cooplift.state import BOX_DIM, DRONE_DIM, N_INPUTS
 from tests.conftest import ROOT
 from tests.test_distributed import launched  # noqa: F401 (the fixture)
+
+# The row widths the math builds its arrays with, stated here apart from wire.py's annotations so that a bound
+# dropped there is caught: a field name -> its width; MATRICES hold rows of that width, PER_DRONE one per snapshot id.
+WIDTH = {"state": DRONE_DIM, "states": DRONE_DIM, "box": BOX_DIM, "rotor_forces_n": N_INPUTS, "plan_u_n": N_INPUTS,
+         "heard_cmd": 2, **dict.fromkeys(("pos_m", "vel_m_s", "force_estimate_n", "next_att_rad", "next_rate_rad_s",
+                                          "plan_pos_m", "rope_force_n", "wind_m_s", "wind_force_n", "start",
+                                          "waypoints"), 3)}
+MATRICES = {"states", "plan_u_n", "plan_pos_m", "rope_force_n", "wind_force_n", "waypoints"}
+PER_DRONE = {"states", "hooked", "failsafe", "rope_force_n"}
+
+
+def misshapen(msg) -> str | None:
+    """Why an accepted message's vectors would not make the arrays the math expects (None if they would)."""
+    for name in msg.__struct_fields__:
+        v = getattr(msg, name)
+        if name in WIDTH and v is not None:
+            bad = [len(row) for row in (v if name in MATRICES else (v,)) if len(row) != WIDTH[name]]
+            if bad:
+                return f"{name}: rows of {bad}, not {WIDTH[name]}"
+        if name in PER_DRONE or (name == "wind_force_n" and v):
+            if len(v) != len(msg.ids):
+                return f"{name}: {len(v)} rows for {len(msg.ids)} drones"
+    return next(filter(None, map(misshapen, getattr(msg, "refs", ()))), None)
 
 
 @seed(20261215)
 @settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck), database=None)
 @given(kind=st.sampled_from(sorted(VALID, key=lambda k: k.__name__)), salt=st.integers(0, 2**32))
 def test_every_decoder_takes_10000_random_mutated_and_hostile_payloads_without_raising(kind, salt):
+    """Each payload is refused with a reason or decodes into a message of finite, bounded numbers and right shapes."""
     payload = fuzzed(random.Random(salt), VALID[kind])
     msg, reason = wire.decode(kind, payload)
     assert (msg is None) != (reason is None)
     if msg is not None:
         assert unfit(msg) is None, unfit(msg)
-        assert Snapshot is not kind or len(msg.states) == len(msg.ids)
+        assert misshapen(msg) is None, misshapen(msg)
 
 
 PAPER = (ROOT / "scenarios" / "paper.toml").read_text()
