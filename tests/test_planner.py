@@ -181,3 +181,34 @@ def test_a_team_that_tracks_loosely_gets_more_slack():
             planner.step(Observation(k * 0.1, pos, {i: np.zeros(3) for i in pos}, np.zeros(3), np.zeros(3)))
     assert tight.slack_m == pytest.approx(0.05)
     assert loose.slack_m == pytest.approx(3 * 0.08, rel=0.1)
+
+
+def test_a_waypoint_is_not_reached_while_the_box_drifts_and_is_once_it_stops():
+    """Settled needs the box's mean velocity below settle_radius per second as well as the team on its references:
+    a team exactly on its references under a box that creeps away (a steady wind, say) has not arrived."""
+    plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5)), tolerance=0.5, settle_radius=0.03, settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    drift_m_s = np.array([0.05, 0.0, 0.0])  # above settle_radius per second; 0.3 m over 6 s, within tolerance
+    pos, box, offset = {i: p.copy() for i, p in starts.items()}, np.zeros(3), np.zeros(3)
+    arrived = stopped = reached = None
+    for k in range(3000):
+        t = k * 0.1
+        drifting = planner.phase == "liftoff" and planner.box.pos[2] > 1.0 and stopped is None
+        vel = drift_m_s if drifting else np.zeros(3)
+        step = planner.step(Observation(t, pos, {i: np.zeros(3) for i in pos}, box + offset, vel))
+        if arrived is None and planner.box.at_rest and np.allclose(planner.box.pos, plan.waypoints[0]):
+            arrived = t
+        if any(e.kind == "waypoint" for e in step.events):
+            reached = t
+            break
+        offset = offset + vel * 0.1
+        if arrived is not None and stopped is None and t >= arrived + 3.0:
+            stopped = t
+        assert arrived is None or all(np.array_equal(pos[i], r) for i, r in step.refs_m.items())  # on them exactly
+        pos = {i: r.copy() for i, r in step.refs_m.items()}
+        box = np.r_[planner.box.pos[:2], max(planner.box.pos[2], 0.0)] if planner.phase != "gather" else box
+    assert arrived is not None and reached is not None, (arrived, reached)
+    assert stopped is not None and reached >= stopped, \
+        f"reached at t = {reached:.1f} s, the box drifting until {stopped} s (its reference there at {arrived:.1f} s)"
+    assert reached <= stopped + plan.settle_s + 0.2 and planner.wp == 1
