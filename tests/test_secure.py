@@ -79,3 +79,59 @@ def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp
     for field in ("waypoints_reached", "events", "final_state"):
         assert_same_report({"x": doc[field]}, {"x": want[field]}, path=field)
     assert not processes_of(run)
+
+
+def _may(acl: dict, cn: str, flow: str, message: str, key: str) -> bool:
+    """Whether the router's access rules let identity cn send (ingress) or be sent (egress) this message on key."""
+    import zenoh
+
+    subjects = {s["id"] for s in acl["subjects"] if cn in s["cert_common_names"]}
+    ids = {r for p in acl["policies"] if subjects & set(p["subjects"]) for r in p["rules"]}
+    return any(r["permission"] == "allow" and flow in r["flows"] and message in r["messages"]
+               and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in r["key_exprs"])
+               for r in acl["rules"] if r["id"] in ids)
+
+
+def test_the_access_rules_keep_a_bridge_to_its_own_drone(tmp_path):
+    """A bridge publishes its own drone's state (from its autopilot's telemetry) and hears that drone's commands and
+    references: nothing of another drone's, nothing the simhost or the planner publish."""
+    from cooplift.security import access_control
+
+    make_certs(tmp_path, ["d1", "d2"])
+    acl, keys = access_control("r", tmp_path), Keys("r")
+    every = [keys.world, keys.plan, keys.progress, keys.goal, keys.join, *(
+        f(i) for i in ("d1", "d2") for f in (keys.state, keys.cmd, keys.ref, keys.truth, keys.actuators))]
+    for me, other in (("d1", "d2"), ("d2", "d1")):
+        cn = f"bridge-{me}"
+        assert {k for k in every if _may(acl, cn, "ingress", "put", k)} == {keys.state(me)}, cn
+        for flow, message in (("ingress", "declare_subscriber"), ("egress", "put")):
+            assert {k for k in every if _may(acl, cn, flow, message, k)} == {keys.cmd(me), keys.ref(me)}, (cn, flow)
+        assert _may(acl, cn, "ingress", "liveliness_token", keys.alive_vehicle(me))
+        assert not _may(acl, cn, "ingress", "liveliness_token", keys.alive_vehicle(other))
+        assert not _may(acl, cn, "ingress", "liveliness_token", keys.alive_agent(me, "t"))
+
+
+def test_the_router_drops_a_bridge_s_put_on_another_drone_s_state(tmp_path):
+    """The same rule on a real router: the simhost's own session hears bridge-d1 on d1's state, never on d2's."""
+    import time
+
+    make_certs(tmp_path, ["d1", "d2"])
+    port = free_port()
+    run, endpoint = f"b{os.getpid()}-{port}", f"tcp/127.0.0.1:{port}"
+    keys, heard = Keys(run), queue.SimpleQueue()
+    with open_session(ZenohOptions(run=run, listen=(endpoint,), secure=str(tmp_path)), router=True) as sim:
+        _sub = sim.declare_subscriber(f"{keys.prefix}/drone/*/state", lambda s: heard.put(str(s.key_expr)))  # noqa: F841
+        with open_session(ZenohOptions(run=run, connect=(endpoint,), secure=str(tmp_path),
+                                       identity="bridge-d1")) as bridge:
+            got: set[str] = set()
+            deadline = time.monotonic() + 30
+            while keys.state("d1") not in got and time.monotonic() < deadline:
+                bridge.put(keys.state("d2"), b"forged")  # sent first: had it passed, it would be heard first
+                bridge.put(keys.state("d1"), b"mine")
+                time.sleep(0.05)
+                while not heard.empty():
+                    got.add(heard.get())
+            time.sleep(0.3)
+            while not heard.empty():
+                got.add(heard.get())
+    assert got == {keys.state("d1")}, got
