@@ -10,13 +10,12 @@ from agents.model import continuous, discretize, hover_input, hover_model
 from agents.mpc import W_D, W_UINF, W_VREF, W_X0, W_XINF, DaqpBackend, MPCProblem, OsqpBackend, Solution
 from agents.observer import augmented, observer_gain
 from agents.target import SteadyStateTarget
+from benchmarks import cvxpy_mpc
 from cooplift.scenario import ControllerConfig
 from cooplift.state import LIN_DIM, PITCH, PITCH_RATE, RATE, ROLL, ROLL_RATE, VEL, drone_at_rest, from_linear
 from simhost.physics import drone_derivative
 from simhost.world import World
 from tests.helpers import DT, G, V, fly
-
-cvxpy_mpc = pytest.importorskip("benchmarks.cvxpy_mpc")
 
 
 def _f12(x12: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -13,14 +13,12 @@ import time
 
 import numpy as np
 import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
 from bridge import frames
 from cooplift.scenario import Vehicle, load_scenario
 from tests.conftest import ROOT
 from tests.test_mavlink import free_udp_port, hover_command, pump, start_vehicle, stop
-
-mavsdk = pytest.importorskip("mavsdk.asyncio", reason="MAVSDK (pip install mavsdk) is the third-party judge")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 G = 9.81
