@@ -178,10 +178,12 @@ def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_pat
 
 
 @pytest.mark.timeout(180)
-def test_viewer_spawn_opens_the_native_viewer_on_a_display(tmp_path):
-    """Under a virtual X display (Xvfb), `--viewer spawn` starts rerun's native viewer on 127.0.0.1 and streams the
-    run into it. Where the viewer can draw, its window stays open after the run (it is the user's); where the
-    graphics driver cannot carry it (Xvfb's software GL on some machines), the run still completes and says so."""
+def test_viewer_spawn_starts_the_native_viewer_on_loopback_and_a_viewer_that_exits_is_reported_in_one_line(tmp_path):
+    """Under a virtual X display (Xvfb), `--viewer spawn` starts rerun's native viewer listening on 127.0.0.1 at
+    --grpc-port, names the URL the run streams to, and the run completes. Debian's Xvfb has only Mesa's llvmpipe GL,
+    on which the viewer cannot draw (it exits: "Adapter does not support drawing to texture format R32Float"), here
+    and in CI: then the run says so in one line, with the viewer's own reason and viewer.log. Where it can draw, its
+    window stays open after the run (it is the user's), on loopback only."""
     import os
     import signal
 
@@ -211,12 +213,16 @@ def test_viewer_spawn_opens_the_native_viewer_on_a_display(tmp_path):
                                                       capture_output=True, text=True).stdout.split()]
         assert r.returncode == 0, r.stderr[-2000:]
         assert f"viewer: the native rerun viewer on rerun+http://127.0.0.1:{grpc}/proxy" in r.stdout
-        if "the native viewer exited" in r.stderr:  # it could not draw here: said in one line, with its reason
-            warning = [ln for ln in r.stderr.splitlines() if "native viewer exited" in ln]
-            assert len(warning) == 1 and "viewer.log" in warning[0], r.stderr
-        else:
-            assert viewer_pids, "the native viewer is not running after the run"
+        log = re.sub(r"\x1b\[[0-9;]*m", "", (tmp_path / "report-logs" / "viewer.log").read_text())
+        assert f"Listening for gRPC connections on 127.0.0.1:{grpc}" in log, log[-2000:]  # started, on loopback
+        warning = [ln for ln in r.stderr.splitlines() if "native viewer exited" in ln]
+        if viewer_pids:  # it can draw here: the window stays open, reachable on loopback only
+            assert not warning, warning
             assert _answers("127.0.0.1", grpc) and not any(_answers(a, grpc) for a in _other_addresses())
+        else:  # it exited: said once, with the error it logged, pointing at its log
+            reason = [ln for ln in log.splitlines() if ln.startswith("Error")]
+            assert len(warning) == 1 and "viewer.log" in warning[0], r.stderr[-2000:]
+            assert reason and reason[-1] in warning[0], (reason, warning)
     finally:
         for pid in viewer_pids:
             os.kill(pid, signal.SIGKILL)
