@@ -6,11 +6,13 @@ import argparse
 import importlib.util
 import math
 import os
+import re
 import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from cooplift.report import Status, exit_code, report_exit_code
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -19,7 +21,13 @@ NOT_BUILT: tuple[str, ...] = ()
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad arguments as one line and exit 2."""
+    """argparse that reports bad arguments as one line and exit 2, and reads -1,2,0 as a value, not an option."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        # Python < 3.13 takes only "-1" or "-1.5" for a negative number, so `--start -1.5,-1,0` was "expected one
+        # argument"; no option of ours starts with a digit: anything like -1 or -.5 is a value (as 3.13 does).
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
 
     def error(self, message: str) -> None:  # type: ignore[override]
         print(f"{self.prog}: error: {message}", file=sys.stderr)
@@ -410,7 +418,7 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
             print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
         except (OSError, ValueError, KeyboardInterrupt) as exc:
             print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
-    return _exit_code(report)
+    return report_exit_code(report)
 
 
 def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str,
@@ -451,19 +459,6 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
 def _logs(folder: Path | None, report_path: Path) -> Path:
     """Where the processes of a run write their logs."""
     return (folder / "logs") if folder is not None else report_path.with_name(report_path.stem + "-logs")
-
-
-def _exit_code(report: dict) -> int:
-    """0 done, 1 the mission failed, 3 an internal error ended it, 128 + N a signal N stopped it (130: Ctrl-C)."""
-    failure = str(report["failure"])
-    if failure.startswith("interrupted"):
-        for name in ("SIGTERM", "SIGHUP"):
-            if name in failure:
-                return 128 + getattr(signal, name)
-        return EXIT_INTERRUPTED
-    if "internal error" in failure:
-        return EXIT_INTERNAL
-    return EXIT_OK if report["ok"] else EXIT_FAILED
 
 
 def _keep_report(report: dict, path: Path, folder: Path | None) -> Path:
@@ -538,7 +533,7 @@ def _sim(args: argparse.Namespace) -> int:
         np.savez_compressed(args.trace, **proc.host.trace.arrays())
     if not args.quiet:
         print_summary(report, report_path or Path("(not written: no --report)"))
-    return _exit_code(report)
+    return report_exit_code(report)
 
 
 def _planner(args: argparse.Namespace) -> int:
@@ -748,8 +743,8 @@ class Interrupted(KeyboardInterrupt):
     """SIGTERM or SIGHUP: the run ends like Ctrl-C (a report is written), and says which signal it was."""
 
     def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.why = f"interrupted by {signal.Signals(signum).name}"
+        self.signal_name = signal.Signals(signum).name
+        super().__init__(self.signal_name)
 
 
 def _interrupt(signum, frame) -> None:
@@ -773,9 +768,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except _BadInput as exc:
         return _bad(str(exc))
-    except KeyboardInterrupt:
-        print("cooplift: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:  # before a flight began (a flight ends in a report and its status)
+        name = getattr(exc, "signal_name", "SIGINT")
+        print("cooplift: interrupted" + ("" if name == "SIGINT" else f" by {name}"), file=sys.stderr)
+        return exit_code(Status.INTERRUPTED, name)
     except Exception as exc:  # a bug must still reach the user as one line (the traceback on request)
         from cooplift.zconfig import ZenohSetupError
 

@@ -20,6 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from cooplift import wire
+from cooplift.report import Outcome, Status
 from cooplift.scenario import Scenario
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
@@ -201,7 +202,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     called for each progress message. Every child is gone when this returns."""
     progress: queue.SimpleQueue = queue.SimpleQueue()
     joiners = {e.join.id: e.join.start for e in launch.scenario.events}
-    interrupted = None  # why the launcher was stopped (Ctrl-C, SIGTERM, SIGHUP)
+    interrupted: KeyboardInterrupt | None = None  # what stopped the launcher (Ctrl-C, SIGTERM, SIGHUP)
     launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     last = None  # (the newest Progress, the wall time of the first)
     try:
@@ -246,22 +247,29 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
             if view is not None:  # it writes the end of the recording once the simhost is gone
                 _wait(view.proc, 30.0)
     except KeyboardInterrupt as exc:
-        interrupted = getattr(exc, "why", "interrupted")
+        interrupted = exc
     except ZenohSetupError as exc:
         launch.stop()
         return None, str(exc)
     finally:
         launch.stop()
+    signal_name = getattr(interrupted, "signal_name", "SIGINT")
     if not launch.report_path.is_file():
-        if last is None or interrupted:
-            return None, ("interrupted before the run started" if interrupted else _died("the simhost", sim))
-        return lost_sim_report(launch, sim, *last), None
+        if last is None:
+            if interrupted is not None:  # stopped before the flight began: nothing was measured
+                raise interrupted
+            return None, _died("the simhost", sim)
+        report = lost_sim_report(launch, sim, *last)
+        if interrupted is not None:
+            report.update(status=Status.INTERRUPTED.value, signal=signal_name)
+        return report, None
     import json
 
     report = json.loads(launch.report_path.read_text())
     report["processes"] = launch.processes()
-    if interrupted and str(report["failure"]).startswith("interrupted"):  # the simhost saw only our SIGINT
-        report["failure"] = interrupted + report["failure"][len("interrupted"):]
+    if interrupted is not None and report["status"] == Status.INTERRUPTED:  # our stop (SIGINT) ended it: say why
+        outcome = Outcome.interrupted(signal_name, report["sim_time_s"])
+        report.update(failure=outcome.failure, signal=outcome.signal)
     return report, None
 
 
@@ -273,6 +281,7 @@ def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float
     n = progress.waypoints_total
     return {
         "scenario": launch.scenario.name, "mode": "distributed", "clock": launch.clock, "ok": False,
+        "status": Status.FAILED.value, "signal": None,
         "failure": (f"the simhost (pid {sim.proc.pid}) {how} at t = {progress.t_s:.1f} s, in {progress.phase}, "
                     f"before waypoint {min(progress.waypoint + 1, n)} of {n}: the run ended there; every agent "
                     f"left with it and no figure was measured after it (log: {sim.log})"),

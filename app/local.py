@@ -63,9 +63,9 @@ class LocalMission:
                 if on_tick and host.outcome is None:
                     on_tick(self, host.t_s)
         except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM, SIGHUP): stop, and still report what was measured
-            host.interrupt(getattr(exc, "why", "interrupted"))
+            host.interrupt(getattr(exc, "signal_name", "SIGINT"))
         except Exception as exc:  # a bug, in our code or a user's controller: the report of what flew is kept
-            host.interrupt(f"internal error ({type(exc).__name__}: {exc})")
+            host.internal_error(f"{type(exc).__name__}: {exc}")
         report = host.report(time.perf_counter() - wall0, mode="local", clock="lockstep")
         if self.log is not None:  # the last snapshot too: where everything ended
             self.log.tick(host.snapshot(), None, {})

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT, quat_to_euler
 from cooplift.wire import Command, Event, EventKind, Phase, Plan, Snapshot
@@ -173,7 +174,7 @@ class Recorder:
                     self.drones[i].share_sum += float(shares[k])
                     self.drones[i].n_share += 1
 
-    def report(self, final: Snapshot, ok: bool, failure: str | None, wall_s: float, *, mode: str, clock: str,
+    def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: str, clock: str,
                pids: dict[str, int] | None = None) -> dict:
         """The report (CONTRACT.md), with the world as it is in `final`."""
         s = self.scenario
@@ -207,7 +208,7 @@ class Recorder:
             box = {"virtual": True, "waypoint_errors_m": self.waypoint_errors}
         return {
             "scenario": s.name, "mode": mode, "clock": clock,
-            "ok": ok, "failure": failure,
+            "ok": outcome.ok, "failure": outcome.failure, "status": outcome.status.value, "signal": outcome.signal,
             "sim_time_s": final.t_s, "wall_time_s": wall_s,
             "realtime_factor": final.t_s / wall_s if wall_s > 0 else None,
             "waypoints_reached": len(self.waypoint_errors), "waypoints_total": self.waypoints_total,

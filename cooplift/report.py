@@ -1,11 +1,64 @@
-"""Writing the report: strict JSON, whole or not at all (kernel: every runner uses it)."""
+"""The report's outcome and writing it: strict JSON, whole or not at all (kernel: every runner uses it)."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
+import signal
+from enum import StrEnum
 from pathlib import Path
+from typing import NamedTuple
+
+
+class Status(StrEnum):
+    """How a run ended (the report's `status`, CONTRACT.md): the exit code and the words follow from it."""
+
+    COMPLETED = "completed"
+    FAILED = "failed"
+    BAD_INPUT = "bad_input"
+    INTERNAL = "internal"
+    INTERRUPTED = "interrupted"
+
+
+EXIT_CODES = {Status.COMPLETED: 0, Status.FAILED: 1, Status.BAD_INPUT: 2, Status.INTERNAL: 3}
+
+
+class Outcome(NamedTuple):
+    """A run's end: its status, the failure in words (None when completed), the signal that interrupted it."""
+
+    status: Status
+    failure: str | None = None
+    signal: str | None = None  # "SIGINT", "SIGTERM", "SIGHUP" when interrupted
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.COMPLETED
+
+    @classmethod
+    def failed(cls, failure: str) -> Outcome:
+        return cls(Status.FAILED, failure)
+
+    @classmethod
+    def internal(cls, what: str, t_s: float) -> Outcome:
+        return cls(Status.INTERNAL, f"internal error ({what}) at t = {t_s:.1f} s")
+
+    @classmethod
+    def interrupted(cls, signal_name: str, t_s: float) -> Outcome:
+        """Ctrl-C reads "interrupted at t = ...", any other signal "interrupted by SIGTERM at t = ..."."""
+        by = "" if signal_name == "SIGINT" else f" by {signal_name}"
+        return cls(Status.INTERRUPTED, f"interrupted{by} at t = {t_s:.1f} s", signal_name)
+
+
+def exit_code(status: Status | str, signal_name: str | None = None) -> int:
+    """0 completed, 1 failed, 2 bad input, 3 internal error, 128 + N interrupted by signal N (130: Ctrl-C)."""
+    if Status(status) is Status.INTERRUPTED:
+        return 128 + signal.Signals[signal_name or "SIGINT"].value
+    return EXIT_CODES[Status(status)]
+
+
+def report_exit_code(report: dict) -> int:
+    return exit_code(report["status"], report.get("signal"))
 
 
 def finite_json(value):

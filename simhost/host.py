@@ -16,6 +16,7 @@ import numpy as np
 
 from cooplift.geometry import team_problem_of
 from cooplift.recorder import Recorder, Trace, tilt_deg
+from cooplift.report import Outcome, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
@@ -81,7 +82,7 @@ class SimHost:
         self.deadline_misses = 0
         self.rejected_messages = 0  # the count from every process, kept current by the runner
         self.phase, self.waypoint = Phase.GATHER, 0
-        self.outcome: tuple[bool, str | None] | None = None  # (ok, failure) once the run has ended
+        self.outcome: Outcome | None = None  # how the run ended, once it has
         self._events: list[Event] = []  # join and leave of this tick
         self._snap: Snapshot | None = None  # this tick's, built on demand
         self._rope: dict[str, tuple] = {}  # each drone's rope force, mean over the last tick [N; world ENU]
@@ -230,7 +231,8 @@ class SimHost:
                 self.world.hook(e.id)
         if plan.done:
             ok = len(self.rec.waypoint_errors) == plan.waypoints_total
-            self.outcome = (ok, None if ok else "the plan ended before every waypoint was reached")
+            self.outcome = Outcome(Status.COMPLETED) if ok else \
+                Outcome.failed("the plan ended before every waypoint was reached")
         return plan.done
 
     def step(self, commands: dict[str, Command], actuators: dict[str, Command] | None = None, chunks: int = 1,
@@ -272,9 +274,9 @@ class SimHost:
         if self.trace is not None:
             self.trace.tick(self._plan, commands, after)
         if failure:
-            self.outcome = (False, failure)
+            self.outcome = Outcome.failed(failure)
         elif w.tick >= self.n_ticks:
-            self.outcome = (False, self._timeout())
+            self.outcome = Outcome.failed(self._timeout())
         return after
 
     def hold_late(self, drone_id: str, cmd: Command) -> None:
@@ -295,9 +297,16 @@ class SimHost:
             return np.zeros(4)
         return plan[min(max(tick - self._held_tick.get(drone_id, tick), 0), len(plan) - 1)]
 
-    def interrupt(self, why: str = "interrupted") -> None:
+    def end(self, outcome: Outcome) -> None:
+        """End the run this way, unless it has already ended."""
         if self.outcome is None:
-            self.outcome = (False, f"{why} at t = {self.world.t_s:.1f} s")
+            self.outcome = outcome
+
+    def interrupt(self, signal_name: str = "SIGINT") -> None:
+        self.end(Outcome.interrupted(signal_name, self.world.t_s))
+
+    def internal_error(self, what: str) -> None:
+        self.end(Outcome.internal(what, self.world.t_s))
 
     def _check(self) -> str | None:
         """The physical failures, the integrator's first: a blown-up state is not a drone's fault."""
@@ -349,8 +358,8 @@ class SimHost:
         return f"timeout: the mission did not finish {self.phase} within sim.duration = {self.s.sim.duration:g} s"
 
     def report(self, wall_s: float, *, mode: str, clock: str) -> dict:
-        ok, failure = self.outcome if self.outcome is not None else (False, "the run did not end")
+        outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")
         self._snap = None  # the counts as they are now
-        return self.rec.report(self.snapshot(), ok, failure, wall_s, mode=mode, clock=clock,
+        return self.rec.report(self.snapshot(), outcome, wall_s, mode=mode, clock=clock,
                                pids=self.pids if mode == "distributed" else None)
 

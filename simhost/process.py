@@ -18,6 +18,7 @@ import msgspec
 import numpy as np
 
 from cooplift import wire
+from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.wire import Command, JoinReply, JoinRequest, Keys, Plan, Progress
 from cooplift.zconfig import ZenohOptions, open_session
@@ -147,7 +148,7 @@ class SimProcess:
         awaiting = tuple(h.due_joins())  # the launcher starts a scheduled joiner when it is named here
         self.pub_progress.put(wire.encode(Progress(
             tick=h.world.tick, t_s=h.t_s, phase=h.phase, waypoint=h.waypoint, waypoints_total=h.rec.waypoints_total,
-            drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome[1] if ended else None)))
+            drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome.failure if ended else None)))
 
     # --- the inbox ----------------------------------------------------------------------------------------------
     def _take(self, timeout: float, tick: int | None = None, cmds: dict | None = None,
@@ -316,18 +317,8 @@ class SimProcess:
         return True
 
     # --- the run ----------------------------------------------------------------------------------------------
-    def _warm(self) -> None:
-        """Build one controller per distinct vehicle before the agents start: what it computes once (and caches
-        on disk, like the observer gain) the agents then only load."""
-        if self.host.make_failsafe is None:
-            return
-        s = self.s
-        for vehicle in {*s.vehicles().values(), s.vehicle}:
-            self.host.make_failsafe(vehicle, s.sim.gravity, s.sim.control_dt, s.controller)
-
     def run(self) -> dict:
         h, opts = self.host, self.opts
-        self._warm()
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             from cooplift.zconfig import config_dict
@@ -341,18 +332,18 @@ class SimProcess:
                               opts.start_timeout_s):
                 missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"]) + \
                     [f"the vehicle of {i}" for i in sorted(vehicles - self.vehicles_ready)]
-                h.outcome = (False, f"not started: {', '.join(missing)} did not come up within "
-                                    f"{opts.start_timeout_s:g} s")
+                h.end(Outcome.failed(f"not started: {', '.join(missing)} did not come up within "
+                                     f"{opts.start_timeout_s:g} s"))
                 return self._end()
             t0 = self.t0 = time.perf_counter()
             try:
                 while h.outcome is None:
                     self._tick()
             except KeyboardInterrupt as exc:
-                h.interrupt(getattr(exc, "why", "interrupted"))
+                h.interrupt(getattr(exc, "signal_name", "SIGINT"))
             except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
                 _log(f"internal error: {type(exc).__name__}: {exc}")
-                h.interrupt(f"internal error in the simhost ({type(exc).__name__}: {exc})")
+                h.internal_error(f"in the simhost: {type(exc).__name__}: {exc}")
             self.wall_s = time.perf_counter() - t0
             return self._end()
 
@@ -364,11 +355,11 @@ class SimProcess:
         due = tuple(h.due_joins()) if not (realtime or self.restarting) else ()
         self.restarting = False
         if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s):
-            h.outcome = (False, f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
-                                f"{opts.join_timeout_s:g} s")
+            h.end(Outcome.failed(f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
+                                 f"{opts.join_timeout_s:g} s"))
             return
         if self.planner_lost:
-            h.interrupt("the planner vanished")
+            h.end(Outcome.failed(f"the planner vanished at t = {h.t_s:.1f} s"))
             return
         tick_start = time.perf_counter()
         for drone_id, x in self.external_states.items():  # a real aircraft is where it says it is
@@ -398,7 +389,7 @@ class SimProcess:
             need -= set(self.leaves)  # an agent that vanished is not waited for
             need_acts &= self.vehicles_ready
         if self.planner_lost:
-            h.interrupt("the planner vanished")
+            h.end(Outcome.failed(f"the planner vanished at t = {h.t_s:.1f} s"))
             return
         plan = self.last_plan
         if plan is None:  # the planner missed the deadline: hold its last references, no events

@@ -24,8 +24,8 @@ from cooplift import wire
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
 from tests.conftest import ROOT
+from tests.goldens import assert_same_flight
 from tests.helpers import free_port
-from tests.test_mission import assert_same_report
 
 SCENARIOS = ROOT / "scenarios"
 pytestmark = pytest.mark.timeout(240)
@@ -109,14 +109,14 @@ def launched(tmp_path):
         assert processes_of(r.run) == [], "processes of the run outlived it"
 
 
-def test_paper_distributed_lockstep_equals_local(launched):
-    """The whole paper mission, hot-join included, one process per drone: every deterministic figure and the
-    final state equal the --local run's (tests/golden) to 1e-9."""
+def test_paper_distributed_lockstep_equals_local(launched, local_report):
+    """The whole paper mission, hot-join included, one process per drone: every flown figure and the final state
+    equal those of a --local run made in this session, to the last bits (tests/goldens.py: EXACT)."""
     run = launched(SCENARIOS / "paper.toml")
     code, report = run.finish()
     assert code == 0, report["failure"]
     assert report["mode"] == "distributed" and report["clock"] == "lockstep"
-    assert_same_report(report, json.loads((ROOT / "tests" / "golden" / "paper.json").read_text()))
+    assert_same_flight(report, local_report("paper.toml"), exact=True)
     pids = {i: d["pid"] for i, d in report["drones"].items()}
     assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
     assert report["deadline_misses"] == 0 and report["rejected_messages"] == 0
@@ -146,7 +146,7 @@ def test_hot_join_from_another_terminal_and_a_taken_id(launched):
     assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
 
 
-def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_path):
+def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_path, local_report):
     """`cooplift view` joins a lockstep run (paced at 10x so there is time) mid-flight and is stopped (Ctrl-C)
     before the end: its recording is valid and starts late, and the report still equals the --local run's."""
     from tests.test_viewer import rows_per_entity, verify
@@ -173,7 +173,7 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
             view.kill()
             view.wait()
     assert code == 0, report["failure"]
-    assert_same_report(report, json.loads((ROOT / "tests" / "golden" / "paper-three.json").read_text()))
+    assert_same_flight(report, local_report("paper-three.toml"), exact=True)
     verify(rrd)
     frames = rows_per_entity(rrd)["/world/drones/d1"]
     assert 0 < frames < round(report["sim_time_s"] / 0.1) - 100  # it joined after 10 s and left before the end
@@ -280,6 +280,28 @@ def _zombie(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
     except OSError:
         return True
+
+
+def test_a_scheduled_joiner_with_a_negative_start_joins_a_distributed_run(launched, tmp_path):
+    """The launcher hands the joiner `--start -1.5,-1.0,0.0`: argparse (< 3.13) took "-1.5,..." for an option and the
+    agent died with "expected one argument", so the joiner never came (the run failed after 60 s)."""
+    text = (SCENARIOS / "drones-only.toml").read_text().replace(
+        "waypoints = [[0.0, 0.0, 1.5], [1.06, 0.44, 1.5], [1.5, 1.5, 1.5], [1.94, 0.44, 1.5], [0.0, 3.0, 1.5]]",
+        "waypoints = [[0.0, 0.0, 1.0]]")
+    text += '\n[[events]]\nat = 3.0\njoin = { id = "d4", start = [-1.5, -1.0, 0.0] }\n'
+    path = tmp_path / "negative-joiner.toml"
+    path.write_text(text)
+    code, report = launched(path).finish()
+    assert code == 0, report["failure"]
+    assert ("join", "d4") in [(e["kind"], e.get("id")) for e in report["events"]]
+    assert report["drones"]["d4"]["joined_at_s"] == 3.0
+
+
+def test_an_agent_takes_a_start_with_negative_coordinates():
+    from app.cli import _parser
+
+    assert _parser().parse_args(["agent", "--id", "d5", "--start", "-1,2,0"]).start == (-1.0, 2.0, 0.0)
+    assert _parser().parse_args(["goal", "-1,-2,1", "-.5,0,1"]).waypoints == [(-1.0, -2.0, 1.0), (-0.5, 0.0, 1.0)]
 
 
 def test_a_busy_port_is_refused_before_anything_starts(tmp_path):

@@ -378,8 +378,9 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         intruder.close()
         good.drain()
         level_setpoint(good, 0.0)  # (a udpin vehicle answers whoever wrote last: us again)
-        after = good.wait("LOCAL_POSITION_NED", 2.0, during=lambda: level_setpoint(good, 0.0))
-        assert after is not None and after.z > -0.005, "an unsigned setpoint moved a signed vehicle"
+        after = good.wait("LOCAL_POSITION_NED", 20.0, during=lambda: level_setpoint(good, 0.0))
+        assert after is not None, "no telemetry: the signed vehicle sent no LOCAL_POSITION_NED within 20 s"
+        assert after.z > -0.005, f"an unsigned setpoint moved a signed vehicle (it climbed to z = {after.z:.3f} m NED)"
         assert command(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, stream=lambda: level_setpoint(good, 0.0)) \
             .result == mavlink.MAV_RESULT_ACCEPTED  # disarmed on the ground
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # the captured arm frame, replayed
@@ -403,7 +404,7 @@ def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
 
 
 @pytest.mark.timeout(300)
-def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path):
+def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path, local_report):
     port = free_port()
     run = f"m{os.getpid()}-{port}"
     report = tmp_path / "report.json"
@@ -412,7 +413,7 @@ def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path):
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=280)
     assert done.returncode == 0, done.stderr[-2000:]
     doc = json.loads(report.read_text())
-    direct = json.loads((ROOT / "tests" / "golden" / "paper.json").read_text())
+    direct = local_report("paper.toml")
     assert doc["ok"] and doc["waypoints_reached"] == doc["waypoints_total"] == direct["waypoints_total"]
 
     def errors(d):

@@ -13,6 +13,7 @@ from app.cli import main
 from app.local import LocalMission, run_local
 from cooplift.scenario import load_scenario
 from tests.conftest import ROOT
+from tests.goldens import assert_same_flight, golden
 
 SCENARIOS = ROOT / "scenarios"
 
@@ -27,9 +28,9 @@ def _no_nan(value) -> bool:
     return True
 
 
-@pytest.fixture(scope="module")
-def paper_report():
-    return run_local(load_scenario(SCENARIOS / "paper.toml"))
+@pytest.fixture
+def paper_report(local_report):
+    return local_report("paper.toml")
 
 
 def _segment(report, team):
@@ -63,9 +64,9 @@ def test_references_move_at_bounded_speed(paper_report):
     assert paper_report["max_reference_speed_m_s"] <= 0.3 + 1e-9  # plan.speed: no step jumps for the MPC
 
 
-@pytest.fixture(scope="module")
-def three_report():
-    return run_local(load_scenario(SCENARIOS / "paper-three.toml"))
+@pytest.fixture
+def three_report(local_report):
+    return local_report("paper-three.toml")
 
 
 def test_three_drones_throughout(three_report):
@@ -76,8 +77,8 @@ def test_three_drones_throughout(three_report):
     assert _no_nan(r)
 
 
-def test_drones_only_flies_the_same_path(three_report):
-    r = run_local(load_scenario(SCENARIOS / "drones-only.toml"))
+def test_drones_only_flies_the_same_path(three_report, local_report):
+    r = local_report("drones-only.toml")
     assert r["ok"], r["failure"]
     assert r["waypoints_reached"] == 5 and r["box"]["virtual"]
     assert _no_nan(r)
@@ -97,9 +98,9 @@ def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):
     assert report["waypoints_reached"] < 5
 
 
-def test_same_scenario_same_final_state(paper_report):
-    again = run_local(load_scenario(SCENARIOS / "paper.toml"))
-    assert again["final_state"] == paper_report["final_state"]
+def test_the_same_scenario_flies_the_same_numbers_twice(paper_report):
+    """Determinism: a second run in this session equals the first to EXACT (timings aside)."""
+    assert_same_flight(run_local(load_scenario(SCENARIOS / "paper.toml")), paper_report, exact=True)
 
 
 def test_run_writes_the_report_where_asked(tmp_path):
@@ -214,6 +215,7 @@ def test_ctrl_c_stops_the_run_and_still_reports():
 
     report = run_local(load_scenario(SCENARIOS / "paper-three.toml"), on_tick=interrupt)
     assert report["ok"] is False and report["failure"] == "interrupted at t = 5.0 s"
+    assert (report["status"], report["signal"]) == ("interrupted", "SIGINT")
     assert report["sim_time_s"] == pytest.approx(5.0) and _no_nan(report)
 
 
@@ -266,33 +268,11 @@ def test_out_must_not_be_a_symlink(tmp_path, capsys, monkeypatch):
 
 
 # --- the refactor's guard and the checks that used to be missing -------------------------------------------------
-NONDETERMINISTIC = ("wall_time_s", "realtime_factor", "solve_ms", "step_ms")
-
-
-def assert_same_report(got: dict, want: dict, rel: float = 1e-9, path: str = "") -> None:
-    """Every deterministic field equal, numbers to rel (timings and pids excluded)."""
-    if isinstance(want, dict):
-        keys = {k for k in want if k not in NONDETERMINISTIC + ("pid", "mode")}
-        assert keys <= set(got), f"{path}: missing {keys - set(got)}"
-        for k in keys:
-            assert_same_report(got[k], want[k], rel, f"{path}.{k}")
-    elif isinstance(want, list):
-        assert isinstance(got, list) and len(got) == len(want), f"{path}: {got} != {want}"
-        for k, (g, w) in enumerate(zip(got, want, strict=True)):
-            assert_same_report(g, w, rel, f"{path}[{k}]")
-    elif isinstance(want, float) and isinstance(got, float):
-        assert abs(got - want) <= rel * max(1.0, abs(want)), f"{path}: {got} != {want}"
-    else:
-        assert got == want, f"{path}: {got!r} != {want!r}"
-
-
-def test_local_reports_equal_the_golden_ones(paper_report, three_report):
-    """tests/golden holds the --local reports saved before the message-seam refactor; the refactored runner must
-    fly the same numbers. Regenerate them (cooplift run NAME.toml --local --report ...) only when the physics, the
-    controller or the planner change on purpose, and say so in the commit."""
-    for name, report in (("paper", paper_report), ("paper-three", three_report)):
-        want = json.loads((ROOT / "tests" / "golden" / f"{name}.json").read_text())
-        assert_same_report(json.loads(json.dumps(report)), want)
+def test_local_reports_equal_the_golden_ones(paper_report, three_report, local_report):
+    """tests/golden holds --local reports saved on purpose (tests/goldens.py: how, and the tolerances)."""
+    for name, report in (("paper", paper_report), ("paper-three", three_report),
+                         ("drones-only", local_report("drones-only.toml"))):
+        assert_same_flight(report, golden(name))
 
 
 def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
@@ -318,20 +298,22 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
 
 
 def test_sigterm_in_a_local_run_is_reported_with_its_name():
-    from app.cli import Interrupted, _exit_code
+    from app.cli import Interrupted
+    from cooplift.report import report_exit_code
 
     def terminate(mission, t):
         if t >= 5.0:
             raise Interrupted(15)
 
     report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), on_tick=terminate)
-    assert report["failure"] == "interrupted by SIGTERM at t = 5.0 s" and _exit_code(report) == 143
+    assert report["failure"] == "interrupted by SIGTERM at t = 5.0 s"
+    assert (report["status"], report["signal"], report_exit_code(report)) == ("interrupted", "SIGTERM", 143)
 
 
 def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
     """A controller that breaks at t = 3 s: the run ends with that reason, a full report and its own exit code."""
     from agents.controller import Controller
-    from app.cli import _exit_code
+    from cooplift.report import report_exit_code
 
     class Breaks(Controller):
         def step(self, state, ref_pos_m, t_s, ref_yaw_rad=0.0, ref_vel_m_s=None):
@@ -341,7 +323,8 @@ def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
 
     report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Breaks)
     assert report["failure"] == "internal error (ZeroDivisionError: a bug) at t = 3.0 s"
-    assert report["sim_time_s"] == pytest.approx(3.0) and _exit_code(report) == 3 and _no_nan(report)
+    assert report["sim_time_s"] == pytest.approx(3.0) and report["status"] == "internal"
+    assert report_exit_code(report) == 3 and _no_nan(report)
 
 
 def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path, monkeypatch, capsys):

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from cooplift import wire
 from cooplift.recorder import Recorder
-from cooplift.report import write_report
+from cooplift.report import Outcome, Status, write_report
 from cooplift.scenario import load_scenario, parse_scenario
 from cooplift.state import drone_at_rest
 from cooplift.wire import Command, DroneState, Phase, Plan, Reference, Snapshot
@@ -110,7 +110,7 @@ def test_the_force_estimate_is_judged_from_two_seconds_after_hooking():
         rec.tick(before, plan, {"d1": Command(tick=k, id="d1", rotor_forces_n=(0.08,) * 4,
                                               force_estimate_n=est)}, after)
         before = after
-    report = rec.report(before, True, None, 1.0, mode="local", clock="lockstep")
+    report = rec.report(before, Outcome(Status.COMPLETED), 1.0, mode="local", clock="lockstep")
     assert report["drones"]["d1"]["disturbance_rmse_n"] == pytest.approx(0.0, abs=1e-15)
     assert rec.drones["d1"].n_dist == 20
 
@@ -139,7 +139,7 @@ def test_a_drone_that_tumbles_fails_the_mission(write_toml):
                    for st in host.states()})
         if host.outcome is not None:
             break
-    ok, failure = host.outcome
+    ok, failure = host.outcome.ok, host.outcome.failure
     assert not ok and "lost control" in failure and math.isfinite(host.t_s)
 
 
@@ -169,7 +169,7 @@ def test_drones_that_touch_have_collided(write_toml):
     host.world.states[1, 0] = 0.05  # b blown into a (the physics has no drone-drone contact)
     host.plan(planner.step(host.snapshot()))
     host.step({s.id: Command(tick=s.tick, id=s.id, rotor_forces_n=(0.0785,) * 4) for s in host.states()})
-    ok, failure = host.outcome
+    ok, failure = host.outcome.ok, host.outcome.failure
     assert not ok and failure.startswith("collision a-b at t = 0.1 s")
 
 
@@ -181,7 +181,7 @@ def test_a_controller_whose_solver_keeps_failing_ends_the_run_and_says_so(write_
         assert host.outcome is None
         host.plan(planner.step(host.snapshot()))
         host.step({"a": Command(tick=k, id="a", rotor_forces_n=(0.0,) * 4, fallback=True, status="iteration cap")})
-    ok, failure = host.outcome
+    ok, failure = host.outcome.ok, host.outcome.failure
     assert not ok and failure == (f"controller of a failed: {MAX_FALLBACKS} consecutive solver failures at "
                                   f"t = 2.0 s (last status: iteration cap)")
 
@@ -191,7 +191,7 @@ def test_a_diverging_state_blames_the_integrator_not_the_drone(write_toml):
     host.world.states[0, 5] = 5e3  # climbing at 5 km/s: nothing physical does
     host.plan(planner.step(host.snapshot()))
     host.step({"a": Command(tick=0, id="a", rotor_forces_n=(0.0785,) * 4)})
-    ok, failure = host.outcome
+    ok, failure = host.outcome.ok, host.outcome.failure
     assert not ok and "diverged" in failure and "physics_dt" in failure and "lost control" not in failure
 
 
