@@ -10,15 +10,10 @@ makes T exceed m g; with it, d estimates the external force itself.
 
 from __future__ import annotations
 
-import hashlib
-import os
-import warnings
-from pathlib import Path
-
 import numpy as np
 
 from agents.model import LinearModel
-from cooplift.state import L_ANG, LIN_DIM, N_DIST, PITCH, ROLL
+from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL
 from cooplift.state import quat_to_rotation as _rot
 
 AUG_DIM = LIN_DIM + N_DIST  # the constant-force model; the ramp model adds the force's rate (3 more states)
@@ -42,42 +37,38 @@ def augmented(model: LinearModel, ramp: bool = False) -> tuple[np.ndarray, np.nd
 
 
 def observer_gain(model: LinearModel, poles) -> np.ndarray:
-    """(15 or 18, 12) gain L with eig(Aa - L C) = poles (scipy place_poles on the dual system); 18 poles: the ramp
-    model.
+    """(15 or 18, 12) gain L with eig(Aa - L C) = poles; 18 poles: the ramp model.
 
-    The gain is cached on disk by its inputs: scipy.signal costs an agent process ~50 MB, so the simhost computes
-    the gains of its scenario's vehicles once at start and agents on the same machine only load them."""
-    poles = np.asarray(poles, dtype=float)
+    Every state is measured (C = [I 0]), so the gain is built in closed form and is unique for its inputs: L cancels
+    the model's couplings between measured states and gives each of them one pole, and each axis's velocity carries
+    its force (and the force's rate) through a one-output chain whose gain Ackermann's formula fixes. The force
+    chains take poles spread evenly over the whole range, interleaved over the axes (with the fastest only, the heavy
+    class's stiff ropes kept its box swinging; with the slowest only, the force error grew).
+    scipy's place_poles, used before, picks one of many gains by an iteration whose answer moved by up to 74 %
+    between two BLAS kernels of one machine: the controller itself was machine-dependent."""
+    poles = np.sort(np.asarray(poles, dtype=float))
     Aa, _, _, _ = augmented(model, ramp=len(poles) > AUG_DIM)
-    C = np.hstack([np.eye(LIN_DIM), np.zeros((LIN_DIM, len(Aa) - LIN_DIM))])
-    path = _cache_dir() / f"observer-{hashlib.sha256(Aa.tobytes() + poles.tobytes()).hexdigest()[:32]}.npy"
-    try:
-        gain = np.load(path)
-        if gain.shape == (len(Aa), LIN_DIM) and np.all(np.isfinite(gain)):
-            return gain
-    except (OSError, ValueError):
-        pass
-    from scipy.signal import place_poles  # only on a cache miss
-
-    with warnings.catch_warnings():  # its robustness refinement may stop early; the placement is checked below
-        warnings.simplefilter("ignore", UserWarning)
-        gain = place_poles(Aa.T, C.T, poles).gain_matrix.T
-    placed = np.sort_complex(np.linalg.eigvals(Aa - gain @ C))
-    if not np.allclose(placed, np.sort_complex(poles.astype(complex)), atol=1e-6):
-        raise ValueError(f"observer poles could not be placed at {poles.tolist()}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
-        np.save(tmp, gain)
-        os.replace(tmp, path)
-    except OSError:
-        pass  # no cache: the next process computes it again
+    n = len(Aa)
+    chain = (n - LIN_DIM) // N_DIST + 1  # per axis: velocity, force (, its rate)
+    gain = np.zeros((n, LIN_DIM))
+    gain[:LIN_DIM] = Aa[:LIN_DIM, :LIN_DIM]  # the error of each measured state depends on nothing measured
+    picked = np.round(np.linspace(0, n - 1, N_DIST * chain)).astype(int)
+    chained, others = poles[picked], np.delete(poles, picked)
+    velocities = range(L_VEL.start, L_VEL.stop)
+    for i, pole in zip((i for i in range(LIN_DIM) if i not in velocities), others, strict=True):
+        gain[i, i] -= pole
+    for axis, v in enumerate(velocities):
+        rows = [v] + [LIN_DIM + axis + N_DIST * r for r in range(chain - 1)]  # velocity, force, rate of this axis
+        gain[rows, v] = _ackermann(Aa[np.ix_(rows, rows)], chained[axis::N_DIST])
     return gain
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "cooplift"
+def _ackermann(A: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """(k,) gain l with eig(A - l e1^T) = poles, for a chain A (k, k) observed through its first state."""
+    k = len(A)
+    observability = np.array([np.linalg.matrix_power(A, r)[0] for r in range(k)])
+    char = sum(c * np.linalg.matrix_power(A, k - r) for r, c in enumerate(np.poly(poles)))
+    return char @ np.linalg.solve(observability, np.eye(k)[-1])
 
 
 def thrust_residual_n(x_lin: np.ndarray, quat: np.ndarray, thrust_n: float, mass_kg: float,

@@ -1,7 +1,8 @@
-"""Shared fixtures: the paper scenario and a writer for scenario variants."""
+"""Shared fixtures: the paper scenario, one local run of a scenario per session, and a writer for variants."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,22 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 @pytest.fixture(scope="session")
 def paper():
     return load_scenario(PAPER)
+
+
+@pytest.fixture(scope="session")
+def local_report():
+    """local_report("paper-three.toml"): the report of one `--local` run of scenarios/NAME, flown once per session
+    (per xdist worker) and shared by every test that reads it; each caller gets its own copy."""
+    from app.local import run_local
+
+    flown: dict[str, dict] = {}
+
+    def report(name: str) -> dict:
+        if name not in flown:
+            flown[name] = run_local(load_scenario(ROOT / "scenarios" / name))
+        return copy.deepcopy(flown[name])
+
+    return report
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@ completion with the default [controller], and the scale-free weights give the sa
 
 from __future__ import annotations
 
-import json
 import math
 import re
 
@@ -15,7 +14,7 @@ from app.local import run_local
 from cooplift.scenario import ControllerConfig, load_scenario, parse_scenario
 from simhost.world import World
 from tests.conftest import ROOT
-from tests.test_mission import assert_same_report
+from tests.goldens import assert_same_flight, golden
 
 CLASSES = ROOT / "scenarios" / "classes"
 NAMES = ("crazyflie", "racer250", "f450", "heavy")
@@ -51,11 +50,11 @@ def test_every_class_completes_within_tolerance_with_equal_shares(flown):
 
 
 def test_every_class_flies_its_golden_report(flown):
-    """Deterministic: every figure as in tests/golden/classes (regenerate only on purpose, with the commit saying
-    why: `cooplift run scenarios/classes/NAME.toml --local --report tests/golden/classes/NAME.json`)."""
+    """Every figure as in tests/golden/classes, within the tolerances of tests/goldens.py (regenerate only on purpose,
+    with the commit saying why: `cooplift run scenarios/classes/NAME.toml --local --report
+    tests/golden/classes/NAME.json`)."""
     name, _, report, _ = flown
-    want = json.loads((ROOT / "tests" / "golden" / "classes" / f"{name}.json").read_text())
-    assert_same_report(json.loads(json.dumps(report)), want)
+    assert_same_flight(report, golden(f"classes/{name}"))
 
 
 def test_tracking_with_the_box_is_no_worse_than_1_2x_without(flown):

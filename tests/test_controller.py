@@ -71,6 +71,27 @@ def test_observer_poles_are_the_requested_ones():
     np.testing.assert_allclose(np.sort(eig.real), np.sort(ramp), atol=1e-6)
 
 
+def test_the_observer_gain_is_the_same_whichever_blas_kernel_computes_it():
+    """The gain is built in closed form: OpenBLAS's generic kernels (as on another CPU) give it to the last bits.
+    scipy's place_poles, used before, moved by up to 74 % here, so every golden was bound to one machine."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; from agents.model import hover_model; from agents.observer import observer_gain;"
+            "from cooplift.scenario import ControllerConfig, Vehicle;"
+            "gain = observer_gain(hover_model(Vehicle(), 9.81, 0.1), ControllerConfig().poles(0.1));"
+            "sys.stdout.write(gain.tobytes().hex())")
+    gains = []
+    for kernel in (None, "Prescott", "Sandybridge"):
+        env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"} | (
+            {"OPENBLAS_CORETYPE": kernel} if kernel else {})
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+        gains.append(np.frombuffer(bytes.fromhex(out)))
+    for g in gains[1:]:
+        np.testing.assert_allclose(g, gains[0], rtol=0, atol=1e-12 * np.abs(gains[0]).max())
+
+
 def test_the_ramp_model_follows_a_ramping_load_that_the_constant_model_lags():
     """A sideways pull growing at 2 % of the weight per second (a rope taking up its load): after the transient
     the ramp model's estimate has no lag (but the half tick over which the force grows); the constant model's trails

@@ -4,7 +4,6 @@ read. Nothing may raise, nothing unfit may pass, no process may die, and the mis
 
 from __future__ import annotations
 
-import json
 import random
 
 import pytest
@@ -100,7 +99,8 @@ def test_the_argument_parser_takes_any_argv_or_refuses_it_with_exit_2(argv):
 
 
 @pytest.mark.timeout(240)
-def test_10000_fuzzed_messages_on_every_key_leave_the_mission_flying_its_own_numbers(launched):  # noqa: F811
+def test_10000_fuzzed_messages_on_every_key_leave_the_mission_flying_its_own_numbers(launched,  # noqa: F811
+                                                                                     local_report):
     run = launched(ROOT / "scenarios" / "paper-three.toml")
     run.wait_for(lambda p: p.phase == "cruise")
     fuzz_mission(run.session, run.keys, ("d1", "d2", "d3"), random.Random(11))
@@ -108,10 +108,10 @@ def test_10000_fuzzed_messages_on_every_key_leave_the_mission_flying_its_own_num
     assert code == 0, report["failure"]
     assert report["rejected_messages"] > 1000, report["rejected_messages"]
     assert not [e for e in report["events"] if e["kind"] == "leave"], "a process died"
-    # Nearly its golden numbers: a bit-flipped message can come out well formed, for a tick still to come (a
+    # Nearly its own numbers: a bit-flipped message can come out well formed, for a tick still to come (a
     # reference, say), and then it is obeyed. On an open network nothing tells it from the real one; --secure's
     # access rules are what keep strangers off these keys.
-    want = json.loads((ROOT / "tests" / "golden" / "paper-three.json").read_text())
+    want = local_report("paper-three.toml")
     assert report["waypoints_reached"] == want["waypoints_reached"]
     got_err, want_err = report["box"]["waypoint_errors_m"], want["box"]["waypoint_errors_m"]
     assert max(abs(g - w) for g, w in zip(got_err, want_err, strict=True)) < 0.005, (got_err, want_err)

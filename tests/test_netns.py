@@ -20,7 +20,7 @@ import pytest
 
 from cooplift.security import make_certs
 from tests.conftest import ROOT
-from tests.test_mission import assert_same_report
+from tests.goldens import assert_same_flight
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -83,7 +83,8 @@ class Hosts:
 
 
 @pytest.mark.skipif(_can_make_namespaces() is not None, reason=str(_can_make_namespaces()))
-def test_the_mission_flies_across_network_namespaces_through_a_secured_router_with_its_hot_join(tmp_path):
+def test_the_mission_flies_across_network_namespaces_through_a_secured_router_with_its_hot_join(tmp_path,
+                                                                                                  local_report):
     hosts = Hosts(["planner", "agents"])
     port, run = 7447, f"ns{os.getpid()}"
     sim_for = {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in ("planner", "agents")}
@@ -125,7 +126,7 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
         hosts.close()
     doc = json.loads(report.read_text())
     assert doc["ok"] and joined and any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
-    want = json.loads((ROOT / "tests" / "golden" / "paper.json").read_text())
-    for field in ("waypoints_reached", "box", "events", "final_state"):  # lockstep: the very numbers of one machine
-        assert_same_report({"x": doc[field]}, {"x": want[field]}, path=field)
+    want = local_report("paper.toml")  # lockstep, on this machine: the very numbers of a local run
+    fields = ("waypoints_reached", "box", "events", "final_state")
+    assert_same_flight({f: doc[f] for f in fields}, {f: want[f] for f in fields}, exact=True)
     assert not [n for n in _ip("netns", "list").stdout.split() if n.startswith(f"cl{os.getpid() % 100000}")]

@@ -16,9 +16,9 @@ from cooplift.security import make_certs
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, ZenohSetupError, open_session
 from tests.conftest import ROOT
+from tests.goldens import assert_same_flight
 from tests.helpers import free_port
 from tests.test_distributed import processes_of
-from tests.test_mission import assert_same_report
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -34,7 +34,7 @@ def test_certs_makes_a_ca_and_one_private_key_per_role(tmp_path):
     assert "ca.pem" in names and "ca.key" not in names  # the CA's key is not kept: nobody can mint more
 
 
-def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp_path):
+def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp_path, local_report):
     certs, other = tmp_path / "certs", tmp_path / "other"
     make_certs(certs, ["d1", "d2", "d3"])
     make_certs(other, ["d1"])  # a CA of someone else's
@@ -75,9 +75,9 @@ def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp
     assert proc.returncode == 0, err[-2000:]
     doc = json.loads(report.read_text())
     assert doc["ok"] and doc["rejected_messages"] == 5, doc["rejected_messages"]
-    want = json.loads((ROOT / "tests" / "golden" / "drones-only.json").read_text())
-    for field in ("waypoints_reached", "events", "final_state"):
-        assert_same_report({"x": doc[field]}, {"x": want[field]}, path=field)
+    want = local_report("drones-only.toml")  # lockstep, on this machine: the very numbers of a local run
+    fields = ("waypoints_reached", "events", "final_state")
+    assert_same_flight({f: doc[f] for f in fields}, {f: want[f] for f in fields}, exact=True)
     assert not processes_of(run)
 
 

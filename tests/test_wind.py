@@ -3,8 +3,6 @@ take it like the rope's pull, and the report says how much of their estimate was
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
@@ -13,7 +11,7 @@ from cooplift.scenario import ScenarioError, Wind, load_scenario, parse_scenario
 from simhost.host import Gusts
 from simhost.world import World
 from tests.conftest import ROOT
-from tests.test_mission import assert_same_report
+from tests.goldens import assert_same_flight, golden
 
 SCENARIOS = ROOT / "scenarios"
 
@@ -33,8 +31,7 @@ def test_the_paper_team_completes_in_2_m_s_wind_with_gusts(windy):
         # the estimate follows rope + wind, and wind is a real part of it (2 m/s on a 32 g drone: ~10 mN)
         assert d["disturbance_rmse_vs_rope_and_wind_n"] <= 0.15 * d["mean_rope_tension_n"]
         assert 0.1 <= d["wind_share_of_estimate"] <= 0.6 and d["mean_wind_force_n"] > 0.005
-    assert_same_report(json.loads(json.dumps(r)), json.loads((ROOT / "tests" / "golden" / "paper-wind.json")
-                                                             .read_text()))
+    assert_same_flight(r, golden("paper-wind"))
 
 
 def test_still_air_reports_no_wind_fields_and_flies_as_before():
