@@ -245,9 +245,11 @@ class OsqpBackend:
         self.u = np.r_[np.zeros(nx), np.full(nu, problem.max_force_n), np.full(N_SLACK, inf), np.r_[lim, lim]]
         self.solver = osqp.OSQP()
         self._setup_args = (P, np.zeros(nz), Acon, self.l, self.u)
-        # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible
+        # a fixed adaptive-rho interval: the default adapts on measured setup time, which makes runs irreproducible;
+        # rho 1 (was 0.1, interval 100): the test's climb under a sideways pull left 11 of 380 QPs unsolved at 20,000
+        # iterations, with rho 1 and interval 50 every one converges (at most 12,900)
         self._setup_kw = dict(eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True, verbose=False,
-                              warm_starting=True, adaptive_rho_interval=100, rho=0.1)
+                              warm_starting=True, adaptive_rho_interval=50, rho=1.0)
         self.solver.setup(*self._setup_args, **self._setup_kw)
         self._last_x: np.ndarray | None = None
 

@@ -185,6 +185,9 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
     vehicle = spec.vehicle(s.vehicle)
     world = World(loop_dt_s, min(s.sim.physics_dt, loop_dt_s), s.sim.gravity)
     world.add_drone(drone_id, vehicle, spec.start)
+    scratch = World(loop_dt_s, min(s.sim.physics_dt, loop_dt_s), s.sim.gravity)
+    scratch.add_drone(drone_id, vehicle, spec.start)
+    scratch.step(np.zeros((1, 4)))  # compile (or load) the physics now: the link opens on a vehicle ready to fly
     ap = Autopilot(vehicle, s.sim.gravity, s.sim.control_dt, loop_dt_s)  # a setpoint plans one control tick ahead
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     conn, reader = _open(drone_id, url, sysid, key, inbox.put)

@@ -127,6 +127,7 @@ class Chromium:
         except (ProcessLookupError, subprocess.TimeoutExpired):
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
+        self.proc.stderr.close()
         shutil.rmtree(self.profile, ignore_errors=True)
 
 

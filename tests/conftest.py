@@ -20,18 +20,33 @@ def paper():
 
 @pytest.fixture(scope="session")
 def local_report():
-    """local_report("paper-three.toml"): the report of one `--local` run of scenarios/NAME, flown once per session
-    (per xdist worker) and shared by every test that reads it; each caller gets its own copy."""
+    """local_report("paper-three.toml"): the report of one `--local` run of scenarios/NAME (or of a scenario file
+    given by its Path), flown once per session (per xdist worker) and shared by every test that reads it; each caller
+    gets its own copy."""
     from app.local import run_local
 
     flown: dict[str, dict] = {}
 
-    def report(name: str) -> dict:
-        if name not in flown:
-            flown[name] = run_local(load_scenario(ROOT / "scenarios" / name))
-        return copy.deepcopy(flown[name])
+    def report(name: str | Path) -> dict:
+        path = name if isinstance(name, Path) else ROOT / "scenarios" / name
+        if str(path) not in flown:
+            flown[str(path)] = run_local(load_scenario(path))
+        return copy.deepcopy(flown[str(path)])
 
     return report
+
+
+SHORT_PLAN = "waypoints = [[0.0, 0.0, 1.0]]"  # one waypoint: lift-off, settle and land in ~40 s of simulated time
+
+
+@pytest.fixture(scope="session")
+def short_drones(tmp_path_factory) -> Path:
+    """drones-only.toml with a single waypoint: for the process tests where the whole route adds nothing."""
+    text = (ROOT / "scenarios" / "drones-only.toml").read_text()
+    start = text.index("waypoints = [")
+    path = tmp_path_factory.mktemp("short") / "short-drones.toml"
+    path.write_text(text[:start] + SHORT_PLAN + text[text.index("\n", start):])
+    return path
 
 
 @pytest.fixture

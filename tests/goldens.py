@@ -1,8 +1,8 @@
 """Stored goldens, compared on physical figures with tolerances that hold on any machine.
 
 A golden is the report of a `--local` run saved on one machine (tests/golden). On another CPU the same code flies
-slightly different numbers: last-bit differences of the BLAS and LAPACK kernels grow over a thousand closed-loop
-ticks (seen: 4e-9 to 2.4e-4 after 100+ s). So a golden is compared with tolerances, by the unit its name gives:
+slightly different numbers (its BLAS kernels round differently), so a golden is compared with tolerances, by the
+unit its name gives:
 
     positions and lengths (`*_m`, `final_state`)   ABS_M = 1e-4 m (final_state's velocities, quaternions and rates
                                                    too: at the end every body rests on the ground)
@@ -11,10 +11,17 @@ ticks (seen: 4e-9 to 2.4e-4 after 100+ s). So a golden is compared with toleranc
                                                    is either right or a whole tick off
     counts, phases, ids, flags, texts, events      exactly
 
-How the tolerances were derived: `python -m tests.goldens spread` flies every golden scenario with each drone's
-start moved by +-1e-12 m (a perturbation far below any physical meaning, of the size the machine's rounding makes),
-and prints, per tolerance class, the largest deviation from the unperturbed run. Measured on 2026-12-18 (2-core EPYC,
-see the README): XXMEASURED
+How the tolerances were derived (2026-12-18, this 2-core EPYC, AVX2): two measurements of the spread a machine
+makes, each against the stored goldens.
+  - `python -m tests.goldens kernels`: another CPU, emulated: the golden scenarios flown with OpenBLAS forced to
+    other kernels (OPENBLAS_CORETYPE=Prescott, Sandybridge: other instructions, another summation order).
+  - `python -m tests.goldens spread`: every golden scenario flown with each drone's start moved by +-1e-12 m and
+    with gravity scaled by 1 +- 1e-12 (a perturbation in every tick).
+Largest deviation in both: positions 1.5e-8 m, relative figures 4.1e-5 (d4's disturbance RMSE in paper.toml, whose
+hook transient amplifies most), times, counts and events never. The tolerances sit 6,000x and 24x above that, and
+far below a regression that matters (a millimetre of tracking, a percent of load share or force error). Before the
+observer gain was built in closed form (agents/observer.py), the kernels alone moved the paper's figures by 2.4 %
+and its waypoints by 5.8 mm: no tolerance could have told that from a regression.
 
 Exact equality (EXACT) is kept for two runs made in the same test session on this machine: distributed against a
 local run made beside it, and a local run against itself (determinism). Regenerate a golden only when the physics,
@@ -145,8 +152,35 @@ def spread() -> dict[str, dict]:
     return rows
 
 
+def against_goldens() -> dict[str, dict]:
+    """Fly every golden scenario as this process's BLAS does: its largest deviation from the stored golden."""
+    from app.local import run_local
+    from cooplift.scenario import load_scenario
+
+    rows = {}
+    for name, file in GOLDEN_SCENARIOS.items():
+        rows[name] = _classes(json.loads(json.dumps(run_local(load_scenario(ROOT / "scenarios" / file)))),
+                              golden(name))
+        print(f"{name:20s} " + "  ".join(f"{k} {v:.2e} ({where})" for k, (v, where) in rows[name].items()),
+              flush=True)
+    return rows
+
+
+KERNELS = ("Prescott", "Sandybridge")  # OpenBLAS's generic x86-64 and AVX-without-FMA kernels
+
+
+def kernels() -> None:
+    import os
+    import subprocess
+
+    for kernel in KERNELS:
+        print(f"OPENBLAS_CORETYPE={kernel}", flush=True)
+        subprocess.run([sys.executable, "-m", "tests.goldens", "against"], cwd=ROOT, check=True,
+                       env={**os.environ, "OPENBLAS_CORETYPE": kernel})
+
+
 if __name__ == "__main__":
-    if sys.argv[1:] != ["spread"]:
-        sys.exit("usage: python -m tests.goldens spread")
-    rows = spread()
-    print("largest:", {k: max(r[k][0] for r in rows.values()) for k in ("m", "rel", "s", "exact")})
+    modes = {"spread": spread, "against": against_goldens, "kernels": kernels}
+    if sys.argv[1:2] not in ([m] for m in modes):
+        sys.exit("usage: python -m tests.goldens spread|kernels|against")
+    modes[sys.argv[1]]()

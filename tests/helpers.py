@@ -51,6 +51,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def reap(proc) -> None:
+    """A test's child process gone, with its process group, and its pipes closed (no ResourceWarning)."""
+    import os
+    import signal
+
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait()
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
+
+
 def run_story(done, logs) -> str:
     """Why a `cooplift run` subprocess failed: its summary and every process log's tail (for assertion messages:
     a failure on a CI machine must be readable from the CI log alone)."""

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from app.cli import main
+
+pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
 def test_bench_sim_writes_contract_json(tmp_path, capsys):

@@ -18,7 +18,7 @@ from tests.goldens import assert_same_flight, golden
 
 CLASSES = ROOT / "scenarios" / "classes"
 NAMES = ("crazyflie", "racer250", "f450", "heavy")
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def unloaded(path) -> str:

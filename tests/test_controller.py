@@ -71,6 +71,7 @@ def test_observer_poles_are_the_requested_ones():
     np.testing.assert_allclose(np.sort(eig.real), np.sort(ramp), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_the_observer_gain_is_the_same_whichever_blas_kernel_computes_it():
     """The gain is built in closed form: OpenBLAS's generic kernels (as on another CPU) give it to the last bits.
     scipy's place_poles, used before, moved by up to 74 % here, so every golden was bound to one machine."""
@@ -159,6 +160,7 @@ def reference_solutions(closed_loop_qps):
     return [ref.solve(w) for w in ws]
 
 
+@pytest.mark.slow
 def test_the_reference_qps_exercise_limits_slack_and_moving_references(closed_loop_qps, reference_solutions):
     _, ws = closed_loop_qps
     assert sum(s.max() > 1e-6 for _, s, _ in reference_solutions) >= 20  # softened limits in use
@@ -167,6 +169,7 @@ def test_the_reference_qps_exercise_limits_slack_and_moving_references(closed_lo
 
 @pytest.mark.parametrize("backend,tol_u,tol", [(DaqpBackend, 1e-6, 1e-6), (OsqpBackend, 1e-4, 5e-4)],
                          ids=["daqp", "osqp"])
+@pytest.mark.slow
 def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, reference_solutions):
     """Clarabel at 1e-11 gaps is the truth. DAQP: the whole plan within 1e-6 N (it is exact to ~1e-9). OSQP (eps
     1e-5, polishing): u0 within 1e-4 N. Every plan respects every constraint within the solver's tolerance: DAQP's
@@ -190,6 +193,7 @@ def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, ref
         assert sol.slack.min() >= -tol
 
 
+@pytest.mark.slow
 def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps):
     """The exact-penalty theorem, checked: where the hard-limited problem is feasible and the multipliers of each
     quantity's limits sum to less than the L1 weight, the softened problem has zero slack and the hard solution.

@@ -45,6 +45,7 @@ def misshapen(msg) -> str | None:
 @seed(20261215)
 @settings(max_examples=10_000, deadline=None, suppress_health_check=list(HealthCheck), database=None)
 @given(kind=st.sampled_from(sorted(VALID, key=lambda k: k.__name__)), salt=st.integers(0, 2**32))
+@pytest.mark.slow
 def test_every_decoder_takes_10000_random_mutated_and_hostile_payloads_without_raising(kind, salt):
     """Each payload is refused with a reason or decodes into a message of finite, bounded numbers and right shapes."""
     payload = fuzzed(random.Random(salt), VALID[kind])
@@ -91,6 +92,7 @@ TOKENS = ["run", "demo", "check", "sim", "agent", "bridge", "vehicle", "bench", 
 @seed(20261215)
 @settings(max_examples=1000, deadline=None, database=None)
 @given(argv=st.lists(st.sampled_from(TOKENS), max_size=8))
+@pytest.mark.slow
 def test_the_argument_parser_takes_any_argv_or_refuses_it_with_exit_2(argv):
     try:
         _parser().parse_args(argv)
@@ -99,6 +101,8 @@ def test_the_argument_parser_takes_any_argv_or_refuses_it_with_exit_2(argv):
 
 
 @pytest.mark.timeout(240)
+@pytest.mark.network
+@pytest.mark.slow
 def test_10000_fuzzed_messages_on_every_key_leave_the_mission_flying_its_own_numbers(launched,  # noqa: F811
                                                                                      local_report):
     run = launched(ROOT / "scenarios" / "paper-three.toml")

@@ -7,12 +7,15 @@ import math
 import re
 import time
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.local import run_local
 from cooplift.geometry import check_formations
 from cooplift.scenario import ScenarioError, parse_scenario
+
+pytestmark = pytest.mark.slow
 
 NAMED_FAILURES = ("timeout: ", "collision ", "controller of ", "the simulation diverged", "the plan ended")
 LOST = re.compile(r"^drone \S+ lost control at t = ")

@@ -12,6 +12,8 @@ import pytest
 from tests.conftest import ROOT
 from tests.helpers import free_port
 
+pytestmark = [pytest.mark.network, pytest.mark.slow]
+
 
 @pytest.mark.timeout(600)
 def test_a_plain_install_runs_the_demo_from_another_folder(tmp_path):

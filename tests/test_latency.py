@@ -19,6 +19,8 @@ from planner.node import PlannerNode
 from simhost.host import SimHost
 from tests.conftest import ROOT
 
+pytestmark = pytest.mark.slow
+
 THREE = ROOT / "scenarios" / "paper-three.toml"
 DT_S = 0.1  # paper-three's control period
 

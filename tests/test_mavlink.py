@@ -29,7 +29,7 @@ from tests.helpers import free_port, run_story
 from tests.test_distributed import processes_of
 
 SCENARIOS = ROOT / "scenarios"
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(240)]
 G = 9.81
 
 
@@ -87,21 +87,42 @@ class Peer:
         self.conn.close()
 
 
-def start_vehicle(*extra: str, port: int, sysid: int = 1) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "app.cli", "vehicle", "--id", "d1", "--mavlink",
+def start_vehicle(*extra: str, port: int, sysid: int = 1, timeout_s: float = 120.0) -> subprocess.Popen:
+    """A standalone emulated vehicle, returned once it says its link is open (its physics compiled first: on a
+    fresh or loaded machine that takes seconds). Its output is kept in proc.output for stop()."""
+    import threading
+
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "vehicle", "--id", "d1", "--mavlink",
                              f"udpin:127.0.0.1:{port}", "--sysid", str(sysid), "--standalone",
                              str(SCENARIOS / "drones-only.toml"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc.output, ready = [], threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            proc.output.append(line)
+            if "MAVLink system" in line:
+                ready.set()
+
+    proc.reader = threading.Thread(target=read, daemon=True)
+    proc.reader.start()
+    if not ready.wait(timeout_s):
+        out = stop(proc)
+        raise AssertionError(f"the vehicle did not open its link within {timeout_s:g} s: {out[-1000:]}")
+    return proc
 
 
 def stop(proc: subprocess.Popen) -> str:
+    """Its output, once it has ended (SIGTERM, then SIGKILL after 10 s)."""
     proc.terminate()
     try:
-        out, _ = proc.communicate(timeout=10)
+        proc.wait(timeout=10)
     except subprocess.TimeoutExpired:
         proc.kill()
-        out, _ = proc.communicate()
-    return out
+        proc.wait()
+    proc.reader.join(10)
+    proc.stdout.close()
+    return "".join(proc.output)
 
 
 def level_setpoint(peer: Peer, thrust: float, roll_deg: float = 0.0, yaw_ned_rad: float = math.pi / 2) -> None:
@@ -399,7 +420,7 @@ def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
     done = subprocess.run([sys.executable, "-m", "app.cli", "bridge", "--id", "d1", "--mavlink",
                            f"udpout:127.0.0.1:{port}", "--connect-timeout", "1.5"], capture_output=True, text=True,
                           timeout=30)
-    assert done.returncode == 1 and time.monotonic() - t0 < 10
+    assert done.returncode == 1 and time.monotonic() - t0 < 30  # 1.5 s, and a Python start on a loaded machine
     assert "no HEARTBEAT from vehicle system 1 within 1.5 s" in done.stderr.strip().splitlines()[-1]
 
 

@@ -20,7 +20,7 @@ from cooplift.scenario import Vehicle, load_scenario
 from tests.conftest import ROOT
 from tests.test_mavlink import free_udp_port, hover_command, pump, start_vehicle, stop
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(120)]
 G = 9.81
 
 

@@ -37,6 +37,7 @@ def _segment(report, team):
     return next(s for s in report["load_share_segments"] if s["team"] == team)
 
 
+@pytest.mark.slow
 def test_paper_lift_with_hot_join(paper_report):
     r = paper_report
     assert r["ok"] and r["failure"] is None, r["failure"]
@@ -60,6 +61,7 @@ def test_paper_lift_with_hot_join(paper_report):
     json.dumps(r, allow_nan=False)
 
 
+@pytest.mark.slow
 def test_references_move_at_bounded_speed(paper_report):
     assert paper_report["max_reference_speed_m_s"] <= 0.3 + 1e-9  # plan.speed: no step jumps for the MPC
 
@@ -69,6 +71,7 @@ def three_report(local_report):
     return local_report("paper-three.toml")
 
 
+@pytest.mark.slow
 def test_three_drones_throughout(three_report):
     r = three_report
     assert r["ok"], r["failure"]
@@ -77,6 +80,7 @@ def test_three_drones_throughout(three_report):
     assert _no_nan(r)
 
 
+@pytest.mark.slow
 def test_drones_only_flies_the_same_path(three_report, local_report):
     r = local_report("drones-only.toml")
     assert r["ok"], r["failure"]
@@ -88,6 +92,7 @@ def test_drones_only_flies_the_same_path(three_report, local_report):
     assert with_box <= 1.1 * without, (with_box, without)
 
 
+@pytest.mark.slow
 def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):
     text = (SCENARIOS / "paper-three.toml").read_text().replace("duration = 150.0", "duration = 30.0")
     path = tmp_path / "short.toml"
@@ -98,11 +103,13 @@ def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):
     assert report["waypoints_reached"] < 5
 
 
+@pytest.mark.slow
 def test_the_same_scenario_flies_the_same_numbers_twice(paper_report):
     """Determinism: a second run in this session equals the first to EXACT (timings aside)."""
     assert_same_flight(run_local(load_scenario(SCENARIOS / "paper.toml")), paper_report, exact=True)
 
 
+@pytest.mark.slow
 def test_run_writes_the_report_where_asked(tmp_path):
     report = tmp_path / "r" / "report.json"
     code = main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--out", str(tmp_path / "o"),
@@ -151,11 +158,14 @@ def test_bad_scenario_starts_nothing(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_report_is_a_plain_json_struct(paper_report):
     """The report round-trips through a strict JSON codec unchanged."""
     assert msgspec.json.decode(msgspec.json.encode(paper_report)) == json.loads(json.dumps(paper_report))
 
 
+@pytest.mark.network
+@pytest.mark.slow
 def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     """The demo as the user runs it: one process per drone over Zenoh (on a free port here)."""
     from tests.helpers import free_port
@@ -177,6 +187,7 @@ def test_demo_writes_its_run_folder(tmp_path, monkeypatch, capsys):
     assert "waypoints 5/5" in out and "report:" in out and "open it with: rerun" in out
 
 
+@pytest.mark.slow
 def test_the_readme_example_scenario_flies(tmp_path):
     import re
 
@@ -188,6 +199,7 @@ def test_the_readme_example_scenario_flies(tmp_path):
     assert report["waypoints_reached"] == 2 and ("hooked", "c") in [(e["kind"], e.get("id")) for e in report["events"]]
 
 
+@pytest.mark.slow
 def test_a_controller_of_your_own_flies_the_mission():
     """Any DroneController plugs in through controller_factory; here a wrapper that counts its steps."""
     from agents.controller import Controller
@@ -208,6 +220,7 @@ def test_a_controller_of_your_own_flies_the_mission():
     assert all(c.n == round(report["sim_time_s"] / 0.1) for c in steps.values())
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_run_and_still_reports():
     def interrupt(mission, t):
         if t >= 5.0:
@@ -231,6 +244,7 @@ def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_run_flies_the_mission_once(tmp_path, monkeypatch):
     from app import local as mission
 
@@ -241,6 +255,7 @@ def test_run_flies_the_mission_once(tmp_path, monkeypatch):
     assert calls == [1]
 
 
+@pytest.mark.slow
 def test_trace_holds_the_time_series_the_report_summarises(tmp_path):
     assert main(["run", str(SCENARIOS / "paper.toml"), "--local", "--quiet", "--trace", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
@@ -253,12 +268,14 @@ def test_trace_holds_the_time_series_the_report_summarises(tmp_path):
     assert tension.max() > 0.02 and np.all(np.isfinite(trace["d1/force_estimate_n"]))
 
 
+@pytest.mark.slow
 def test_a_lone_report_path_makes_no_run_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--report", "r/report.json"]) == 0
     assert (tmp_path / "r" / "report.json").is_file() and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_out_must_not_be_a_symlink(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "real").mkdir()
@@ -268,6 +285,7 @@ def test_out_must_not_be_a_symlink(tmp_path, capsys, monkeypatch):
 
 
 # --- the refactor's guard and the checks that used to be missing -------------------------------------------------
+@pytest.mark.slow
 def test_local_reports_equal_the_golden_ones(paper_report, three_report, local_report):
     """tests/golden holds --local reports saved on purpose (tests/goldens.py: how, and the tolerances)."""
     for name, report in (("paper", paper_report), ("paper-three", three_report),
@@ -275,6 +293,7 @@ def test_local_reports_equal_the_golden_ones(paper_report, three_report, local_r
         assert_same_flight(report, golden(name))
 
 
+@pytest.mark.slow
 def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
     """What the simhost does on a vanished liveliness token, in one process: at t = 40 s d2's rope is released,
     its failsafe holds, moves out and lands; d1 and d3 re-form, take up the load and finish the mission."""
@@ -297,6 +316,7 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
     assert r["min_separation_m"] >= 0.5
 
 
+@pytest.mark.slow
 def test_sigterm_in_a_local_run_is_reported_with_its_name():
     from app.cli import Interrupted
     from cooplift.report import report_exit_code
@@ -310,6 +330,7 @@ def test_sigterm_in_a_local_run_is_reported_with_its_name():
     assert (report["status"], report["signal"], report_exit_code(report)) == ("interrupted", "SIGTERM", 143)
 
 
+@pytest.mark.slow
 def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
     """A controller that breaks at t = 3 s: the run ends with that reason, a full report and its own exit code."""
     from agents.controller import Controller
@@ -327,6 +348,7 @@ def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
     assert report_exit_code(report) == 3 and _no_nan(report)
 
 
+@pytest.mark.slow
 def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path, monkeypatch, capsys):
     """The path passed every check before the flight, and then the disk was full: the report goes elsewhere."""
     import errno

@@ -10,7 +10,6 @@ import json
 import os
 import queue
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -21,8 +20,9 @@ import pytest
 from cooplift.security import make_certs
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight
+from tests.helpers import reap
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def _ip(*args: str) -> subprocess.CompletedProcess:
@@ -49,6 +49,7 @@ class Hosts:
         self.ns = {n: f"cl{tag}{n}" for n in ["sim", *names]}
         self.addr: dict[str, tuple[str, str]] = {}
         self.procs: list[subprocess.Popen] = []
+        self.logs: list = []  # the files the processes write their output to
         for ns in self.ns.values():
             self._check(_ip("netns", "add", ns))
             self._check(_ip("-n", ns, "link", "set", "lo", "up"))
@@ -67,7 +68,8 @@ class Hosts:
         assert done.returncode == 0, done.stderr
 
     def start(self, host: str, *args: str, log: Path) -> subprocess.Popen:
-        out = open(log, "wb")
+        out = open(log, "wb")  # noqa: SIM115 (closed in close(), once the process is gone)
+        self.logs.append(out)
         proc = subprocess.Popen(["ip", "netns", "exec", self.ns[host], sys.executable, *args], stdout=out,
                                 stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
         self.procs.append(proc)
@@ -75,9 +77,9 @@ class Hosts:
 
     def close(self) -> None:
         for p in self.procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+            reap(p)
+        for out in self.logs:
+            out.close()
         for ns in self.ns.values():
             _ip("netns", "del", ns)
 

@@ -34,14 +34,16 @@ def test_certs_makes_a_ca_and_one_private_key_per_role(tmp_path):
     assert "ca.pem" in names and "ca.key" not in names  # the CA's key is not kept: nobody can mint more
 
 
-def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp_path, local_report):
+@pytest.mark.network
+@pytest.mark.slow
+def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp_path, local_report, short_drones):
     certs, other = tmp_path / "certs", tmp_path / "other"
     make_certs(certs, ["d1", "d2", "d3"])
     make_certs(other, ["d1"])  # a CA of someone else's
     port = free_port()
     run, endpoint = f"s{os.getpid()}-{port}", f"tcp/127.0.0.1:{port}"
     report = tmp_path / "report.json"
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(ROOT / "scenarios" / "drones-only.toml"),
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(short_drones),
                              "--secure", str(certs), "--speed", "2", "--quiet", "--listen", endpoint, "--run", run,
                              "--report", str(report)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -75,7 +77,7 @@ def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp
     assert proc.returncode == 0, err[-2000:]
     doc = json.loads(report.read_text())
     assert doc["ok"] and doc["rejected_messages"] == 5, doc["rejected_messages"]
-    want = local_report("drones-only.toml")  # lockstep, on this machine: the very numbers of a local run
+    want = local_report(short_drones)  # lockstep, on this machine: the very numbers of a local run
     fields = ("waypoints_reached", "events", "final_state")
     assert_same_flight({f: doc[f] for f in fields}, {f: want[f] for f in fields}, exact=True)
     assert not processes_of(run)
@@ -111,6 +113,8 @@ def test_the_access_rules_keep_a_bridge_to_its_own_drone(tmp_path):
         assert not _may(acl, cn, "ingress", "liveliness_token", keys.alive_agent(me, "t"))
 
 
+@pytest.mark.network
+@pytest.mark.slow
 def test_the_router_drops_a_bridge_s_put_on_another_drone_s_state(tmp_path):
     """The same rule on a real router: the simhost's own session hears bridge-d1 on d1's state, never on d2's."""
     import time

@@ -37,13 +37,18 @@ def verify(rrd: Path) -> None:
 
 @pytest.fixture(scope="module")
 def paper_rrd(tmp_path_factory):
+    """The paper's first 45 s (lift-off, the first waypoint, d4's join and hook), recorded: the run ends there on
+    its duration (exit 1), and the recording must still be whole."""
     folder = tmp_path_factory.mktemp("rrd")
     rrd = folder / "paper.rrd"
-    assert main(["run", str(ROOT / "scenarios" / "paper.toml"), "--local", "--quiet", "--rrd", str(rrd),
-                 "--report", str(folder / "report.json")]) == 0
+    scenario = folder / "paper-45s.toml"
+    scenario.write_text((ROOT / "scenarios" / "paper.toml").read_text().replace("duration = 150.0", "duration = 45.0"))
+    assert main(["run", str(scenario), "--local", "--quiet", "--rrd", str(rrd),
+                 "--report", str(folder / "report.json")]) == 1
     return rrd, folder
 
 
+@pytest.mark.slow
 def test_a_local_run_records_every_entity_once_a_tick(paper_rrd):
     import json
 
@@ -61,7 +66,7 @@ def test_a_local_run_records_every_entity_once_a_tick(paper_rrd):
     assert rows["/world/drones/d4"] == ticks - round(25.0 / 0.1)  # the joiner from its join on
     for entity in ("/world/box", "/plots/box/height_m", "/world/ropes", "/world/refs", "/world/plans"):
         assert rows[entity] >= ticks - 1, entity
-    assert rows["/world/waypoints"] == 1 and rows["/events"] >= 10  # phases, waypoints, join, hook, ...
+    assert rows["/world/waypoints"] == 1 and rows["/events"] >= 6  # phases, lift-off, a waypoint, join, hook
 
 
 def test_a_bad_rrd_path_is_refused_before_the_flight(tmp_path, capsys):
@@ -113,6 +118,9 @@ def _answers(host: str, port: int) -> bool:
 BLOCKED_FETCH = re.compile(r"net::ERR_NAME_NOT_RESOLVED https?://(?!127\.0\.0\.1)|TypeError: Failed to fetch")
 
 
+@pytest.mark.browser
+@pytest.mark.network
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_path):
     """`cooplift run --viewer web` (distributed): the page and the gRPC proxy listen on 127.0.0.1 and nowhere else;
@@ -126,7 +134,7 @@ def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_pat
     import threading
 
     from tests.browser import CHROMIUM, Chromium, pixel_spread
-    from tests.helpers import free_port
+    from tests.helpers import free_port, reap
 
     if CHROMIUM is None:
         pytest.skip("Debian's chromium is not installed here (apt-get install chromium; .ci/run installs it)")
@@ -170,13 +178,13 @@ def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_pat
     finally:
         if browser is not None:
             browser.close()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        reap(proc)
     leftover = subprocess.run(["pgrep", "-f", f"--web-viewer-port {web}"], capture_output=True, text=True).stdout
     assert leftover.strip() == "", "a viewer server outlived its run"
 
 
+@pytest.mark.browser
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_viewer_spawn_starts_the_native_viewer_on_loopback_and_a_viewer_that_exits_is_reported_in_one_line(tmp_path):
     """Under a virtual X display (Xvfb), `--viewer spawn` starts rerun's native viewer listening on 127.0.0.1 at

@@ -13,6 +13,8 @@ from simhost.world import World
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight, golden
 
+pytestmark = pytest.mark.slow
+
 SCENARIOS = ROOT / "scenarios"
 
 
