@@ -15,7 +15,6 @@ from cooplift import wire
 from cooplift.security import make_certs
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, ZenohSetupError, open_session
-from tests.conftest import ROOT
 from tests.goldens import assert_same_flight
 from tests.helpers import free_port
 from tests.test_distributed import processes_of
