@@ -20,13 +20,13 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.installed-run
 	$(BIN)/cooplift demo
 
-# Both cores (pytest-xdist); tests that share a module's fixtures run on one worker (loadscope).
+# Both cores (pytest-xdist), test by test; the modules whose fixtures fly missions keep to one worker (xdist_group).
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -n 2 --dist loadscope --durations=15
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15
 
 # The edit loop: unit and property tests, no mission flown, no process started (under a minute).
 test-fast: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -n 2 -m "not slow and not network and not browser"
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not network and not browser"
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check .

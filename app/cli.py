@@ -710,7 +710,7 @@ def _bench(args: argparse.Namespace) -> int:
                         f"pip install 'cooplift[bench]' (make test installs it too)")
         from benchmarks.mpc import run
 
-        run(args.json_path, ticks=30 if args.quick else 300)
+        run(args.json_path, ticks=10 if args.quick else 300)
     elif args.name == "bridge":
         from benchmarks.bridge import run
 

@@ -7,6 +7,7 @@ same as in the local runner and a lockstep run flies the same numbers.
 
 from __future__ import annotations
 
+import copy
 import math
 import queue
 import sys
@@ -317,6 +318,14 @@ class SimProcess:
         return True
 
     # --- the run ----------------------------------------------------------------------------------------------
+    def _warm_physics(self) -> None:
+        """Compile (or load from numba's cache) the physics before the clock starts, on a copy of the world: the first
+        step would otherwise stall the first ticks of a realtime run by seconds on a fresh or loaded machine (a
+        bridge's watchdog then stops the setpoints, and the vehicle fails safe)."""
+        scratch = copy.deepcopy(self.host.world)
+        if scratch.ids:
+            scratch.step(np.zeros((len(scratch.ids), 4)))
+
     def run(self) -> dict:
         h, opts = self.host, self.opts
         with open_session(opts.zenoh, router=True) as z:
@@ -335,6 +344,7 @@ class SimProcess:
                 h.end(Outcome.failed(f"not started: {', '.join(missing)} did not come up within "
                                      f"{opts.start_timeout_s:g} s"))
                 return self._end()
+            self._warm_physics()
             t0 = self.t0 = time.perf_counter()
             try:
                 while h.outcome is None:

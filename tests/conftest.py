@@ -49,6 +49,16 @@ def short_drones(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def short_paper(tmp_path_factory) -> Path:
+    """paper.toml with its first two waypoints: lift-off, d4's join at 25 s and its hook, a waypoint, the setdown."""
+    text = (ROOT / "scenarios" / "paper.toml").read_text()
+    start = text.index("waypoints = [")
+    path = tmp_path_factory.mktemp("short") / "short-paper.toml"
+    path.write_text(text[:start] + "waypoints = [[0.0, 0.0, 1.5], [1.06, 0.44, 1.5]]" + text[text.index("\n", start):])
+    return path
+
+
 @pytest.fixture
 def write_toml(tmp_path):
     """Write TOML text to a file in tmp_path and return its path."""

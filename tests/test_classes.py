@@ -18,7 +18,8 @@ from tests.goldens import assert_same_flight, golden
 
 CLASSES = ROOT / "scenarios" / "classes"
 NAMES = ("crazyflie", "racer250", "f450", "heavy")
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+# its module fixture is flown once, on one worker
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300), pytest.mark.xdist_group("classes")]
 
 
 def unloaded(path) -> str:

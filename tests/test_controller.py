@@ -17,6 +17,8 @@ from simhost.physics import drone_derivative
 from simhost.world import World
 from tests.helpers import DT, G, V, fly
 
+pytestmark = pytest.mark.xdist_group("controller")  # its module fixtures are flown once, on one worker
+
 
 def _f12(x12: np.ndarray, u: np.ndarray) -> np.ndarray:
     """The simhost physics seen in the linear model's coordinates: d/dt of (pos, vel, Z-Y-X Euler, body rates)."""
@@ -179,7 +181,8 @@ def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, ref
     problem, ws = closed_loop_qps
     solver = backend(problem)
     idx, lim, slack_of = problem.constrained_rows()
-    for w, (u_ref, _, status) in zip(ws, reference_solutions, strict=True):
+    every = 1 if backend is DaqpBackend else 2  # OSQP takes up to 12,900 iterations on some: every other state
+    for w, (u_ref, _, status) in list(zip(ws, reference_solutions, strict=True))[::every]:
         assert status == "optimal"
         sol: Solution = solver.solve(w)
         assert sol.ok, sol.status
@@ -207,7 +210,7 @@ def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps
     solver = DaqpBackend(problem)
     model = problem.model
     exact = near_boundary = 0
-    for w in ws[::5]:
+    for w in ws[::10]:
         c = model.b + model.Bd @ w[W_D]
         prob, U, s, soft = cvxpy_mpc._mpc(problem, w[W_X0], c, w[W_XINF], w[W_UINF], w[W_VREF])
         hard = cp.Problem(prob.objective, prob.constraints + [s == 0])

@@ -152,7 +152,7 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
     before the end: its recording is valid and starts late, and the report still equals the --local run's."""
     from tests.test_viewer import rows_per_entity, verify
 
-    run = launched(SCENARIOS / "paper-three.toml", "--speed", "3")  # lockstep, but slow enough to join and leave
+    run = launched(SCENARIOS / "paper-three.toml", "--speed", "5")  # lockstep, but slow enough to join and leave
     run.wait_for(lambda p: p.t_s >= 5.0)
     rrd = tmp_path / "late.rrd"
     alive: queue.SimpleQueue = queue.SimpleQueue()

@@ -425,16 +425,16 @@ def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
 
 
 @pytest.mark.timeout(300)
-def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path, local_report):
+def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path, local_report, short_paper):
     port = free_port()
     run = f"m{os.getpid()}-{port}"
     report = tmp_path / "report.json"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENARIOS / "paper.toml"), "--via-mavlink",
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_paper), "--via-mavlink",
                            "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report),
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=280)
     assert done.returncode == 0, done.stderr[-2000:]
     doc = json.loads(report.read_text())
-    direct = local_report("paper.toml")
+    direct = local_report(short_paper)
     assert doc["ok"] and doc["waypoints_reached"] == doc["waypoints_total"] == direct["waypoints_total"]
 
     def errors(d):

@@ -382,3 +382,20 @@ def test_a_run_stopped_before_it_flies_leaves_no_empty_folder(tmp_path, monkeypa
     monkeypatch.chdir(tmp_path)
     assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet"]) == 130
     assert not any(p.is_dir() for p in (tmp_path / "runs").glob("*"))
+
+
+@pytest.mark.slow
+def test_a_run_needs_no_home_folder(tmp_path, short_drones):
+    """Nothing of ours is cached under HOME (the observer gain is built in closed form): with HOME missing, a run
+    still flies, plots and writes its outputs where asked."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "MPLCONFIGDIR")}
+    env["HOME"] = str(tmp_path / "no-such-home")
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--local", "--quiet", "--trace",
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "completed"
+    assert (tmp_path / "out" / "summary.png").is_file()
