@@ -88,9 +88,30 @@ def open_link(url: str, sysid: int, compid: int, key: bytes | None = None):
     except Exception as exc:  # pymavlink raises bare OSError/socket errors with no URL in them
         raise LinkError(f"--mavlink {url}: {getattr(exc, 'strerror', None) or exc}") from None
     conn.mav.robust_parsing = True  # garbage is skipped (and counted as bad data), never raised
+    if getattr(conn, "udp_server", False) and hasattr(conn, "clients"):
+        _one_thread_at_a_time(conn)
     if key is not None:
         conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda mav, msg_id: False)
     return conn
+
+
+def _one_thread_at_a_time(conn) -> None:
+    """pymavlink's udpin link sends every frame to each client it has heard, a set its recv() adds to. With our Reader
+    thread receiving while another thread sends, the send's loop over that set raised "Set changed size during
+    iteration" and killed the process (the emulated vehicle, when a second peer wrote to it mid-flight). One lock
+    around both; recv does not block (the socket is non-blocking), so the lock is held only briefly."""
+    lock = threading.Lock()
+    recv, write = conn.recv, conn.write
+
+    def locked_recv(n=None):
+        with lock:
+            return recv(n)
+
+    def locked_write(buf):
+        with lock:
+            return write(buf)
+
+    conn.recv, conn.write = locked_recv, locked_write
 
 
 def refused_frames(conn) -> int:

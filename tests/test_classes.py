@@ -18,8 +18,7 @@ from tests.goldens import assert_same_flight, golden
 
 CLASSES = ROOT / "scenarios" / "classes"
 NAMES = ("crazyflie", "racer250", "f450", "heavy")
-# its module fixture is flown once, on one worker
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(300), pytest.mark.xdist_group("classes")]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 
 def unloaded(path) -> str:
@@ -33,7 +32,8 @@ def mean_tracking(report: dict) -> float:
     return float(np.mean([d["tracking_rmse_m"] for d in report["drones"].values()]))
 
 
-@pytest.fixture(scope="module", params=NAMES)
+# each class's tests on one worker, which flies it once
+@pytest.fixture(scope="module", params=[pytest.param(n, marks=pytest.mark.xdist_group(f"class-{n}")) for n in NAMES])
 def flown(request):
     path = CLASSES / f"{request.param}.toml"
     scenario = load_scenario(path)

@@ -17,8 +17,6 @@ from simhost.physics import drone_derivative
 from simhost.world import World
 from tests.helpers import DT, G, V, fly
 
-pytestmark = pytest.mark.xdist_group("controller")  # its module fixtures are flown once, on one worker
-
 
 def _f12(x12: np.ndarray, u: np.ndarray) -> np.ndarray:
     """The simhost physics seen in the linear model's coordinates: d/dt of (pos, vel, Z-Y-X Euler, body rates)."""
@@ -162,6 +160,7 @@ def reference_solutions(closed_loop_qps):
     return [ref.solve(w) for w in ws]
 
 
+@pytest.mark.xdist_group("closed-loop-qps")  # one worker flies their fixture once
 @pytest.mark.slow
 def test_the_reference_qps_exercise_limits_slack_and_moving_references(closed_loop_qps, reference_solutions):
     _, ws = closed_loop_qps
@@ -171,6 +170,7 @@ def test_the_reference_qps_exercise_limits_slack_and_moving_references(closed_lo
 
 @pytest.mark.parametrize("backend,tol_u,tol", [(DaqpBackend, 1e-6, 1e-6), (OsqpBackend, 1e-4, 5e-4)],
                          ids=["daqp", "osqp"])
+@pytest.mark.xdist_group("closed-loop-qps")  # one worker flies their fixture once
 @pytest.mark.slow
 def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, reference_solutions):
     """Clarabel at 1e-11 gaps is the truth. DAQP: the whole plan within 1e-6 N (it is exact to ~1e-9). OSQP (eps
@@ -196,6 +196,7 @@ def test_backend_equals_cvxpy_clarabel(backend, tol_u, tol, closed_loop_qps, ref
         assert sol.slack.min() >= -tol
 
 
+@pytest.mark.xdist_group("closed-loop-qps")  # one worker flies their fixture once
 @pytest.mark.slow
 def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps):
     """The exact-penalty theorem, checked: where the hard-limited problem is feasible and the multipliers of each

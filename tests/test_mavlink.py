@@ -45,6 +45,7 @@ class Peer:
     def __init__(self, url: str, sysid: int, compid: int, key: bytes | None = None) -> None:
         self.conn = open_link(url, sysid, compid, key)
         self.frames: queue.SimpleQueue = queue.SimpleQueue()
+        self.seen: set[str] = set()  # the kinds of frame wait() has taken (for a failure's message)
         self.reader = Reader(self.conn, None, lambda item: self.frames.put((time.monotonic(), item[1]))).start()
 
     def wait(self, kind: str, timeout_s: float, where=lambda m: True, during=None):
@@ -57,6 +58,7 @@ class Peer:
                 _, frame = self.frames.get(timeout=0.02)
             except queue.Empty:
                 continue
+            self.seen.add(frame.kind)
             if frame.kind == kind and where(frame.msg):
                 return frame.msg
         return None
@@ -399,8 +401,10 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         intruder.close()
         good.drain()
         level_setpoint(good, 0.0)  # (a udpin vehicle answers whoever wrote last: us again)
+        good.seen.clear()
         after = good.wait("LOCAL_POSITION_NED", 20.0, during=lambda: level_setpoint(good, 0.0))
-        assert after is not None, "no telemetry: the signed vehicle sent no LOCAL_POSITION_NED within 20 s"
+        assert after is not None, ("no telemetry: the signed vehicle sent no LOCAL_POSITION_NED within 20 s (frames "
+                                   f"heard meanwhile: {sorted(good.seen) or 'none'})")
         assert after.z > -0.005, f"an unsigned setpoint moved a signed vehicle (it climbed to z = {after.z:.3f} m NED)"
         assert command(good, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, stream=lambda: level_setpoint(good, 0.0)) \
             .result == mavlink.MAV_RESULT_ACCEPTED  # disarmed on the ground
@@ -410,8 +414,11 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         hb = good.wait("HEARTBEAT", 2.0)
         assert not hb.base_mode & 128
         good.close()
+    except AssertionError as exc:  # what the vehicle said is half the story
+        raise AssertionError(f"{exc}\n--- the vehicle's log:\n{stop(proc)[-2000:]}") from None
     finally:
-        stop(proc)
+        if proc.poll() is None:
+            stop(proc)
 
 
 def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():

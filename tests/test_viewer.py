@@ -15,8 +15,6 @@ import pytest
 from app.cli import main
 from tests.conftest import ROOT
 
-pytestmark = pytest.mark.xdist_group("viewer")  # its module fixtures are flown once, on one worker
-
 RERUN = Path(sys.executable).parent / "rerun"
 CHUNK = re.compile(r"^Chunk\(\S+\) with (\d+) rows .* - (/\S+) - data columns")
 

@@ -13,7 +13,7 @@ from simhost.world import World
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight, golden
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("wind")]  # its module fixtures are flown once, on one worker
+pytestmark = pytest.mark.slow
 
 SCENARIOS = ROOT / "scenarios"
 
