@@ -20,11 +20,11 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.installed-run
 	$(BIN)/cooplift demo
 
-# Four workers on two cores, test by test (pytest-xdist): a third of the suite waits on the wall clock (realtime
-# runs, paced lockstep, process start-up), so two workers left the cores idle 35 % of the time. Tests that share a
-# fixture which flies a mission keep to one worker (xdist_group).
+# Both cores, test by test (pytest-xdist); tests that share a fixture which flies a mission keep to one worker
+# (xdist_group). Four workers were 20 % faster but loaded the machine to 10 runnable processes per core, and the
+# realtime fault and MAVLink tests then failed.
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -n 4 --dist loadgroup --durations=15
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15
 
 # The edit loop: unit and property tests, no mission flown, no process started (under a minute).
 test-fast: $(VENV)/.installed-test

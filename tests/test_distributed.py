@@ -107,17 +107,7 @@ def launched(tmp_path):
         assert processes_of(r.run) == [], "processes of the run outlived it"
 
 
-def test_paper_distributed_lockstep_equals_local(launched, local_report):
-    """The whole paper mission, hot-join included, one process per drone: every flown figure and the final state
-    equal those of a --local run made in this session, to the last bits (tests/goldens.py: EXACT)."""
-    run = launched(SCENARIOS / "paper.toml")
-    code, report = run.finish()
-    assert code == 0, report["failure"]
-    assert report["mode"] == "distributed" and report["clock"] == "lockstep"
-    assert_same_flight(report, local_report("paper.toml"), exact=True)
-    pids = {i: d["pid"] for i, d in report["drones"].items()}
-    assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
-    assert report["deadline_misses"] == 0 and report["rejected_messages"] == 0
+# distributed == local on the whole paper mission: tests/test_mission.py's demo test (the demo is that run)
 
 
 def test_hot_join_from_another_terminal_and_a_taken_id(launched):

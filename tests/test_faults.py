@@ -16,7 +16,7 @@ def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on():
     """SIGSTOP: nothing closes its link, only Zenoh's lease (1 s, keep-alive every 250 ms) can tell; the target is
     1.25 s. Its rope is released, its drone's failsafe lands it and the rest keep the box up."""
     got = trial("agent_freeze", seed=3, scenario_path=PAPER)
-    assert got["completed"], got
+    assert got["completed"], (got["failure"], got)
     # the bench's target is 1.25 s; a loaded machine wakes Zenoh's lease timer late, so the test only asks that it
     # was the lease (not before it) and soon after it
     assert got["detected_s"] is not None and 0.5 <= got["detected_s"] <= 5.0, got
@@ -44,6 +44,6 @@ def test_a_slow_agent_misses_its_deadlines_and_the_team_still_carries_the_box(se
     """Every step of one agent slower than the tick's deadline: its commands come late (misses, counted); it sends
     them ahead of their tick, and meanwhile its drone flies the plan of the last one; the box stays up."""
     got = slow(seed, PAPER)
-    assert got["completed"], got
+    assert got["completed"], (got["failure"], got)
     assert got["deadline_misses"] > 50 and got["drones_lost"] == 0, got
     assert got["min_box_height_m"] > 0.5 and got["orphans"] == 0, got

@@ -450,7 +450,8 @@ def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path, local_rep
     assert all(m <= 2 * max(d, 0.005) for m, d in zip(errors(doc), errors(direct), strict=True))
     assert any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
     assert {"vehicle-d4", "bridge-d4", "agent-d4"} <= set(doc["processes"])
-    assert doc["deadline_misses"] == 0 and doc["rejected_messages"] == 0
+    rejections = [ln for log in tmp_path.rglob("*.log") for ln in log.read_text().splitlines() if "reject" in ln]
+    assert doc["deadline_misses"] == 0 and doc["rejected_messages"] == 0, (doc["deadline_misses"], rejections[:5])
     log = next(tmp_path.rglob("bridge-d4.log")).read_text()
     assert "vehicle armed, mode offboard" in log
     first = next(tmp_path.rglob("bridge-d1.log")).read_text()  # d1 flies from t = 0
