@@ -15,7 +15,7 @@ from pathlib import Path
 from cooplift.report import Status, exit_code, report_exit_code
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3  # interrupted: 128 + N (cooplift.report)
 DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
 NOT_BUILT: tuple[str, ...] = ()
 
@@ -759,6 +759,9 @@ def main(argv: list[str] | None = None) -> int:
         die_with_parent()
     for sig in (signal.SIGTERM, signal.SIGHUP):  # end like Ctrl-C: a run still writes its report
         signal.signal(sig, _interrupt)
+    # Ctrl-C too, explicitly: a process started in the background by a script inherits SIGINT ignored, and then
+    # `kill -INT` (the launcher stopping its children, a test) did nothing and the run flew on
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, "certs": _certs,
                **ROLES}.get(args.command, _not_built)
     try:
