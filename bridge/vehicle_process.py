@@ -198,6 +198,10 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
             node.beat(time.monotonic())
             node.latest = None
             due = t0 + world.t_s + loop_dt_s
+            late = time.monotonic() - due
+            if late > loop_dt_s:  # starved by a loaded machine: go on from now, as a real-time loop does; replayed
+                t0, due = t0 + late, due + late  # in a burst, the missed loops aged the last setpoint by simulated
+                # seconds that took wall milliseconds, and tripped the loss-of-offboard failsafe with setpoints coming
             while True:  # what has come, always (a loop running late must not starve the link), then wait
                 try:
                     kind, item = inbox.get(timeout=max(due - time.monotonic(), 0.0))
