@@ -260,8 +260,10 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 raise interrupted
             return None, _died("the simhost", sim)
         report = lost_sim_report(launch, sim, *last)
-        if interrupted is not None:
-            report.update(status=Status.INTERRUPTED.value, signal=signal_name)
+        if interrupted is not None:  # we stopped it, and the simhost wrote nothing: say both
+            stopped = Outcome.interrupted(signal_name, last[0].t_s)
+            report.update(status=stopped.status.value, signal=stopped.signal,
+                          failure=f"{stopped.failure}; {report['failure']}")
         return report, None
     import json
 

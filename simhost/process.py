@@ -344,9 +344,10 @@ class SimProcess:
                 h.end(Outcome.failed(f"not started: {', '.join(missing)} did not come up within "
                                      f"{opts.start_timeout_s:g} s"))
                 return self._end()
-            self._warm_physics()
             t0 = self.t0 = time.perf_counter()
             try:
+                self._warm_physics()  # inside: a failure here ends the run with its report, as in a tick
+                t0 = self.t0 = time.perf_counter()
                 while h.outcome is None:
                     self._tick()
             except KeyboardInterrupt as exc:

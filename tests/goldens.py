@@ -6,7 +6,8 @@ unit its name gives:
 
     positions and lengths (`*_m`, `final_state`)   ABS_M = 1e-4 m (final_state's velocities, quaternions and rates
                                                    too: at the end every body rests on the ground)
-    every other number (shares, RMS, N, deg)       REL = 1e-3 relative, with an absolute floor of ABS_FLOOR
+    every other number (shares, RMS, N, deg,       REL = 1e-3 relative, with an absolute floor of ABS_FLOOR
+    speeds `*_m_s`, rates `*_rad_s`)
     times (`*_s`, an event's `t`)                  TICK_S = 1e-6 s: they fall on the 0.1 s tick grid, so a time
                                                    is either right or a whole tick off
     counts, phases, ids, flags, texts, events      exactly
@@ -54,11 +55,13 @@ def _tolerance(path: str, exact: bool) -> tuple[float, float]:
     if exact:
         return 0.0, EXACT
     leaf = path.rsplit(".", 1)[-1].split("[", 1)[0]
-    if leaf.endswith("_m_s"):  # a speed
+    if ".final_state" in path:  # (its keys are body ids)
+        return ABS_M, 0.0
+    if ".shares." in path or leaf.endswith(("_m_s", "_rad_s", "_deg_s")):  # shares (keyed by id), speeds, rates
         return ABS_FLOOR, REL
     if leaf.endswith("_s") or leaf == "t":
         return TICK_S, 0.0
-    if leaf.endswith("_m") or ".final_state" in path or path.startswith(".final_state"):
+    if leaf.endswith("_m"):
         return ABS_M, 0.0
     return ABS_FLOOR, REL
 
@@ -91,7 +94,7 @@ def differences(got, want, exact: bool = False, path: str = "") -> list[str]:
 
 def assert_same_flight(got: dict, want: dict, exact: bool = False) -> None:
     """Every flown figure as in `want`: within physical tolerances, or to EXACT for two runs of this session."""
-    got = json.loads(json.dumps(got))  # tuples -> lists, as stored
+    got, want = json.loads(json.dumps(got)), json.loads(json.dumps(want))  # tuples -> lists, as stored
     diffs = differences(got, want, exact)
     assert not diffs, f"{len(diffs)} figures differ:\n" + "\n".join(diffs[:20])
 
@@ -130,6 +133,7 @@ def _classes(got, want, path: str = "", out: dict | None = None) -> dict:
 
 
 GOLDEN_SCENARIOS = {"paper": "paper.toml", "paper-three": "paper-three.toml", "paper-wind": "paper-wind.toml",
+                    "drones-only": "drones-only.toml",
                     **{f"classes/{c}": f"classes/{c}.toml" for c in ("crazyflie", "racer250", "f450", "heavy")}}
 NUDGES = (("start", 1e-12), ("start", -1e-12), ("gravity", 1e-12), ("gravity", -1e-12))
 

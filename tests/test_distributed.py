@@ -220,7 +220,7 @@ def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched):
     assert any(s["team"] == ["d1", "d3"] for s in report["load_share_segments"])
 
 
-def test_realtime_clock_counts_deadline_misses_and_takes_goals(launched, tmp_path):
+def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tmp_path):
     """20 s of simulated time on the wall clock; meanwhile a bad goal is refused and a good one accepted."""
     text = (SCENARIOS / "drones-only.toml").read_text().replace("duration = 150.0", "duration = 20.0")
     assert "duration = 20.0" in text
@@ -237,11 +237,9 @@ def test_realtime_clock_counts_deadline_misses_and_takes_goals(launched, tmp_pat
     assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(20.0)
     assert report["wall_time_s"] >= 19.5, report["wall_time_s"]
     assert report["waypoints_total"] == 2  # the goal replaced the scenario's five waypoints
-    ticks = round(report["sim_time_s"] / 0.1)
-    print(f"deadline misses in realtime: {report['deadline_misses']} of {3 * ticks} commands")
-    # 0 measured here unloaded; beside a CPU hog some commands come late, which the report counts (no bound on
-    # them here: how many is the machine's speed; bench faults' slow_agent judges the counting)
-    assert 0 <= report["deadline_misses"] <= 3 * ticks
+    # deadline misses: 0 here unloaded, some beside a CPU hog; how many is the machine's speed, so this test does
+    # not judge them (tests/test_faults.py's slow agent does: its misses must be counted)
+    print(f"deadline misses in realtime: {report['deadline_misses']} of {3 * round(report['sim_time_s'] / 0.1)}")
 
 
 # The signal tests pace the lockstep clock (--speed 2): the signal must reach a run still flying, however late a
@@ -276,12 +274,10 @@ def _zombie(pid: int) -> bool:
         return True
 
 
-def test_a_scheduled_joiner_with_a_negative_start_joins_a_distributed_run(launched, tmp_path):
+def test_a_scheduled_joiner_with_a_negative_start_joins_a_distributed_run(launched, tmp_path, short_drones):
     """The launcher hands the joiner `--start -1.5,-1.0,0.0`: argparse (< 3.13) took "-1.5,..." for an option and the
     agent died with "expected one argument", so the joiner never came (the run failed after 60 s)."""
-    text = (SCENARIOS / "drones-only.toml").read_text().replace(
-        "waypoints = [[0.0, 0.0, 1.5], [1.06, 0.44, 1.5], [1.5, 1.5, 1.5], [1.94, 0.44, 1.5], [0.0, 3.0, 1.5]]",
-        "waypoints = [[0.0, 0.0, 1.0]]")
+    text = short_drones.read_text()
     text += '\n[[events]]\nat = 3.0\njoin = { id = "d4", start = [-1.5, -1.0, 0.0] }\n'
     path = tmp_path / "negative-joiner.toml"
     path.write_text(text)

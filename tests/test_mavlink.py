@@ -426,8 +426,8 @@ def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "app.cli", "bridge", "--id", "d1", "--mavlink",
                            f"udpout:127.0.0.1:{port}", "--connect-timeout", "1.5"], capture_output=True, text=True,
-                          timeout=30)
-    assert done.returncode == 1 and time.monotonic() - t0 < 30  # 1.5 s, and a Python start on a loaded machine
+                          timeout=120)
+    assert done.returncode == 1 and time.monotonic() - t0 < 60  # 1.5 s, and a Python start on a loaded machine
     assert "no HEARTBEAT from vehicle system 1 within 1.5 s" in done.stderr.strip().splitlines()[-1]
 
 

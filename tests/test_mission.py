@@ -406,3 +406,4 @@ def test_a_run_needs_no_home_folder(tmp_path, short_drones):
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "completed"
     assert (tmp_path / "out" / "summary.png").is_file()
+    assert not list((tmp_path / "no-such-home").rglob("*cooplift*")), "something of ours was cached under HOME"
