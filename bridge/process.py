@@ -162,14 +162,14 @@ class Bridge:
                 self._send_setpoint(self.setpoint, self.stamp_ms, wall_s)
         elif self.setpoint is not None:  # the commands stopped: stop, never replay an old setpoint
             self._stale(wall_s)
-        elif not self.flying:  # preflight: a neutral setpoint (level, no thrust, its heading) proves the link's life
+        elif wall_s - self.sent_at >= 1.0 / STREAM_HZ:
+            # no command yet (preflight, and armed in offboard until the first one): a neutral setpoint (level, no
+            # thrust, its heading) proves the link's life; silent there, the vehicle's 1 s loss timer ran out on a
+            # loaded machine while the mission was starting, and it failed safe before its first command
             yaw = float(quat_to_euler(self.tel.att[1])[2]) if self.tel.att is not None else 0.0
-            if wall_s - self.sent_at >= 1.0 / STREAM_HZ:
-                self._send_setpoint(frames.AttitudeSetpoint(
-                    tuple(frames.quat_enu_flu_to_ned_frd(euler_to_quat(np.array([0.0, 0.0, yaw]))).tolist()),
-                    0.0, (0.0, 0.0, 0.0), 7), NO_TICK_MS, wall_s)
-        else:
-            self.stream_since = None
+            self._send_setpoint(frames.AttitudeSetpoint(
+                tuple(frames.quat_enu_flu_to_ned_frd(euler_to_quat(np.array([0.0, 0.0, yaw]))).tolist()),
+                0.0, (0.0, 0.0, 0.0), 7), NO_TICK_MS, wall_s)
         self._modes(wall_s)
 
     @property

@@ -328,6 +328,11 @@ class SimProcess:
 
     def run(self) -> dict:
         h, opts = self.host, self.opts
+        try:  # before anyone connects: nobody waits on it (the world already holds the initial drones)
+            self._warm_physics()
+        except Exception as exc:  # a bug: the run ends at its start, with its report
+            _log(f"internal error: {type(exc).__name__}: {exc}")
+            h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             from cooplift.zconfig import config_dict
@@ -346,8 +351,6 @@ class SimProcess:
                 return self._end()
             t0 = self.t0 = time.perf_counter()
             try:
-                self._warm_physics()  # inside: a failure here ends the run with its report, as in a tick
-                t0 = self.t0 = time.perf_counter()
                 while h.outcome is None:
                     self._tick()
             except KeyboardInterrupt as exc:
