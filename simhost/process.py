@@ -328,11 +328,6 @@ class SimProcess:
 
     def run(self) -> dict:
         h, opts = self.host, self.opts
-        try:  # before anyone connects: nobody waits on it (the world already holds the initial drones)
-            self._warm_physics()
-        except Exception as exc:  # a bug: the run ends at its start, with its report
-            _log(f"internal error: {type(exc).__name__}: {exc}")
-            h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
             from cooplift.zconfig import config_dict
@@ -340,6 +335,14 @@ class SimProcess:
             where = ", ".join(config_dict(opts.zenoh, router=True)["listen"]["endpoints"])
             _log(f"run {self.keys.run!r} listening on {where}"
                  + (f" (mutual TLS and access rules, {opts.zenoh.secure})" if opts.zenoh.secure else ""))
+            # the router is up and the team is starting: compile meanwhile (before the session opened, a fresh
+            # install's compile outlasted the launcher's connect timeout; after the team was up, it stalled the
+            # first realtime ticks); join requests wait in the inbox
+            try:
+                self._warm_physics()
+            except Exception as exc:  # a bug: the run ends at its start, with its report
+                _log(f"internal error: {type(exc).__name__}: {exc}")
+                h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
             initial = set(h.initial)
             vehicles = initial if opts.via_mavlink else set(opts.external)
             if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,
