@@ -6,6 +6,7 @@ force its observer estimates.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -18,7 +19,7 @@ from agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pa
 from agents.observer import DisturbanceObserver, thrust_residual_n
 from agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig, Vehicle
-from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear
+from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear, wrap_rad
 
 
 class ControllerInputError(ValueError):
@@ -63,7 +64,7 @@ def _vector(name: str, value, size: int) -> np.ndarray:
         raise ControllerInputError(f"{name}: must be {size} numbers") from None
     if arr.shape != (size,):
         raise ControllerInputError(f"{name}: must have shape ({size},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ControllerInputError(f"{name}: must be finite, got {arr.tolist()}")
     return arr
 
@@ -81,7 +82,7 @@ def _inputs(name: str, value) -> np.ndarray:
         arr = np.asarray(value, dtype=float).reshape(-1, 4)
     except (TypeError, ValueError) as exc:
         raise ControllerInputError(f"{name}: expected (n, 4) rotor forces [N]") from exc
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ControllerInputError(f"{name}: must be finite")
     return arr
 
@@ -134,11 +135,11 @@ class Controller:
         if t_s < self._t_s:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
         quat = x13[QUAT]
-        if abs(np.linalg.norm(quat) - 1.0) > 1e-6:
+        if abs(math.hypot(*quat.tolist()) - 1.0) > 1e-6:
             raise ControllerInputError("state: quaternion must have unit norm")
 
         x = to_linear(x13)
-        x[YAW] = ref_yaw + np.angle(np.exp(1j * (x[YAW] - ref_yaw)))  # yaw measured next to its reference
+        x[YAW] = ref_yaw + wrap_rad(float(x[YAW] - ref_yaw))  # yaw measured next to its reference
         m, g = self.vehicle.mass, self.gravity
         if self._last is None:
             self.observer.reset(x)
@@ -182,13 +183,13 @@ class Controller:
         if self._ref_vel is None or t_s <= self._ref_vel[0]:
             return np.zeros(3)
         acc = (ref_vel - self._ref_vel[1]) / (t_s - self._ref_vel[0])
-        return acc if np.linalg.norm(acc) <= MAX_REF_ACC_M_S2 else np.zeros(3)
+        return acc if math.hypot(*acc.tolist()) <= MAX_REF_ACC_M_S2 else np.zeros(3)
 
     def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""
         fmax = self.vehicle.max_rotor_force
         if sol.ok:
-            plan = np.clip(sol.u_n, 0.0, fmax)
+            plan = np.minimum(np.maximum(sol.u_n, 0.0), fmax)
             self._plan, self._plan_age = plan, 0
             return plan[0].copy(), plan, False
         self.fallbacks += 1

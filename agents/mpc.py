@@ -184,7 +184,7 @@ class DaqpBackend:
 
     def solve(self, w: np.ndarray) -> Solution:
         f = self.F @ w
-        upper = np.r_[self.upper_bounds, self.lim + self.offset @ w]
+        upper = np.concatenate((self.upper_bounds, self.lim + self.offset @ w))
         t0 = time.perf_counter()
         if not self._set_up:
             self.model.setup(self.H, f, self.A, upper, self.lower)
@@ -194,7 +194,7 @@ class DaqpBackend:
         z, _, flag, info = self.model.solve()
         dt_ms = (time.perf_counter() - t0) * 1e3
         z = np.asarray(z)
-        ok = flag >= 1 and bool(np.all(np.isfinite(z)))
+        ok = flag >= 1 and bool(np.isfinite(z).all())
         states = (self.Gamma @ z[:self.nu] + self.M @ w).reshape(-1, LIN_DIM)
         return Solution(z[:self.nu].reshape(-1, N_INPUTS), states, z[self.nu:], ok, f"daqp:{flag}",
                         int(info.get("iterations", -1)) if isinstance(info, dict) else -1, dt_ms)

@@ -10,6 +10,7 @@ control). On an on-time link (always so in lockstep) the lead is 0 and nothing c
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 
@@ -25,6 +26,12 @@ LAG_WINDOW_S = 30.0  # the lead covers every lag seen over this long, not most o
 # controller predicts over it)
 LOCKSTEP_LAG_WINDOW_S = 5.0  # in lockstep (a slow agent): see _lead
 KEEP_SENT = 16  # commands remembered (more than the largest lead plus a few skipped states)
+
+
+def _p90_higher(values) -> int:
+    """np.percentile(values, 90, method="higher") of a few hundred ticks, without numpy's per-call overhead."""
+    ordered = sorted(values)
+    return int(ordered[math.ceil(0.9 * (len(ordered) - 1))])
 
 
 class AgentNode:
@@ -89,7 +96,7 @@ class AgentNode:
         # at least this (a stall, before it ends; no heard_cmd: nothing to tell, as from a MAVLink bridge)
         if not self.realtime:  # the smallest lead that works: a longer one lets the clock stop waiting, run ahead
             self.lags.extend(samples)  # of the agent and lengthen its lag (so the 90th percentile of 5 s)
-            return min(int(np.percentile(self.lags, 90, method="higher")) if self.lags else 0, MAX_LEAD_TICKS)
+            return min(_p90_higher(self.lags) if self.lags else 0, MAX_LEAD_TICKS)
         if not self.late and max([*samples, waiting]) > 0:
             self.late = True
             self.lags.append(MAX_LEAD_TICKS)

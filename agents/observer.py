@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents.model import LinearModel
-from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL
+from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL, wrap_rad
 from cooplift.state import quat_to_rotation as _rot
 
 AUG_DIM = LIN_DIM + N_DIST  # the constant-force model; the ramp model adds the force's rate (3 more states)
@@ -101,14 +101,14 @@ class DisturbanceObserver:
         if self.z is None:
             self.reset(x_lin)
         innovation = self.z[:LIN_DIM] - x_lin
-        innovation[L_ANG.stop - 1] = np.angle(np.exp(1j * innovation[L_ANG.stop - 1]))  # yaw error wrapped
+        innovation[L_ANG.stop - 1] = wrap_rad(float(innovation[L_ANG.stop - 1]))  # yaw error wrapped
         self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n - self.L @ innovation
 
     def predict(self, x_lin: np.ndarray, inputs_n, residuals_n) -> tuple[np.ndarray, np.ndarray]:
         """The state (12,) and force (3,) after flying inputs_n (d, 4) [N] with these residual forces (d, 3) from
         the measured x_lin, the force (and, ramp, its rate) carried along as the model has them: what a command
         that takes effect d ticks from now must plan from. The estimate itself is unchanged."""
-        z = np.r_[x_lin, self.z[LIN_DIM:]]
+        z = np.concatenate((x_lin, self.z[LIN_DIM:]))
         for u_n, residual_n in zip(inputs_n, residuals_n, strict=True):
             z = self.Aa @ z + self.Ba @ u_n + self.ba + self.Bda @ residual_n
         return z[:LIN_DIM], z[LIN_DIM:AUG_DIM].copy()

@@ -37,5 +37,5 @@ class SteadyStateTarget:
 
     def solve(self, p_ref_m: np.ndarray, yaw_ref_rad: float, force_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x_inf (12,), u_inf (4,)) holding the drone at p_ref [m; ENU] under the force estimate [N; ENU]."""
-        z = self.map @ np.r_[p_ref_m, yaw_ref_rad, force_n, 1.0]
+        z = self.map @ np.concatenate((p_ref_m, (yaw_ref_rad,), force_n, (1.0,)))
         return z[:LIN_DIM], z[LIN_DIM:]

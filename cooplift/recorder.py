@@ -15,7 +15,7 @@ import numpy as np
 
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
-from cooplift.state import POS, QUAT, quat_to_euler
+from cooplift.state import POS, QUAT
 from cooplift.wire import Command, Event, EventKind, Phase, Plan, Snapshot
 
 AIRBORNE_Z_M = 0.02
@@ -43,9 +43,12 @@ class DroneLog:
     n_share: int = 0
 
 
-def tilt_deg(quat) -> float:
-    """Largest of |roll|, |pitch| [deg] of a (w, x, y, z) attitude."""
-    return float(np.rad2deg(np.abs(quat_to_euler(np.asarray(quat))[:2]).max()))
+def tilts_deg(quats: np.ndarray) -> np.ndarray:
+    """(n,) largest of |roll|, |pitch| [deg] of each (w, x, y, z) attitude in quats (n, 4)."""
+    w, x, y, z = np.asarray(quats, dtype=float).T
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    return np.rad2deg(np.maximum(np.abs(roll), np.abs(pitch)))
 
 
 def _percentiles(values: list[float]) -> dict:
@@ -129,13 +132,14 @@ class Recorder:
                 self.max_ref_speed = max(self.max_ref_speed, float(np.linalg.norm(r - self._last_refs[i])) / dt)
             self._last_refs[i] = r
         payload = self.scenario.payload is not None
+        tilts = tilts_deg(states[:, QUAT]).tolist()
         for k, i in enumerate(after.ids):
             log = self.drones[i]
             if not airborne[k] or i not in refs:
                 continue
             log.sq_track += float(np.sum((pos_at_ref[i] - refs[i]) ** 2))
             log.n_track += 1
-            log.max_tilt_deg = max(log.max_tilt_deg, tilt_deg(states[k, QUAT]))
+            log.max_tilt_deg = max(log.max_tilt_deg, tilts[k])
             if payload:  # judged from ESTIMATE_GRACE_S after hooking (CONTRACT.md)
                 start = None if log.hooked_at_s is None else log.hooked_at_s + ESTIMATE_GRACE_S
             else:  # no rope: the estimate should read zero from ESTIMATE_GRACE_S after the drone starts

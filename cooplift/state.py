@@ -12,6 +12,8 @@ Linear hover model (paper eq. 6, 12 floats): pos [0:3], vel [3:6], (roll, pitch,
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Drone truth state: integer offsets (usable inside numba kernels) and the slices built from them.
@@ -36,12 +38,22 @@ def drone_at_rest(pos_m) -> np.ndarray:
     return x
 
 
+def _floats(q) -> list[float]:
+    """A short vector's entries as Python floats (scalar math on them is ~10x cheaper than on numpy scalars)."""
+    return q.tolist() if isinstance(q, np.ndarray) else [float(c) for c in q]
+
+
+def wrap_rad(angle_rad: float) -> float:
+    """The same angle in [-pi, pi]."""
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
+
+
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """(w, x, y, z) unit quaternion -> (roll, pitch, yaw) [rad], Z-Y-X convention."""
-    w, x, y, z = q
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    w, x, y, z = _floats(q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
 
 
@@ -60,7 +72,7 @@ def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
 
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     """(3, 3) rotation body FLU -> world ENU of a (w, x, y, z) unit quaternion."""
-    w, x, y, z = q
+    w, x, y, z = _floats(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],

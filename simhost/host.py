@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from cooplift.geometry import team_problem_of
-from cooplift.recorder import Recorder, Trace, tilt_deg
+from cooplift.recorder import Recorder, Trace, tilts_deg
 from cooplift.report import Outcome, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.state import POS, QUAT, RATE, VEL
@@ -321,8 +321,7 @@ class SimHost:
             return (f"the simulation diverged at t = {w.t_s:.1f} s ({who}'s state is non-finite or beyond "
                     f"{DIVERGED[0]:g} m, {DIVERGED[1]:g} m/s): the RK4 integrator at physics_dt = {w.physics_dt:g} s "
                     f"cannot follow it; a smaller physics_dt, softer ropes or a heavier box")
-        for k, i in enumerate(w.ids):
-            tilt = tilt_deg(x[k, QUAT])
+        for i, tilt in zip(w.ids, tilts_deg(x[:, QUAT]).tolist(), strict=True):
             if tilt > LOST_TILT_DEG:
                 return f"drone {i} lost control at t = {w.t_s:.1f} s (tilt {tilt:.0f} deg)"
         return self._collision()
