@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import emit
+from benchmarks.common import cut_route, emit
 from bridge.link import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Reader, open_link
 from bridge.process import Bridge
 from bridge.vehicle import Autopilot
@@ -137,8 +137,10 @@ def run(json_path: str | None = None, quick: bool = False) -> dict:
     from app.cli import DEFAULT_SCENARIO
 
     scenarios = DEFAULT_SCENARIO.parent
-    rows = [latency(200 if quick else 5000), throughput(0.5 if quick else 5.0),
-            mission(scenarios / ("drones-only.toml" if quick else "paper-three.toml"))]
+    with tempfile.TemporaryDirectory() as tmp:  # --quick: the drones alone, to their first waypoint and down
+        route = cut_route(scenarios / "drones-only.toml", [(0.0, 0.0, 1.0)], Path(tmp)) if quick else \
+            scenarios / "paper-three.toml"
+        rows = [latency(200 if quick else 5000), throughput(0.5 if quick else 5.0), mission(route)]
     return emit("bridge", rows, json_path, notes={
         "setup": "loopback UDP, MAVLink 2 unsigned, pymavlink 2.4.50; latency and throughput in one process (the "
                  "bridge's send and the vehicle's receive, parse, checks and attitude controller); mission: "

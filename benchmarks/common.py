@@ -42,3 +42,20 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return str(v)
+
+
+def cut_route(source: Path, waypoints, folder: Path, land: bool = True) -> Path:
+    """A copy of the scenario file `source` in folder with its route replaced by `waypoints` [m] and, land=False,
+    no set-down (the run ends at its last waypoint): a quick run of a shipped scenario (`--quick` benches, tests).
+    Its text is edited, not re-encoded, so that every other line stays as shipped."""
+    text = source.read_text()
+    start = text.index("waypoints = [")
+    route = ", ".join(f"[{', '.join(repr(float(c)) for c in w)}]" for w in waypoints)
+    text = text[:start] + f"waypoints = [{route}]" + text[text.index("\n", start):]
+    if not land:
+        if text.count("land = true") != 1:
+            raise ValueError(f"{source}: no single 'land = true' to turn off")
+        text = text.replace("land = true", "land = false")
+    path = folder / f"short-{source.stem}.toml"
+    path.write_text(text)
+    return path

@@ -218,8 +218,12 @@ class SimProcess:
         if drone_id in self.host.joined:  # a stranger's count is not ours to report
             self.agent_rejected[drone_id] = cmd.rejected
         now = self.host.world.tick  # the first tick that could fly it
-        if drone_id not in self.host.joined or cmd.tick > now + wire.MAX_LEAD_TICKS:
-            self.gate.reject(key, f"Command: tick {cmd.tick} or drone {drone_id!r} is not expected now")
+        if drone_id not in self.host.joined:
+            self.gate.reject(key, f"Command: drone {drone_id!r} is not in the team (tick {cmd.tick}, now {now})")
+            return
+        if cmd.tick > now + wire.MAX_LEAD_TICKS:
+            self.gate.reject(key, f"Command: tick {cmd.tick} is more than {wire.MAX_LEAD_TICKS} ticks ahead of "
+                                  f"tick {now}")
             return
         self.host.heard(drone_id, cmd.tick)
         if cmd.tick < now:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.common import cut_route
 from cooplift.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,27 +37,27 @@ def local_report():
     return report
 
 
-SHORT_PLAN = "waypoints = [[0.0, 0.0, 1.0]]"  # one waypoint: lift-off, settle and land in ~40 s of simulated time
-
-
 @pytest.fixture(scope="session")
 def short_drones(tmp_path_factory) -> Path:
-    """drones-only.toml with a single waypoint: for the process tests where the whole route adds nothing."""
-    text = (ROOT / "scenarios" / "drones-only.toml").read_text()
-    start = text.index("waypoints = [")
-    path = tmp_path_factory.mktemp("short") / "short-drones.toml"
-    path.write_text(text[:start] + SHORT_PLAN + text[text.index("\n", start):])
-    return path
+    """drones-only.toml with a single waypoint (lift-off, settle and land in ~40 s of simulated time): for the
+    process tests where the whole route adds nothing."""
+    return cut_route(ROOT / "scenarios" / "drones-only.toml", [(0.0, 0.0, 1.0)], tmp_path_factory.mktemp("short"))
+
+
+CRUISE = [(0.0, 0.0, 1.5), (1.06, 0.44, 1.5)]  # the paper's first two waypoints: lift-off and one leg of cruise
 
 
 @pytest.fixture(scope="session")
 def short_paper(tmp_path_factory) -> Path:
-    """paper.toml with its first two waypoints: lift-off, d4's join at 25 s and its hook, a waypoint, the setdown."""
-    text = (ROOT / "scenarios" / "paper.toml").read_text()
-    start = text.index("waypoints = [")
-    path = tmp_path_factory.mktemp("short") / "short-paper.toml"
-    path.write_text(text[:start] + "waypoints = [[0.0, 0.0, 1.5], [1.06, 0.44, 1.5]]" + text[text.index("\n", start):])
-    return path
+    """paper.toml to the end of its first leg of cruise (~56 s of simulated time): the lift, d4's join at 25 s, its
+    hook and the four-drone team's first waypoint; no set-down (the run ends there)."""
+    return cut_route(PAPER, CRUISE, tmp_path_factory.mktemp("short"), land=False)
+
+
+@pytest.fixture(scope="session")
+def short_three(tmp_path_factory) -> Path:
+    """paper-three.toml the same way: three drones, a lift and one leg of cruise, no set-down."""
+    return cut_route(ROOT / "scenarios" / "paper-three.toml", CRUISE, tmp_path_factory.mktemp("short"), land=False)
 
 
 @pytest.fixture

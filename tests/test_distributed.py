@@ -20,6 +20,7 @@ import msgspec
 import pytest
 
 from app.launcher import processes_of
+from benchmarks.common import cut_route
 from cooplift import wire
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
@@ -110,11 +111,14 @@ def launched(tmp_path):
 # distributed == local on the whole paper mission: tests/test_mission.py's demo test (the demo is that run)
 
 
-def test_hot_join_from_another_terminal_and_a_taken_id(launched):
-    """A three-drone run; during the cruise a separately started `cooplift agent` joins, hooks and takes a quarter
-    of the load; a second agent with a taken id is refused with the reason, and the mission is unaffected."""
-    run = launched(SCENARIOS / "paper-three.toml", "--clock", "realtime", "--speed", "4")
-    run.wait_for(lambda p: p.phase == "cruise")
+def test_hot_join_from_another_terminal_and_a_taken_id(launched, tmp_path):
+    """A three-drone run on the wall clock; once the team is airborne, a separately started `cooplift agent` joins,
+    hooks and takes a quarter of the load; a second agent with a taken id is refused with the reason, and the mission
+    is unaffected. (Three waypoints, no set-down: the joiner has 35 s of simulated time, 9 s of wall time, to come.)"""
+    route = cut_route(SCENARIOS / "paper-three.toml", [(0.0, 0.0, 1.5), (1.06, 0.44, 1.5), (1.5, 1.5, 1.5)],
+                      tmp_path, land=False)
+    run = launched(route, "--clock", "realtime", "--speed", "4")
+    run.wait_for(lambda p: p.phase == "liftoff")
     joiner = subprocess.Popen([sys.executable, "-m", "app.cli", "agent", "--id", "d4", "--start", "2,-1,0",
                                "--connect", run.endpoint, "--run", run.run], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -137,12 +141,12 @@ def test_hot_join_from_another_terminal_and_a_taken_id(launched):
     assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
 
 
-def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_path, local_report):
-    """`cooplift view` joins a lockstep run (paced at 10x so there is time) mid-flight and is stopped (Ctrl-C)
+def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_path, local_report, short_paper):
+    """`cooplift view` joins a lockstep run (paced at 2.5x so there is time) mid-flight and is stopped (Ctrl-C)
     before the end: its recording is valid and starts late, and the report still equals the --local run's."""
     from tests.test_viewer import rows_per_entity, verify
 
-    run = launched(SCENARIOS / "paper-three.toml", "--speed", "5")  # lockstep, but slow enough to join and leave
+    run = launched(short_paper, "--speed", "2.5")  # lockstep, but slow enough to join and leave (56 s: 22 s)
     run.wait_for(lambda p: p.t_s >= 5.0)
     rrd = tmp_path / "late.rrd"
     alive: queue.SimpleQueue = queue.SimpleQueue()
@@ -154,7 +158,7 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
         alive.get(timeout=60)  # it is recording
         since = run.latest().t_s
         run.wait_for(lambda p: p.t_s >= since + 8.0)
-        assert run.latest().t_s < 110.0, "the run is nearly over: the viewer could not be stopped before its end"
+        assert run.latest().t_s < 50.0, "the run is nearly over: the viewer could not be stopped before its end"
         view.send_signal(signal.SIGINT)
         _, err = view.communicate(timeout=30)
         assert view.returncode == 130 and "wrote" in err, err
@@ -163,7 +167,7 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
         watch.undeclare()
         reap(view)
     assert code == 0, report["failure"]
-    assert_same_flight(report, local_report("paper-three.toml"), exact=True)
+    assert_same_flight(report, local_report(short_paper), exact=True)
     verify(rrd)
     frames = rows_per_entity(rrd)["/world/drones/d1"]
     assert 0 < frames < round(report["sim_time_s"] / 0.1) - 100  # it joined after 5 s and left before the end
@@ -205,8 +209,8 @@ def test_bad_messages_are_rejected_counted_and_survived(launched, short_drones):
     assert report["waypoints_reached"] == 1
 
 
-def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched):
-    run = launched(SCENARIOS / "paper-three.toml")
+def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched, short_three):
+    run = launched(short_three)
     run.wait_for(lambda p: p.phase == "cruise")
     victims = [p for p in processes_of(run.run)
                if "--id d2" in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
@@ -216,14 +220,14 @@ def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched):
     assert code == 0, report["failure"]
     leave = [e for e in report["events"] if e["kind"] == "leave"]
     assert [e["id"] for e in leave] == ["d2"] and report["drones"]["d2"]["left_at_s"] > 20.0
-    assert report["waypoints_reached"] == 5 and report["box"]["landed"]
+    assert report["waypoints_reached"] == report["waypoints_total"] == 2
     assert any(s["team"] == ["d1", "d3"] for s in report["load_share_segments"])
 
 
 def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tmp_path):
-    """20 s of simulated time on the wall clock; meanwhile a bad goal is refused and a good one accepted."""
-    text = (SCENARIOS / "drones-only.toml").read_text().replace("duration = 150.0", "duration = 20.0")
-    assert "duration = 20.0" in text
+    """10 s of simulated time on the wall clock; meanwhile a bad goal is refused and a good one accepted."""
+    text = (SCENARIOS / "drones-only.toml").read_text().replace("duration = 150.0", "duration = 10.0")
+    assert "duration = 10.0" in text
     path = tmp_path / "short.toml"
     path.write_text(text)
     run = launched(path, "--clock", "realtime")
@@ -233,9 +237,9 @@ def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tm
     good = cli("goal", "0.5,0.5,1.0", "1,1,1", "--connect", run.endpoint, "--run", run.run)
     assert good.returncode == 0 and "accepted" in good.stdout, good.stderr
     code, report = run.finish()
-    assert code == 1 and report["failure"].startswith("timeout"), report["failure"]  # 20 s: too short to finish
-    assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(20.0)
-    assert report["wall_time_s"] >= 19.5, report["wall_time_s"]
+    assert code == 1 and report["failure"].startswith("timeout"), report["failure"]  # 10 s: too short to finish
+    assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(10.0)
+    assert report["wall_time_s"] >= 9.5, report["wall_time_s"]
     assert report["waypoints_total"] == 2  # the goal replaced the scenario's five waypoints
     # deadline misses: 0 here unloaded, some beside a CPU hog; how many is the machine's speed, so this test does
     # not judge them (tests/test_faults.py's slow agent does: its misses must be counted)

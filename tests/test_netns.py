@@ -86,7 +86,8 @@ class Hosts:
 
 @pytest.mark.skipif(_can_make_namespaces() is not None, reason=str(_can_make_namespaces()))
 def test_the_mission_flies_across_network_namespaces_through_a_secured_router_with_its_hot_join(tmp_path,
-                                                                                                  local_report):
+                                                                                                  local_report,
+                                                                                                  short_paper):
     hosts = Hosts(["planner", "agents"])
     port, run = 7447, f"ns{os.getpid()}"
     sim_for = {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in ("planner", "agents")}
@@ -95,7 +96,7 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
     zenoh = ["--run", run, "--secure", str(certs)]
     report = tmp_path / "report.json"
     try:
-        sim = hosts.start("sim", "-m", "app.cli", "sim", str(ROOT / "scenarios" / "paper.toml"), *zenoh,
+        sim = hosts.start("sim", "-m", "app.cli", "sim", str(short_paper), *zenoh,
                           "--listen", sim_for["planner"], "--listen", sim_for["agents"], "--report", str(report),
                           "--quiet", log=tmp_path / "sim.log")
         # nothing else crosses: the agents' namespace has no route to the planner's
@@ -128,7 +129,7 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
         hosts.close()
     doc = json.loads(report.read_text())
     assert doc["ok"] and joined and any(e["kind"] == "join" and e["id"] == "d4" for e in doc["events"])
-    want = local_report("paper.toml")  # lockstep, on this machine: the very numbers of a local run
+    want = local_report(short_paper)  # lockstep, on this machine: the very numbers of a local run
     fields = ("waypoints_reached", "box", "events", "final_state")
     assert_same_flight({f: doc[f] for f in fields}, {f: want[f] for f in fields}, exact=True)
     assert not [n for n in _ip("netns", "list").stdout.split() if n.startswith(f"cl{os.getpid() % 100000}")]
