@@ -205,8 +205,11 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     interrupted: KeyboardInterrupt | None = None  # what stopped the launcher (Ctrl-C, SIGTERM, SIGHUP)
     launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     last = None  # (the newest Progress, the wall time of the first)
+    recorded = launch.rrd_path is not None or launch.stream_url  # a recorder is up before the team and the clock
     try:
         sim = launch.start_sim()
+        if not recorded:  # the roles start beside the simhost (their clients retry until its router listens): the
+            _start_team(launch)  # imports overlap, and the first tick comes 1-2 s sooner
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,), secure=launch.secure)) as z:
             keys = Keys(launch.run)
             keep = [  # noqa: F841 (kept for the session's life)
@@ -219,13 +222,11 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
             if not _wait_for(progress, "sim", sim.proc, 60.0):
                 return None, _died("the simhost", sim)
             view = None
-            if launch.rrd_path is not None or launch.stream_url:  # from tick 0: up before the team and the clock
+            if recorded:  # from tick 0: up before the team and the clock
                 view = launch.start_view()
                 if not _wait_for(progress, "view", view.proc, 60.0):
                     return None, _died("the recorder (cooplift view)", view)
-            launch.start_planner()
-            for d in launch.scenario.drones:
-                launch.start_drone(d.id)
+                _start_team(launch)
             while sim.proc.poll() is None:
                 try:
                     kind, payload = progress.get(timeout=0.25)
@@ -273,6 +274,13 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
         outcome = Outcome.interrupted(signal_name, report["sim_time_s"])
         report.update(failure=outcome.failure, signal=outcome.signal)
     return report, None
+
+
+def _start_team(launch: Launch) -> None:
+    """The planner and the initial team (their agents and, --via-mavlink, their vehicles and bridges)."""
+    launch.start_planner()
+    for d in launch.scenario.drones:
+        launch.start_drone(d.id)
 
 
 def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float) -> dict:

@@ -94,8 +94,7 @@ class SimProcess:
         self.pub_progress = z.declare_publisher(k.progress)
         self.pub_state: dict[str, object] = {}
         self.z = z
-        return [
-            z.liveliness().declare_token(k.alive_sim),
+        keep = [
             z.declare_queryable(k.join, lambda q: put(("join", q))),
             z.declare_queryable(k.scenario, on_scenario),
             z.declare_subscriber(k.all_cmds, lambda s: put(("cmd", str(s.key_expr),
@@ -108,6 +107,9 @@ class SimProcess:
             z.liveliness().declare_subscriber(k.alive_all, lambda s: put(
                 ("alive", str(s.key_expr), s.kind == _put_kind())), history=True),
         ]
+        # the token last: it tells every role the simhost is ready, and a join asked before the join queryable
+        # existed went nowhere (its agent waited out its 30 s timeout)
+        return [*keep, z.liveliness().declare_token(k.alive_sim)]
 
     def _publish(self) -> wire.Snapshot:
         snap = self.host.snapshot()
