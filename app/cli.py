@@ -12,10 +12,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from cooplift.report import Status, exit_code, report_exit_code
+from cooplift.report import EXIT_CODES, Status, exit_code, report_exit_code
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3  # interrupted: 128 + N (cooplift.report)
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = (EXIT_CODES[s] for s in (  # interrupted: 128 + N
+    Status.COMPLETED, Status.FAILED, Status.BAD_INPUT, Status.INTERNAL))  # one table: cooplift.report
 DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
 NOT_BUILT: tuple[str, ...] = ()
 

@@ -104,13 +104,17 @@ def start_vehicle(*extra: str, port: int, sysid: int = 1, timeout_s: float = 120
         for line in proc.stdout:
             proc.output.append(line)
             if "MAVLink system" in line:
+                proc.link_open = True
                 ready.set()
+        ready.set()  # its output ended: it died before (or after) opening its link
 
-    proc.reader = threading.Thread(target=read, daemon=True)
+    proc.reader, proc.link_open = threading.Thread(target=read, daemon=True), False
     proc.reader.start()
-    if not ready.wait(timeout_s):
+    if not ready.wait(timeout_s) or not proc.link_open:
+        died = proc.poll() is not None
         out = stop(proc)
-        raise AssertionError(f"the vehicle did not open its link within {timeout_s:g} s: {out[-1000:]}")
+        why = f"it exited with code {proc.returncode}" if died else f"not within {timeout_s:g} s"
+        raise AssertionError(f"the vehicle did not open its link ({why}): {out[-1000:]}")
     return proc
 
 
