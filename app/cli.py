@@ -748,7 +748,17 @@ class Interrupted(KeyboardInterrupt):
         super().__init__(self.signal_name)
 
 
+_signalled: list[str] = []  # the signal being handled (the first): the run is ending and writing its report
+
+
 def _interrupt(signum, frame) -> None:
+    """The first SIGINT, SIGTERM or SIGHUP ends the run (like Ctrl-C); the rest are noted and ignored, so that one
+    coming while the report is written cannot lose it (a launcher killed with -9: each child got several SIGTERMs)."""
+    name = signal.Signals(signum).name
+    if _signalled:
+        print(f"cooplift: {name} ignored: already ending ({_signalled[0]})", file=sys.stderr, flush=True)
+        return
+    _signalled.append(name)
     raise Interrupted(signum)
 
 
@@ -758,11 +768,12 @@ def main(argv: list[str] | None = None) -> int:
         from app.launcher import die_with_parent
 
         die_with_parent()
-    for sig in (signal.SIGTERM, signal.SIGHUP):  # end like Ctrl-C: a run still writes its report
+    # SIGTERM and SIGHUP end a run like Ctrl-C (it still writes its report); Ctrl-C explicitly too: a process started
+    # in the background by a script inherits SIGINT ignored, and `kill -INT` (the launcher stopping its children, a
+    # test) then did nothing and the run flew on
+    _signalled.clear()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
-    # Ctrl-C too, explicitly: a process started in the background by a script inherits SIGINT ignored, and then
-    # `kill -INT` (the launcher stopping its children, a test) did nothing and the run flew on
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, "certs": _certs,
                **ROLES}.get(args.command, _not_built)
     try:

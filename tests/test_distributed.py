@@ -271,6 +271,41 @@ def test_sigterm_and_sighup_end_a_run_like_ctrl_c(launched, sig, code):
     assert report["failure"].count(" by ") == 1 and (report["status"], report["signal"]) == ("interrupted", name)
 
 
+def test_a_launcher_killed_with_sigkill_still_leaves_the_simhosts_report(launched, short_drones):
+    """kill -9 of the launcher: its children get SIGTERM from the kernel (PR_SET_PDEATHSIG), the simhost ends the run
+    and writes its report where the launcher asked, however many signals come after the first (several did, and one
+    landing while the report was written lost it)."""
+    run = launched(short_drones, "--speed", "2")
+    run.wait_for(lambda p: p.t_s > 2.0)
+    os.kill(run.proc.pid, signal.SIGKILL)
+    end = time.monotonic() + 60.0
+    while processes_of(run.run) and time.monotonic() < end:
+        time.sleep(0.1)  # a condition polled: the run's processes are gone
+    assert not processes_of(run.run), "the run's processes outlived their launcher by a minute"
+    assert run.report.is_file(), "no report after kill -9 of the launcher"
+    report = json.loads(run.report.read_text())
+    assert (report["status"], report["signal"]) == ("interrupted", "SIGTERM"), report["failure"]
+    assert report["sim_time_s"] > 2.0 and report["failure"].startswith("interrupted by SIGTERM at t = ")
+
+
+def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(launched, short_drones):
+    """The first SIGTERM ends the run; the rest, coming while the report is written, are ignored (the kernel sent a
+    launcher's children several when it was killed with -9, and one landing in the report's statistics lost it)."""
+    run = launched(short_drones, "--speed", "2")
+    run.wait_for(lambda p: p.t_s > 2.0)
+    sim = next(p for p in processes_of(run.run)
+               if " sim " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+    for _ in range(200):  # 2 ms apart, for 0.4 s: over the end of the run and the writing of its report
+        try:
+            os.kill(sim, signal.SIGTERM)
+        except ProcessLookupError:
+            break
+        time.sleep(0.002)
+    code, report = run.finish(timeout_s=60.0)
+    assert code == 143 and (report["status"], report["signal"]) == ("interrupted", "SIGTERM"), (code, report)
+    assert report["failure"].startswith("interrupted by SIGTERM at t = "), report["failure"]
+
+
 def _zombie(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
