@@ -22,7 +22,7 @@ from cooplift import wire
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.wire import Command, JoinReply, JoinRequest, Keys, Plan, Progress
-from cooplift.zconfig import ZenohOptions, open_session
+from cooplift.zconfig import ZenohOptions, _first_line, open_session
 from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
@@ -190,6 +190,8 @@ class SimProcess:
     def _reply(self, query, reply: JoinReply) -> None:
         try:
             query.reply(self.keys.join, wire.encode(reply))
+        except Exception as exc:  # zenoh.ZError: its asker gave up or the query is gone; nothing to tell
+            _log(f"{reply.id or 'a drone'}: the join reply could not be sent ({_first_line(exc)})")
         finally:
             query.drop()
 
@@ -279,32 +281,30 @@ class SimProcess:
                 _log(f"{drone_id}: {why} at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
                 h.leave(drone_id, why)
         self.leaves = []
-        waiting = []
-        for query, req, since in self.joins:
+        for item in list(self.joins):  # each leaves the list before its reply: a signal between two keeps it right
+            query, req, since = item
             if not req.token:  # without one its leaving could not be seen
                 reply = JoinReply(ok=False, reason="a join needs the agent's liveliness token", run=h.run)
             elif req.token in self.dead_tokens:
                 reply = JoinReply(ok=False, reason="the agent's liveliness token is already gone", run=h.run)
             elif self.opts.via_mavlink and req.id not in self.vehicles_ready:
                 if time.perf_counter() - since < VEHICLE_WAIT_S:
-                    waiting.append((query, req, since))  # its bridge arms its vehicle in offboard first
-                    continue
+                    continue  # its bridge arms its vehicle in offboard first
                 reply = JoinReply(ok=False, reason=f"its MAVLink vehicle was not armed in offboard within "
                                                    f"{VEHICLE_WAIT_S:g} s", run=h.run)
             elif (req.id, req.token) not in self.live_tokens:
                 if time.perf_counter() - since < TOKEN_WAIT_S:
-                    waiting.append((query, req, since))  # its token may still be on its way
-                    continue
+                    continue  # its token may still be on its way
                 reply = JoinReply(ok=False, reason="the agent's liveliness token was never seen", run=h.run)
             else:
                 reply = h.admit(req)
+            self.joins.remove(item)
             if reply.ok:
                 self.tokens[req.id] = req.token
                 _log(f"{req.id}: joined at t = {h.t_s:.1f} s (pid {req.pid})")
             else:
                 _log(f"{req.id}: join refused: {reply.reason}")
             self._reply(query, reply)
-        self.joins = waiting
         h.rejected_messages = min(self.gate.rejected + sum(self.agent_rejected.values()) + self.planner_rejected,
                                   2**31)
 
@@ -341,34 +341,42 @@ class SimProcess:
             where = ", ".join(config_dict(opts.zenoh, router=True)["listen"]["endpoints"])
             _log(f"run {self.keys.run!r} listening on {where}"
                  + (f" (mutual TLS and access rules, {opts.zenoh.secure})" if opts.zenoh.secure else ""))
-            # the router is up and the team is starting: compile meanwhile (before the session opened, a fresh
-            # install's compile outlasted the launcher's connect timeout; after the team was up, it stalled the
-            # first realtime ticks); join requests wait in the inbox
+            t0 = None  # the flight's start (the wall time of a run that never flew is 0)
             try:
-                self._warm_physics()
-            except Exception as exc:  # a bug: the run ends at its start, with its report
-                _log(f"internal error: {type(exc).__name__}: {exc}")
-                h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
-            initial = set(h.initial)
-            vehicles = initial if opts.via_mavlink else set(opts.external)
-            if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,
-                              opts.start_timeout_s):
-                missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"]) + \
-                    [f"the vehicle of {i}" for i in sorted(vehicles - self.vehicles_ready)]
-                h.end(Outcome.failed(f"not started: {', '.join(missing)} did not come up within "
-                                     f"{opts.start_timeout_s:g} s"))
-                return self._end()
-            t0 = self.t0 = time.perf_counter()
-            try:
-                while h.outcome is None:
-                    self._tick()
-            except KeyboardInterrupt as exc:
+                if self._start():
+                    t0 = self.t0 = time.perf_counter()
+                    while h.outcome is None:
+                        self._tick()
+            except KeyboardInterrupt as exc:  # in start-up too: the report says so (t = 0), the code is 128 + N
                 h.interrupt(getattr(exc, "signal_name", "SIGINT"))
             except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
                 _log(f"internal error: {type(exc).__name__}: {exc}")
                 h.internal_error(f"in the simhost: {type(exc).__name__}: {exc}")
-            self.wall_s = time.perf_counter() - t0
+            self.wall_s = 0.0 if t0 is None else time.perf_counter() - t0
             return self._end()
+
+    def _start(self) -> bool:
+        """Warm the physics and wait for the planner and the initial team; False if the run ended meanwhile."""
+        h, opts = self.host, self.opts
+        # the router is up and the team is starting: compile meanwhile (before the session opened, a fresh install's
+        # compile outlasted the launcher's connect timeout; after the team was up, it stalled the first realtime
+        # ticks); join requests wait in the inbox
+        try:
+            self._warm_physics()
+        except Exception as exc:  # a bug: the run ends at its start, with its report
+            _log(f"internal error: {type(exc).__name__}: {exc}")
+            h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
+            return False
+        initial = set(h.initial)
+        vehicles = initial if opts.via_mavlink else set(opts.external)
+        if not self._wait(lambda: self.planner_alive and initial <= h.joined and vehicles <= self.vehicles_ready,
+                          opts.start_timeout_s):
+            missing = sorted(initial - h.joined) + ([] if self.planner_alive else ["planner"]) + \
+                [f"the vehicle of {i}" for i in sorted(vehicles - self.vehicles_ready)]
+            h.end(Outcome.failed(f"not started: {', '.join(missing)} did not come up within "
+                                 f"{opts.start_timeout_s:g} s"))
+            return False
+        return True
 
     def _tick(self) -> None:
         h, opts = self.host, self.opts

@@ -271,6 +271,45 @@ def test_sigterm_and_sighup_end_a_run_like_ctrl_c(launched, sig, code):
     assert report["failure"].count(" by ") == 1 and (report["status"], report["signal"]) == ("interrupted", name)
 
 
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_signal_in_start_up_ends_the_run_with_its_code_and_a_report(launched, short_drones, sig, code):
+    """In start-up (the simhost's progress says tick 0: it waits for the team) a signal ends the run as in flight:
+    128 + N and a report at t = 0 (it was exit 1 with a 'lost simhost' report: the simhost died of the launcher's stop
+    outside its run loop)."""
+    run = launched(short_drones)
+    run.wait_for(lambda p: p.tick == 0)
+    run.proc.send_signal(sig)
+    got, report = run.finish(timeout_s=60.0)
+    name = signal.Signals(sig).name
+    assert got == code, (got, report["failure"])
+    assert (report["status"], report["signal"], report["sim_time_s"]) == ("interrupted", name, 0.0), report
+    by = "" if name == "SIGINT" else f" by {name}"
+    assert report["failure"] == f"interrupted{by} at t = 0.0 s", report["failure"]  # the simhost's own report (not
+    # the launcher's account of a simhost that died without one)
+
+
+def test_a_simhost_signalled_while_it_waits_for_its_team_writes_its_report(tmp_path):
+    """`cooplift sim` alone (no planner, no agents: it waits in start-up) and SIGTERM: exit 143 and a report."""
+    port, report = free_port(), tmp_path / "report.json"
+    run = f"w{os.getpid()}-{port}"
+    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
+                            "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with open_session(ZenohOptions(run=run, connect=(f"tcp/127.0.0.1:{port}",))) as z:
+            seen: queue.SimpleQueue = queue.SimpleQueue()
+            progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
+            seen.get(timeout=60)  # it publishes progress while it waits for its team
+            progress.undeclare()
+        sim.send_signal(signal.SIGTERM)
+        _, err = sim.communicate(timeout=60)
+    finally:
+        reap(sim)
+    assert sim.returncode == 143, err
+    doc = json.loads(report.read_text())
+    assert (doc["status"], doc["signal"], doc["wall_time_s"]) == ("interrupted", "SIGTERM", 0.0), doc
+
+
 def test_a_launcher_killed_with_sigkill_still_leaves_the_simhosts_report(launched, short_drones):
     """kill -9 of the launcher: its children get SIGTERM from the kernel (PR_SET_PDEATHSIG), the simhost ends the run
     and writes its report where the launcher asked, however many signals come after the first (several did, and one
