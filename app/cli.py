@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import math
 import os
 import re
@@ -398,16 +399,21 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
                       rrd_path: Path | None, stream: str | None, **flight) -> int:
     """The flight, then its report, summary, recording and trace."""
     from app.display import point_latest, print_summary, save_trace
+    from app.launcher import new_run_id
 
+    flight["run"] = flight.get("run") or new_run_id()  # (also names the report's one fallback place)
     try:
-        report, arrays = _flight(scenario, scenario_path, folder, path, rrd=rrd_path, stream=stream, **flight)
+        report, arrays, found = _flight(scenario, scenario_path, folder, path, rrd=rrd_path, stream=stream,
+                                        **flight)
     except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
         if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
         raise
     if report is None:
         return EXIT_FAILED
-    path = _keep_report(report, path, folder)  # first: whatever follows, the measured report is kept
+    # first: whatever follows, the measured report is kept (the simhost's, if it went to the fallback place, is
+    # completed there, not copied beside it)
+    path = _keep_report(report, path, flight["run"], replace_fallback=found is not None and found != path)
     if folder is not None and not out:
         point_latest(folder)
     print_summary(report, path)
@@ -435,7 +441,7 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     if endpoint is None:
         report, mission = fly_local(scenario, realtime=clock == "realtime", speed=speed, quiet=quiet, trace=trace,
                                     rrd=rrd, stream=stream)
-        return report, mission.host.trace.arrays() if trace else None
+        return report, mission.host.trace.arrays() if trace else None, None
     from app.launcher import Launch
 
     logs = _logs(folder, path)
@@ -443,18 +449,36 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
     launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
                     deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
                     via_mavlink=via_mavlink, external=external, secure=secure,
-                    **({"run": run} if run else {}))
+                    run=run)
     report, why = fly_distributed(launch, quiet=quiet)
     if report is None:
         print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
-        return None, None
+        return None, None, None
     arrays = None
     if trace_path is not None and trace_path.is_file():
+        import zipfile
+
         import numpy as np
 
-        with np.load(trace_path) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    return report, arrays
+        try:
+            with np.load(trace_path) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # a truncated file (a full disk)
+            print(f"cooplift: warning: the trace {trace_path} is unreadable ({type(exc).__name__}: {exc}): no "
+                  f"trace or plot", file=sys.stderr)
+    return report, arrays, launch.report_found_at
+
+
+def _save_trace(path: Path, arrays: dict) -> None:
+    """--trace of the simhost: the time series, or a warning and no partial file (a full disk)."""
+    import numpy as np
+
+    try:
+        np.savez_compressed(path, **arrays)
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        print(f"cooplift: warning: the trace could not be written to {path}: {exc.strerror or exc}",
+              file=sys.stderr)
 
 
 def _logs(folder: Path | None, report_path: Path) -> Path:
@@ -462,29 +486,20 @@ def _logs(folder: Path | None, report_path: Path) -> Path:
     return (folder / "logs") if folder is not None else report_path.with_name(report_path.stem + "-logs")
 
 
-def _keep_report(report: dict, path: Path, folder: Path | None) -> Path:
-    """Write the report where asked or, if that fails, in the run folder, the working folder or the temporary
-    one, saying where: a measured run is never lost. Returns where it went."""
-    import tempfile
-    from datetime import datetime
+def _keep_report(report: dict, path: Path, run: str, replace_fallback: bool = False) -> Path:
+    """Write the report where asked or else at the run's one fallback place (cooplift.report.fallback_path), saying
+    where: a measured run is never lost. Returns where it went; neither writable: the report goes to stdout."""
+    from cooplift.report import keep_report
 
-    from cooplift.report import write_report
-
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    tries = [path] + ([folder / "report.json"] if folder is not None else [])
-    name = f"cooplift-report-{stamp}.json"
-    tries += [Path.cwd() / name, Path(tempfile.gettempdir()) / name]
-    problem = None
-    for where in dict.fromkeys(tries):
-        try:
-            write_report(report, where)
-        except OSError as exc:
-            problem = problem or f"cannot write {where}: {exc.strerror or exc}"
-            continue
-        if where != path:
-            print(f"cooplift: warning: {problem}; the report is at {where}", file=sys.stderr)
-        return where
-    raise OSError(problem)
+    try:
+        where, problem = keep_report(report, path, run, replace_fallback)
+    except OSError as exc:
+        print(f"cooplift: error: the report could not be written ({exc}); here it is:", file=sys.stderr)
+        print(json.dumps(report, indent=1, default=str))
+        return Path("(not written)")
+    if problem:
+        print(f"cooplift: warning: {problem}; the report is at {where}", file=sys.stderr)
+    return where
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -527,11 +542,9 @@ def _sim(args: argparse.Namespace) -> int:
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
     if report_path is not None:
-        report_path = _keep_report(report, report_path, None)
+        report_path = _keep_report(report, report_path, opts.zenoh.run)
     if args.trace and proc.host.trace is not None:
-        import numpy as np
-
-        np.savez_compressed(args.trace, **proc.host.trace.arrays())
+        _save_trace(Path(args.trace), proc.host.trace.arrays())
     if not args.quiet:
         print_summary(report, report_path or Path("(not written: no --report)"))
     return report_exit_code(report)

@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from cooplift import wire
-from cooplift.report import Outcome, Status
+from cooplift.report import Outcome, Status, fallback_path
 from cooplift.scenario import Scenario
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
@@ -57,7 +57,7 @@ class Launch:
     clock: str = "lockstep"
     speed: float | None = None  # simulated seconds per wall second (realtime: default 1; lockstep: at most)
     endpoint: str = DEFAULT_ENDPOINT
-    run: str = field(default_factory=lambda: datetime.now().strftime("run-%Y%m%d-%H%M%S-") + str(os.getpid()))
+    run: str = field(default_factory=lambda: new_run_id())
     deadline_ms: float = 2000.0
     trace_path: Path | None = None
     rrd_path: Path | None = None  # a `cooplift view` process records the run here,
@@ -69,6 +69,7 @@ class Launch:
     agent_endpoints: dict[str, str] = field(default_factory=dict)  # an agent that connects elsewhere (a bad link)
     agent_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # more flags for an agent (a fault)
     children: list[Child] = field(default_factory=list)
+    report_found_at: Path | None = None  # where the simhost's report was (report_path, or its fallback place)
 
     def _spawn(self, name: str, *args: str) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -155,6 +156,11 @@ class Launch:
         return {c.name: {"pid": c.proc.pid, "peak_rss_mb": c.peak_rss_mb} for c in self.children}
 
 
+def new_run_id() -> str:
+    """A run id of this moment and this process (the key prefix cooplift/<run>/, and the report's fallback name)."""
+    return datetime.now().strftime("run-%Y%m%d-%H%M%S-") + str(os.getpid())
+
+
 def processes_of(run: str) -> list[int]:
     """Live processes started for this run (their command line names it): none may outlive it."""
     out = subprocess.run(["pgrep", "-f", "--", f"--run {run}"], capture_output=True, text=True).stdout
@@ -203,7 +209,9 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     progress: queue.SimpleQueue = queue.SimpleQueue()
     joiners = {e.join.id: e.join.start for e in launch.scenario.events}
     interrupted: KeyboardInterrupt | None = None  # what stopped the launcher (Ctrl-C, SIGTERM, SIGHUP)
-    launch.report_path.unlink(missing_ok=True)  # only this run's simhost may write what we return
+    report_paths = (launch.report_path, fallback_path(launch.run))  # where asked, or else its one fallback place
+    for path in report_paths:
+        path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     last = None  # (the newest Progress, the wall time of the first)
     recorded = launch.rrd_path is not None or launch.stream_url  # a recorder is up before the team and the clock
     try:
@@ -255,7 +263,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     finally:
         launch.stop()
     signal_name = getattr(interrupted, "signal_name", "SIGINT")
-    if not launch.report_path.is_file():
+    launch.report_found_at = next((p for p in report_paths if p.is_file()), None)
+    if launch.report_found_at is None:
         if last is None:
             if interrupted is not None:  # stopped before the flight began: nothing was measured
                 raise interrupted
@@ -268,7 +277,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
         return report, None
     import json
 
-    report = json.loads(launch.report_path.read_text())
+    report = json.loads(launch.report_found_at.read_text())
     report["processes"] = launch.processes()
     if interrupted is not None and report["status"] == Status.INTERRUPTED:  # our stop (SIGINT) ended it: say why
         outcome = Outcome.interrupted(signal_name, report["sim_time_s"])

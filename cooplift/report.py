@@ -73,8 +73,42 @@ def finite_json(value):
 
 
 def write_report(report: dict, path: Path) -> None:
-    """Write the report whole or not at all (a temporary file renamed into place)."""
+    """Write the report whole or not at all (a temporary file renamed into place; none is left behind when the
+    write fails, as on a full disk)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(finite_json(report), indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(finite_json(report), indent=2, allow_nan=False) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def fallback_path(run: str) -> Path:
+    """The one place a run's report goes when it cannot be written where asked (a full disk, a folder gone): the
+    temporary folder, named by the run, so that the launcher finds its simhost's report there."""
+    import tempfile
+
+    return Path(tempfile.gettempdir()) / f"cooplift-report-{run}.json"
+
+
+def keep_report(report: dict, path: Path, run: str, replace_fallback: bool = False) -> tuple[Path, str | None]:
+    """Write the report where asked or else at fallback_path(run): (where it is, why not where asked). A report
+    already at the fallback place is kept (the new one takes the next free name) unless replace_fallback (the
+    launcher completing its simhost's report). OSError if neither can be written."""
+    try:
+        write_report(report, path)
+        return path, None
+    except OSError as exc:
+        problem = f"cannot write {path}: {exc.strerror or exc}"
+    fallback = fallback_path(run)
+    n = 1
+    while fallback.exists() and not replace_fallback:
+        n += 1
+        fallback = fallback_path(run).with_name(f"cooplift-report-{run}-{n}.json")
+    try:
+        write_report(report, fallback)
+    except OSError as exc:
+        raise OSError(f"{problem}; nor {fallback}: {exc.strerror or exc}") from None
+    return fallback, problem

@@ -345,6 +345,44 @@ def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(laun
     assert report["failure"].startswith("interrupted by SIGTERM at t = "), report["failure"]
 
 
+@pytest.fixture
+def full_disk(tmp_path):
+    """A 64 KiB tmpfs, filled to its last 12 KiB (room for the logs, not for a report or a trace)."""
+    where = tmp_path / "full"
+    where.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(where)], capture_output=True,
+                             text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here (needs root): {mounted.stderr.strip()}")
+    try:
+        (where / "filler").write_bytes(b"\0" * (64 - 12) * 1024)
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def test_a_completed_run_on_a_full_disk_keeps_its_report_in_one_fallback_place_and_exits_0(full_disk, tmp_path,
+                                                                                           short_drones):
+    """--out on a full disk, with --trace: the simhost's report goes to the one fallback place (the temporary
+    folder, named by the run), the launcher finds it there and says so, nothing is left half-written, exit 0 (it
+    was exit 1 with the launcher's 'lost simhost' report overwriting the real one, and exit 3 on the trace)."""
+    spare = tmp_path / "spare"
+    spare.mkdir()
+    port = free_port()
+    run = f"f{os.getpid()}-{port}"
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--trace", "--quiet",
+                           "--out", str(full_disk / "run"), "--listen", f"tcp/127.0.0.1:{port}", "--run", run],
+                          capture_output=True, text=True, timeout=180, env={**os.environ, "TMPDIR": str(spare)})
+    kept = spare / f"cooplift-report-{run}.json"
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"the report is at {kept}" in done.stderr and "internal error" not in done.stderr, done.stderr
+    report = json.loads(kept.read_text())
+    assert report["ok"] and report["status"] == "completed" and report["processes"], report["failure"]
+    assert [p.name for p in spare.iterdir()] == [kept.name]  # one fallback, no second copy
+    assert not list(full_disk.rglob("*.tmp")) and not (full_disk / "run" / "report.json").exists()
+    assert not processes_of(run)
+
+
 def _zombie(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"

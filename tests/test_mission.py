@@ -370,8 +370,10 @@ def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path,
             raise OSError(errno.ENOSPC, "No space left on device")
         real(report, path)
 
+    import tempfile
+
     monkeypatch.setattr(report_module, "write_report", disk_full_there)
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # the one fallback place: the temporary folder
     assert main(["run", str(SCENARIOS / "drones-only.toml"), "--local", "--quiet", "--report", str(asked)]) == 0
     kept = list(tmp_path.glob("cooplift-report-*.json"))
     assert len(kept) == 1 and json.loads(kept[0].read_text())["ok"] and not asked.exists()
