@@ -213,6 +213,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     for path in report_paths:
         path.unlink(missing_ok=True)  # only this run's simhost may write what we return
     last = None  # (the newest Progress, the wall time of the first)
+    flying = False  # the first tick has been flown: a child that dies now is the simhost's to handle (a leave)
+    not_started = None  # why the run could not start: a child of the team died in start-up
     recorded = launch.rrd_path is not None or launch.stream_url  # a recorder is up before the team and the clock
     try:
         sim = launch.start_sim()
@@ -236,6 +238,11 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                     return None, _died("the recorder (cooplift view)", view)
                 _start_team(launch)
             while sim.proc.poll() is None:
+                dead = None if flying else next((c for c in launch.children if c.name not in ("sim", "view")
+                                                 and c.proc.poll() is not None), None)
+                if dead is not None:  # the simhost would wait its whole start timeout for it
+                    not_started = f"not started: {_died(dead.name, dead)}"
+                    break
                 try:
                     kind, payload = progress.get(timeout=0.25)
                 except queue.Empty:
@@ -248,6 +255,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 if msg is None:
                     continue
                 last = (msg, last[1] if last else time.perf_counter())
+                flying |= msg.tick > 0
                 for drone_id in msg.awaiting:  # a scheduled joiner's time has come: its own agent process
                     if drone_id in joiners:
                         launch.start_drone(drone_id, joiners.pop(drone_id))
@@ -264,6 +272,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
         launch.stop()
     signal_name = getattr(interrupted, "signal_name", "SIGINT")
     launch.report_found_at = next((p for p in report_paths if p.is_file()), None)
+    if not_started is not None and interrupted is None:  # the simhost, stopped by us, reported an interruption
+        return _not_started(launch, sim, last, not_started), None
     if launch.report_found_at is None:
         if last is None:
             if interrupted is not None:  # stopped before the flight began: nothing was measured
@@ -290,6 +300,22 @@ def _start_team(launch: Launch) -> None:
     launch.start_planner()
     for d in launch.scenario.drones:
         launch.start_drone(d.id)
+
+
+def _not_started(launch: Launch, sim: Child, last, failure: str) -> dict:
+    """The report of a run whose team did not come up: the simhost's (or, without one, the launcher's account),
+    failed with the reason."""
+    import json
+
+    if launch.report_found_at is not None:
+        report = json.loads(launch.report_found_at.read_text())
+    else:
+        report = lost_sim_report(launch, sim, *(last or (Progress(tick=0, t_s=0.0, phase="gather", waypoint=0,
+                                                                 waypoints_total=0, drones=0), 0.0)))
+    outcome = Outcome.failed(failure)
+    report.update(ok=False, status=outcome.status.value, signal=None, failure=outcome.failure,
+                  processes=launch.processes())
+    return report
 
 
 def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float) -> dict:

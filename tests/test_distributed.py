@@ -345,6 +345,23 @@ def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(laun
     assert report["failure"].startswith("interrupted by SIGTERM at t = "), report["failure"]
 
 
+def test_an_agent_that_dies_in_start_up_fails_the_run_at_once_with_its_last_words(launched, short_drones):
+    """d2's agent killed before the first tick: the run fails within seconds naming it and its log (it waited out
+    the simhost's 120 s start timeout: 'd2 did not come up within 120 s')."""
+    start = time.monotonic()
+    run = launched(short_drones)
+    victim = None
+    while victim is None and time.monotonic() - start < 30.0:
+        victim = next((p for p in processes_of(run.run) if "--id d2" in
+                       Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")), None)
+    assert victim is not None, "agent d2 never started"
+    os.kill(victim, signal.SIGKILL)
+    code, report = run.finish(timeout_s=60.0)
+    assert code == 1 and report["status"] == "failed", (code, report["failure"])
+    assert report["failure"].startswith("not started: agent-d2 exited (code -9)"), report["failure"]
+    assert "agent-d2.log" in report["failure"] and time.monotonic() - start < 60.0
+
+
 @pytest.fixture
 def full_disk(tmp_path):
     """A 64 KiB tmpfs, filled to its last 12 KiB (room for the logs, not for a report or a trace)."""
