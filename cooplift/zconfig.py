@@ -147,8 +147,11 @@ def watch_sim(session, run: str, on_gone) -> object:
 def ask(session, key: str, request, reply_type, timeout_s: float, who: str):
     """Send a request (a wire message) to a queryable and return its decoded reply; ZenohSetupError if nobody
     answers within timeout_s or the answer does not decode."""
+    import time
+
     from cooplift import wire
 
+    start = time.monotonic()
     for reply in session.get(key, payload=wire.encode(request), timeout=timeout_s):
         if reply.ok is None:
             continue
@@ -156,4 +159,6 @@ def ask(session, key: str, request, reply_type, timeout_s: float, who: str):
         if msg is None:
             raise ZenohSetupError(f"the {who}'s reply does not decode: {reason}")
         return msg
+    if time.monotonic() - start < 0.5 * timeout_s:  # Zenoh ends a query at once when nothing can answer it
+        raise ZenohSetupError(f"no {who} is running in this mission (nothing answers on {key})")
     raise ZenohSetupError(f"no {who} answered within {timeout_s:g} s (is a mission running?)")

@@ -36,7 +36,7 @@ from cooplift.geometry import (
     slack_offset,
     virtual_payload,
 )
-from cooplift.scenario import Payload, Plan
+from cooplift.scenario import COORD_LIMIT_M, Payload, Plan
 from cooplift.wire import Event, EventKind, Phase
 from planner.formation import Shaper, assign, smoothstep
 
@@ -152,6 +152,11 @@ class Planner:
         new = [np.asarray(w, dtype=float) for w in waypoints]
         if not new:
             return "a goal needs at least one waypoint"
+        far = [(k, axis, float(v)) for k, w in enumerate(new) for axis, v in zip("xyz", w, strict=True)
+               if not abs(v) <= COORD_LIMIT_M]  # the scenario's own bound: a goal passes the checks a file does
+        if far:
+            k, axis, v = far[0]
+            return f"waypoint {k} has {axis} = {v:g}; coordinates must be within {COORD_LIMIT_M:g} m (as in a scenario)"
         low = [k for k, w in enumerate(new) if w[2] <= 0]
         if low:
             return f"waypoint {low[0]} has z = {new[low[0]][2]:g}; box waypoints must be above the ground"

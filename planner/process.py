@@ -85,8 +85,10 @@ def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s:
 
 def _goal(query, node: PlannerNode, gate: wire.Gate, keys: Keys) -> None:
     payload = query.payload.to_bytes() if query.payload is not None else b""
-    goal = gate.accept(Goal, keys.goal, payload)
-    reply = GoalReply(ok=False, reason="malformed goal") if goal is None else node.goal(goal)
+    goal, why = wire.decode(Goal, payload)
+    if goal is None:  # counted and logged as any bad message, and its asker told why
+        gate.reject(keys.goal, why)
+    reply = GoalReply(ok=False, reason=f"malformed goal: {why}") if goal is None else node.goal(goal)
     if reply.ok:
         _log(f"new goal: {len(goal.waypoints)} waypoints")
     try:

@@ -234,6 +234,10 @@ def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tm
     run.wait_for(lambda p: p.t_s > 0.5)
     bad = cli("goal", "1,1,-1", "--connect", run.endpoint, "--run", run.run)
     assert bad.returncode == 2 and "above the ground" in bad.stderr, bad.stderr
+    far = cli("goal", "1e6,0,1.5", "--connect", run.endpoint, "--run", run.run)  # a scenario refuses it too
+    assert far.returncode == 2 and "x = 1e+06" in far.stderr and "within 10000 m" in far.stderr, far.stderr
+    wild = cli("goal", "1e7,0,1.5", "--connect", run.endpoint, "--run", run.run)  # refused on the wire: says why
+    assert wild.returncode == 2 and "malformed goal: " in wild.stderr and "1e+06" in wild.stderr, wild.stderr
     good = cli("goal", "0.5,0.5,1.0", "1,1,1", "--connect", run.endpoint, "--run", run.run)
     assert good.returncode == 0 and "accepted" in good.stdout, good.stderr
     code, report = run.finish()
@@ -301,6 +305,8 @@ def test_a_simhost_signalled_while_it_waits_for_its_team_writes_its_report(tmp_p
             progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
             seen.get(timeout=60)  # it publishes progress while it waits for its team
             progress.undeclare()
+        goal = cli("goal", "1,1,1", "--connect", f"tcp/127.0.0.1:{port}", "--run", run)
+        assert goal.returncode == 2 and "no planner is running" in goal.stderr, goal.stderr  # not "within 10 s"
         sim.send_signal(signal.SIGTERM)
         _, err = sim.communicate(timeout=60)
     finally:
