@@ -775,12 +775,37 @@ def _interrupt(signum, frame) -> None:
     raise Interrupted(signum)
 
 
+class _LogStream:
+    """A role's stdout or stderr (its log file, under a launcher) that a full disk cannot break: a line that cannot
+    be written is dropped, and the drone flies on (an agent died of ENOSPC on its 'joined' line)."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except OSError:
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except OSError:
+            pass
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command in ROLES:
         from app.launcher import die_with_parent
 
         die_with_parent()
+        if not isinstance(sys.stderr, _LogStream):
+            sys.stdout, sys.stderr = _LogStream(sys.stdout), _LogStream(sys.stderr)
     # SIGTERM and SIGHUP end a run like Ctrl-C (it still writes its report); Ctrl-C explicitly too: a process started
     # in the background by a script inherits SIGINT ignored, and `kill -INT` (the launcher stopping its children, a
     # test) then did nothing and the run flew on

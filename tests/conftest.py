@@ -55,6 +55,25 @@ def short_paper(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def short_four(tmp_path_factory) -> Path:
+    """paper.toml with d4 in the team from the start (beside the box), through its first three waypoints, no
+    set-down: four drones and a 15 s cruise, for the faults (a drone lost leaves three to hold the box, as in the
+    paper's run once d4 has joined; a realtime joiner, late on a loaded machine, made the fault's moment a gamble)."""
+    folder = tmp_path_factory.mktemp("short")
+    text = PAPER.read_text()
+    four = folder / "paper-four.toml"
+    four.write_text(text[:text.index("[[events]]")] + '[[drones]]\nid = "d4"\nstart = [0.0, -0.45, 0.0]\n')
+    return cut_route(four, [*CRUISE, (1.5, 1.5, 1.5)], folder, land=False)
+
+
+@pytest.fixture(scope="session")
+def short_cruise(tmp_path_factory) -> Path:
+    """paper-three.toml through its first three waypoints, no set-down: three drones and a cruise of ~17 s."""
+    return cut_route(ROOT / "scenarios" / "paper-three.toml", [*CRUISE, (1.5, 1.5, 1.5)],
+                     tmp_path_factory.mktemp("short"), land=False)
+
+
+@pytest.fixture(scope="session")
 def short_three(tmp_path_factory) -> Path:
     """paper-three.toml the same way: three drones, a lift and one leg of cruise, no set-down."""
     return cut_route(ROOT / "scenarios" / "paper-three.toml", CRUISE, tmp_path_factory.mktemp("short"), land=False)

@@ -20,7 +20,6 @@ import msgspec
 import pytest
 
 from app.launcher import processes_of
-from benchmarks.common import cut_route
 from cooplift import wire
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
@@ -111,13 +110,12 @@ def launched(tmp_path):
 # distributed == local on the whole paper mission: tests/test_mission.py's demo test (the demo is that run)
 
 
-def test_hot_join_from_another_terminal_and_a_taken_id(launched, tmp_path):
-    """A three-drone run on the wall clock; once the team is airborne, a separately started `cooplift agent` joins,
-    hooks and takes a quarter of the load; a second agent with a taken id is refused with the reason, and the mission
-    is unaffected. (Three waypoints, no set-down: the joiner has 35 s of simulated time, 9 s of wall time, to come.)"""
-    route = cut_route(SCENARIOS / "paper-three.toml", [(0.0, 0.0, 1.5), (1.06, 0.44, 1.5), (1.5, 1.5, 1.5)],
-                      tmp_path, land=False)
-    run = launched(route, "--clock", "realtime", "--speed", "4")
+def test_hot_join_from_another_terminal_and_a_taken_id(launched, short_cruise):
+    """A three-drone run, paced at 4x; once the team is airborne, a separately started `cooplift agent` joins, hooks
+    and takes a quarter of the load; a second agent with a taken id is refused with the reason, and the mission is
+    unaffected. (Three waypoints, no set-down: the joiner has 35 s of simulated time, 9 s of wall time, to come.
+    Lockstep: on the realtime clock at 4x, beside a CPU hog, the late ticks once brought two drones together.)"""
+    run = launched(short_cruise, "--speed", "4")
     run.wait_for(lambda p: p.phase == "liftoff")
     joiner = subprocess.Popen([sys.executable, "-m", "app.cli", "agent", "--id", "d4", "--start", "2,-1,0",
                                "--connect", run.endpoint, "--run", run.run], stdout=subprocess.PIPE,

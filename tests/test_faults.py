@@ -8,13 +8,13 @@ import pytest
 from benchmarks.faults import slow, trial
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(180)]
-WINDOW_S = (2.0, 15.0)  # the fault comes this long into the cruise (short_paper's first leg lasts 32 s)
+WINDOW_S = (2.0, 10.0)  # the fault comes this long into the cruise (short_four's lasts 15 s)
 
 
-def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_paper):
+def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_four):
     """SIGSTOP: nothing closes its link, only Zenoh's lease (1 s, keep-alive every 250 ms) can tell; the target is
     1.25 s. Its rope is released, its drone's failsafe lands it and the rest keep the box up."""
-    got = trial("agent_freeze", seed=3, scenario_path=short_paper, window_s=WINDOW_S)
+    got = trial("agent_freeze", seed=3, scenario_path=short_four, window_s=WINDOW_S)
     assert got["completed"], (got["failure"], got)
     # the bench's target is 1.25 s; a loaded machine wakes Zenoh's lease timer late, so the test only asks that it
     # was the lease (not before it) and soon after it
@@ -23,15 +23,15 @@ def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_p
     assert got["orphans"] == 0, got
 
 
-def test_a_killed_simhost_ends_the_run_with_a_clear_failure_and_the_launchers_report(short_paper):
-    got = trial("sim_kill", seed=1, scenario_path=short_paper, window_s=WINDOW_S)
+def test_a_killed_simhost_ends_the_run_with_a_clear_failure_and_the_launchers_report(short_four):
+    got = trial("sim_kill", seed=1, scenario_path=short_four, window_s=WINDOW_S)
     assert got["report"] and not got["completed"], got
     assert got["failure"].startswith("the simhost (pid ") and "killed by SIGKILL at t = " in got["failure"], got
     assert got["orphans"] == 0 and got["detected_s"] < 10.0, got
 
 
-def test_a_killed_planner_ends_the_run_with_a_clear_failure(short_paper):
-    got = trial("planner_kill", seed=2, scenario_path=short_paper, window_s=WINDOW_S)
+def test_a_killed_planner_ends_the_run_with_a_clear_failure(short_four):
+    got = trial("planner_kill", seed=2, scenario_path=short_four, window_s=WINDOW_S)
     assert got["report"] and not got["completed"], got
     assert got["failure"].startswith("the planner vanished at t = "), got
     assert got["detected_s"] is not None and got["detected_s"] <= 5.0, got  # bench target 0.5 s; load-tolerant here
@@ -39,10 +39,10 @@ def test_a_killed_planner_ends_the_run_with_a_clear_failure(short_paper):
 
 
 @pytest.mark.parametrize("seed", [0, 1], ids=["lockstep", "realtime"])
-def test_a_slow_agent_misses_its_deadlines_and_the_team_still_carries_the_box(seed, short_paper):
+def test_a_slow_agent_misses_its_deadlines_and_the_team_still_carries_the_box(seed, short_four):
     """Every step of one agent slower than the tick's deadline: its commands come late (misses, counted); it sends
     them ahead of their tick, and meanwhile its drone flies the plan of the last one; the box stays up."""
-    got = slow(seed, short_paper)
+    got = slow(seed, short_four)
     assert got["completed"], (got["failure"], got)
     assert got["deadline_misses"] > 50 and got["drones_lost"] == 0, got
     assert got["min_box_height_m"] > 0.5 and got["orphans"] == 0, got
