@@ -135,6 +135,7 @@ class Autopilot:
         self.setpoint_used_s = -math.inf  # sim time of the last tick a fresh setpoint flew
         self.state: np.ndarray | None = None  # the latest truth (13,)
         self.now_s = 0.0
+        self.flown = False  # no tick flown yet: the simulated clock (and so the loss timer) starts with the first
         self._hold: np.ndarray | None = None  # position the hold keeps [m; ENU]
         self._land_from: tuple[np.ndarray, float] | None = None  # (position, time) the landing began
         self._failsafe_at_s = 0.0
@@ -214,6 +215,9 @@ class Autopilot:
         """(4,) rotor forces [N] over the tick starting at t_s [s] from state (13,); setpoint: the one that answers
         this tick's telemetry, or None if none came."""
         self.state, self.now_s = np.asarray(state, dtype=float), t_s
+        if not self.flown and self.mode == "offboard":  # a joiner's vehicle was put in offboard before its drone
+            self.setpoint_used_s = t_s  # entered the world at t_s: its loss timer counts from there, not from 0
+        self.flown = True
         t_ms = round(t_s * 1000)
         self._history[t_ms] = self.state
         self._history.pop(t_ms - HISTORY_MS, None)  # (stamps older than this answer nothing)

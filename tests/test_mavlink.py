@@ -529,3 +529,22 @@ def test_a_signed_bridge_talks_only_to_a_signed_vehicle():
                 assert refused_frames(bridge.conn) > 0, "its heartbeats were refused, and counted"
         finally:
             px4.peer.close()
+
+
+def test_a_joiners_vehicle_counts_its_loss_of_offboard_timer_from_the_tick_its_drone_enters_the_world():
+    """A joiner's vehicle is armed in offboard (the bridge's neutral stream) long before the simhost's clock reaches
+    it; its first tick at t = 25 s without a setpoint is not a second of silence (it failed safe at once, beside a CPU
+    hog, when the joiner's first answer was slow: 'its autopilot left offboard ... at t = 25.1 s')."""
+    from bridge.vehicle import OFFBOARD_LOSS_S, Autopilot, Setpoint
+    from cooplift.state import drone_at_rest
+
+    ap = Autopilot(Vehicle(), 9.81, 0.1)
+    level = Setpoint(np.array([1.0, 0.0, 0.0, 0.0]), 0.0, np.zeros(3), NO_TICK_MS)
+    ap.take_setpoint(level, wall_s=100.0)
+    assert ap.command(mavlink.MAV_CMD_DO_SET_MODE, (1, 6, 0), 100.0) == mavlink.MAV_RESULT_ACCEPTED
+    assert ap.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0), 100.0) == mavlink.MAV_RESULT_ACCEPTED
+    at_rest = drone_at_rest((2.0, -1.0, 0.0))
+    ap.actuate(at_rest, 25.0, None)  # its first tick; the answer is late
+    assert ap.mode == "offboard" and not ap.failsafe
+    ap.actuate(at_rest, 25.0 + OFFBOARD_LOSS_S, None)  # a second with none: now it is lost
+    assert ap.mode == "auto.loiter" and ap.failsafe
