@@ -217,9 +217,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     not_started = None  # why the run could not start: a child of the team died in start-up
     recorded = launch.rrd_path is not None or launch.stream_url  # a recorder is up before the team and the clock
     try:
-        sim = launch.start_sim()
-        if not recorded:  # the roles start beside the simhost (their clients retry until its router listens): the
-            _start_team(launch)  # imports overlap, and the first tick comes 1-2 s sooner
+        sim = launch.start_sim()  # the team only once it is up: started beside it, eight agents' imports slowed
+        # its start past the clients' 10 s connect timeout (bench swarm, the external-vehicle test)
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,), secure=launch.secure)) as z:
             keys = Keys(launch.run)
             keep = [  # noqa: F841 (kept for the session's life)
@@ -236,7 +235,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 view = launch.start_view()
                 if not _wait_for(progress, "view", view.proc, 60.0):
                     return None, _died("the recorder (cooplift view)", view)
-                _start_team(launch)
+            _start_team(launch)
             while sim.proc.poll() is None:
                 dead = None if flying else next((c for c in launch.children if c.name not in ("sim", "view")
                                                  and c.proc.poll() is not None), None)

@@ -85,12 +85,13 @@ def write_report(report: dict, path: Path) -> None:
         raise
 
 
-def fallback_path(run: str) -> Path:
+def fallback_path(run: str, n: int = 1) -> Path:
     """The one place a run's report goes when it cannot be written where asked (a full disk, a folder gone): the
-    temporary folder, named by the run, so that the launcher finds its simhost's report there."""
+    temporary folder, named by the run, so that the launcher finds its simhost's report there (n > 1: the n-th
+    report of that run, when earlier ones are there)."""
     import tempfile
 
-    return Path(tempfile.gettempdir()) / f"cooplift-report-{run}.json"
+    return Path(tempfile.gettempdir()) / f"cooplift-report-{run}{'' if n == 1 else f'-{n}'}.json"
 
 
 def keep_report(report: dict, path: Path, run: str, replace_fallback: bool = False) -> tuple[Path, str | None]:
@@ -102,11 +103,10 @@ def keep_report(report: dict, path: Path, run: str, replace_fallback: bool = Fal
         return path, None
     except OSError as exc:
         problem = f"cannot write {path}: {exc.strerror or exc}"
-    fallback = fallback_path(run)
     n = 1
-    while fallback.exists() and not replace_fallback:
+    while fallback_path(run, n).exists() and not replace_fallback:
         n += 1
-        fallback = fallback_path(run).with_name(f"cooplift-report-{run}-{n}.json")
+    fallback = fallback_path(run, n)
     try:
         write_report(report, fallback)
     except OSError as exc:
