@@ -113,23 +113,23 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = SPEED, windo
     return out
 
 
-def slow(seed: int, scenario_path: Path) -> dict:
-    """A seeded agent whose every step is slower than the tick's deadline: lockstep on even seeds, realtime 4x on
-    odd ones."""
+def slow(seed: int, scenario_path: Path, deadline_ms: float = 20.0, over: float = 1.5, speed: float = SPEED) -> dict:
+    """A seeded agent whose every step is slower than the tick's deadline: lockstep on even seeds (deadline_ms, the
+    step `over` times it), realtime at `speed` on odd ones (the step 1.3 times the tick)."""
     from app.launcher import Launch, fly
     from cooplift.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
     agent = random.Random(seed).choice([d.id for d in scenario.drones])
     lockstep = seed % 2 == 0
-    tick_ms = scenario.sim.control_dt * 1e3 / SPEED
+    tick_ms = scenario.sim.control_dt * 1e3 / speed
     with tempfile.TemporaryDirectory() as tmp:
         port = _port()
         run = f"faults-slow-{seed}-{port}"
         launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",
-                        clock="lockstep" if lockstep else "realtime", speed=None if lockstep else SPEED,
-                        deadline_ms=20.0, endpoint=f"tcp/127.0.0.1:{port}", run=run,
-                        agent_args={agent: ("--slow-ms", repr(30.0 if lockstep else 1.3 * tick_ms))})
+                        clock="lockstep" if lockstep else "realtime", speed=None if lockstep else speed,
+                        deadline_ms=deadline_ms, endpoint=f"tcp/127.0.0.1:{port}", run=run,
+                        agent_args={agent: ("--slow-ms", repr(over * deadline_ms if lockstep else 1.3 * tick_ms))})
         report, why = fly(launch)
     out = _outcome("slow_agent", seed, f"agent-{agent}", report, why, run)
     out["clock"] = "lockstep" if lockstep else "realtime"
