@@ -244,7 +244,10 @@ def _parser() -> argparse.ArgumentParser:
     certs = sub.add_parser("certs", help="a CA and one certificate per role for --secure (TLS + access rules)")
     certs.add_argument("folder")
     certs.add_argument("--scenario", help="a certificate for each of its drones and joiners (default: d1..d8)")
-    certs.add_argument("--drone", action="append", default=[], metavar="ID", help="and for this drone (repeatable)")
+    certs.add_argument("--drone", action="append", default=[], metavar="ID",
+                       help="and for this drone (repeatable); into a folder made before, adds it with the kept CA key")
+    certs.add_argument("--force", action="store_true",
+                       help="into a folder that holds certificates: remove them and make all new")
     certs.add_argument("--host", action="append", default=[], metavar="NAME",
                        help="an address or name the simhost is reached at, besides 127.0.0.1 (repeatable)")
 
@@ -368,11 +371,12 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
     if problem:
         raise _BadInput(problem)
     if secure:
-        from cooplift.security import SecurityError, identities, material
+        from cooplift.security import SecurityError, identities, material, verify
 
         try:
             for who in ("sim", "planner", "user", *(f"agent-{i}" for i in scenario.vehicles())):
                 material(secure, who)
+            verify(secure)  # every certificate a role or a joiner of this run may use
         except SecurityError as exc:
             raise _BadInput(str(exc)) from None
         if local:
@@ -631,7 +635,7 @@ def _link_args(args: argparse.Namespace) -> bytes | None:
 def _certs(args: argparse.Namespace) -> int:
     import re
 
-    from cooplift.security import make_certs
+    from cooplift.security import SecurityError, add_drones, held_files, make_certs
 
     drones = list(args.drone)
     if args.scenario:
@@ -644,9 +648,21 @@ def _certs(args: argparse.Namespace) -> int:
     folder = Path(args.folder)
     if folder.exists() and not folder.is_dir():
         return _bad(f"{folder} is not a folder")
-    written = make_certs(folder, drones, args.host)
-    print(f"{len(written)} files in {folder}: ca.pem and a certificate and key per role (sim, planner, view, user, "
-          f"and agent-, bridge-, vehicle- for {', '.join(drones)}); keep the .key files private")
+    try:
+        if held_files(folder) and not args.force and (args.drone or args.scenario):
+            if args.host:
+                return _bad("--host: the simhost's certificate is made with the folder's CA; to change it, --force")
+            written, kept = add_drones(folder, drones)
+            print(f"{len(written)} files added to {folder}: agent-, bridge-, vehicle- for "
+                  f"{', '.join(i for i in drones if i not in kept) or 'none'}, signed by its ca.key"
+                  + (f"; {', '.join(kept)} had theirs, left as they were" if kept else ""))
+            return EXIT_OK
+        written = make_certs(folder, drones, args.host, force=args.force)
+    except SecurityError as exc:
+        return _bad(str(exc))
+    print(f"{len(written)} files in {folder}: ca.pem, ca.key and a certificate and key per role (sim, planner, "
+          f"view, user, and agent-, bridge-, vehicle- for {', '.join(drones)}); keep the .key files private, and "
+          f"ca.key (which signs new ones, `--drone ID`) off the drones")
     return EXIT_OK
 
 

@@ -24,13 +24,43 @@ class SecurityError(RuntimeError):
 
 
 def material(folder: str | Path, identity: str) -> dict[str, str]:
-    """The CA, certificate and key paths of an identity, checked to exist."""
+    """The CA, certificate and key paths of an identity, checked to exist and to belong together (verify)."""
     d = Path(folder)
     files = {"ca": d / f"{CA}.pem", "cert": d / f"{identity}.pem", "key": d / f"{identity}.key"}
     missing = [str(p) for p in files.values() if not p.is_file()]
     if missing:
         raise SecurityError(f"--secure {folder}: no {', '.join(missing)} (make them with `cooplift certs {folder}`)")
+    verify(folder, [identity])
     return {k: str(p) for k, p in files.items()}
+
+
+def verify(folder: str | Path, names: list[str] | None = None) -> None:
+    """Every certificate of names (default: all in the folder) is signed by the folder's CA and matches its key; a
+    SecurityError names the first one that is not (TLS would refuse it later, with a timeout and no reason)."""
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
+
+    d = Path(folder)
+    try:
+        ca = x509.load_pem_x509_certificate((d / f"{CA}.pem").read_bytes())
+    except (OSError, ValueError) as exc:
+        raise SecurityError(f"--secure {folder}: {CA}.pem is not a certificate ({exc})") from None
+    for name in identities(d) if names is None else names:
+        cert_path, key_path = d / f"{name}.pem", d / f"{name}.key"
+        try:
+            cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+            key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        except (OSError, ValueError, TypeError) as exc:
+            raise SecurityError(f"--secure {folder}: {name}'s certificate or key is unreadable ({exc})") from None
+        try:
+            cert.verify_directly_issued_by(ca)
+        except (ValueError, TypeError, InvalidSignature):
+            raise SecurityError(f"--secure {folder}: {cert_path.name} was not signed by its {CA}.pem (left from an "
+                                f"earlier `cooplift certs`?): make the folder again with `cooplift certs {folder} "
+                                f"--force`") from None
+        if cert.public_key() != key.public_key():
+            raise SecurityError(f"--secure {folder}: {key_path.name} is not the key of {cert_path.name}")
 
 
 def identities(folder: str | Path) -> list[str]:
@@ -38,22 +68,74 @@ def identities(folder: str | Path) -> list[str]:
     return sorted(p.stem for p in Path(folder).glob("*.pem") if p.stem != CA)
 
 
-def make_certs(folder: str | Path, drones: list[str], hosts: list[str] = ()) -> list[Path]:
-    """A CA and a certificate per role (each drone its agent, bridge and vehicle) into folder; hosts: the names or
-    addresses the simhost is reached at besides localhost/127.0.0.1 (they go into its certificate)."""
+def make_certs(folder: str | Path, drones: list[str], hosts: list[str] = (), force: bool = False) -> list[Path]:
+    """A CA (its key kept, 0600, for add_drones) and a certificate per role (each drone its agent, bridge and
+    vehicle) into folder; hosts: the names or addresses the simhost is reached at besides localhost/127.0.0.1 (they
+    go into its certificate). A folder that holds certificates is refused (one CA per folder) unless force, which
+    removes them first."""
     from cryptography.hazmat.primitives import serialization
 
     d = Path(folder)
+    held = held_files(d)
+    if held and not force:
+        raise SecurityError(f"{d} already holds certificates ({', '.join(p.name for p in held[:3])}"
+                            f"{', ...' if len(held) > 3 else ''}): --drone ID adds one, --force makes all new")
+    for p in held:
+        p.unlink()
     d.mkdir(parents=True, exist_ok=True)
     ca_key, ca_cert = _ca()
-    written = [_write(d / f"{CA}.pem", ca_cert.public_bytes(serialization.Encoding.PEM))]
-    names = [*FIXED_ROLES, *(f"{role}-{i}" for i in drones for role in ("agent", "bridge", "vehicle"))]
+    written = [_write(d / f"{CA}.pem", ca_cert.public_bytes(serialization.Encoding.PEM)),
+               _write(d / f"{CA}.key", _key_bytes(ca_key), 0o600)]
+    names = [*FIXED_ROLES, *_drone_roles(drones)]
     for cn in names:
-        key, cert = _leaf(ca_key, ca_cert, cn, hosts if cn == "sim" else ())
-        written.append(_write(d / f"{cn}.pem", cert.public_bytes(serialization.Encoding.PEM)))
-        written.append(_write(d / f"{cn}.key", key.private_bytes(
-            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()), 0o600))
+        written += _write_leaf(d, ca_key, ca_cert, cn, hosts if cn == "sim" else ())
     return written
+
+
+def add_drones(folder: str | Path, drones: list[str]) -> tuple[list[Path], list[str]]:
+    """Certificates for the drones of the list that have none yet, signed by the folder's kept CA key: (files written,
+    the drones left as they were)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    d = Path(folder)
+    try:
+        ca_cert = x509.load_pem_x509_certificate((d / f"{CA}.pem").read_bytes())
+        ca_key = serialization.load_pem_private_key((d / f"{CA}.key").read_bytes(), password=None)
+    except (OSError, ValueError, TypeError):
+        raise SecurityError(f"{d}: no usable {CA}.pem and {CA}.key to sign with (a folder made before the CA key was "
+                            f"kept): make all new with --force") from None
+    have = set(identities(d))
+    kept = [i for i in drones if f"agent-{i}" in have]
+    written: list[Path] = []
+    for cn in _drone_roles([i for i in drones if i not in kept]):
+        written += _write_leaf(d, ca_key, ca_cert, cn, ())
+    return written, kept
+
+
+def held_files(folder: Path) -> list[Path]:
+    """The certificates and keys in a folder (what `cooplift certs` writes)."""
+    return sorted(p for p in folder.glob("*") if p.suffix in (".pem", ".key") and p.is_file()) \
+        if folder.is_dir() else []
+
+
+def _drone_roles(drones: list[str]) -> list[str]:
+    return [f"{role}-{i}" for i in drones for role in ("agent", "bridge", "vehicle")]
+
+
+def _write_leaf(d: Path, ca_key, ca_cert, cn: str, hosts) -> list[Path]:
+    from cryptography.hazmat.primitives import serialization
+
+    key, cert = _leaf(ca_key, ca_cert, cn, hosts)
+    return [_write(d / f"{cn}.pem", cert.public_bytes(serialization.Encoding.PEM)),
+            _write(d / f"{cn}.key", _key_bytes(key), 0o600)]
+
+
+def _key_bytes(key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
 
 
 def _write(path: Path, data: bytes, mode: int = 0o644) -> Path:

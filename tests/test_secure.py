@@ -30,7 +30,65 @@ def test_certs_makes_a_ca_and_one_private_key_per_role(tmp_path):
     for cn in ("sim", "planner", "view", "user", "agent-d1", "bridge-d1", "vehicle-d1"):
         assert {f"{cn}.pem", f"{cn}.key"} <= names
         assert stat.S_IMODE((tmp_path / "c" / f"{cn}.key").stat().st_mode) == 0o600
-    assert "ca.pem" in names and "ca.key" not in names  # the CA's key is not kept: nobody can mint more
+    assert "ca.pem" in names and stat.S_IMODE((tmp_path / "c" / "ca.key").stat().st_mode) == 0o600  # signs more
+
+
+def _certs(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", "certs", *args], capture_output=True, text=True,
+                          timeout=60)
+
+
+def _contents(folder) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_certs_refuses_a_folder_that_holds_certificates_adds_a_drone_with_the_kept_ca_and_starts_over_on_force(
+        tmp_path):
+    """One CA per folder: a second `cooplift certs` into it changes nothing and says what to do instead; `--drone ID`
+    signs the new drone's certificates with the kept CA key and leaves every other file as it was."""
+    from cooplift.security import verify
+
+    folder = tmp_path / "c"
+    assert _certs(str(folder), "--drone", "d1").returncode == 0
+    before = _contents(folder)
+    again = _certs(str(folder))
+    assert again.returncode == 2 and again.stderr.count("\n") == 1, again.stderr
+    assert "already holds certificates" in again.stderr and "--force" in again.stderr, again.stderr
+    assert _contents(folder) == before
+    added = _certs(str(folder), "--drone", "d1", "--drone", "d9")
+    assert added.returncode == 0, added.stderr
+    assert "d1 had theirs, left as they were" in added.stdout, added.stdout
+    after = _contents(folder)
+    assert {k: v for k, v in after.items() if k in before} == before
+    assert set(after) - set(before) == {f"{r}-d9.{e}" for r in ("agent", "bridge", "vehicle") for e in ("pem", "key")}
+    assert stat.S_IMODE((folder / "agent-d9.key").stat().st_mode) == 0o600
+    verify(folder)  # the new ones are signed by the same CA
+    forced = _certs(str(folder), "--force", "--drone", "d2")
+    assert forced.returncode == 0, forced.stderr
+    assert (folder / "ca.pem").read_bytes() != before["ca.pem"] and not (folder / "agent-d9.pem").exists()
+    verify(folder)
+
+
+def test_a_run_with_a_certificate_of_another_ca_is_refused_at_once_naming_it(tmp_path, short_drones):
+    """A mixed folder (agent-d2's certificate from another `cooplift certs`): the run exits 2 before any process
+    starts, naming the certificate (TLS alone refused it 10 s later, with no reason); so does the agent alone."""
+    ours, other = tmp_path / "ours", tmp_path / "other"
+    for folder in (ours, other):
+        make_certs(folder, ["d1", "d2", "d3"])
+    for ext in ("pem", "key"):
+        (ours / f"agent-d2.{ext}").write_bytes((other / f"agent-d2.{ext}").read_bytes())
+    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--secure", str(ours),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "agent-d2.pem was not signed by its ca.pem" in done.stderr, done.stderr
+    assert not (tmp_path / "out").exists()  # nothing half-started
+    agent = subprocess.run([sys.executable, "-m", "app.cli", "agent", "--id", "d2", "--secure", str(ours),
+                            "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert agent.returncode == 2 and "agent-d2.pem was not signed" in agent.stderr, agent.stderr
+    (ours / "agent-d1.key").write_bytes((other / "agent-d1.key").read_bytes())
+    agent = subprocess.run([sys.executable, "-m", "app.cli", "agent", "--id", "d1", "--secure", str(ours),
+                            "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    assert agent.returncode == 2 and "agent-d1.key is not the key of agent-d1.pem" in agent.stderr, agent.stderr
 
 
 @pytest.mark.network
