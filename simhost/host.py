@@ -359,6 +359,9 @@ class SimHost:
     def report(self, wall_s: float, *, mode: str, clock: str) -> dict:
         outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")
         self._snap = None  # the counts as they are now
-        return self.rec.report(self.snapshot(), outcome, wall_s, mode=mode, clock=clock,
+        final = self.snapshot()
+        if final.events:  # joins and leaves after the last tick (the run ended on them): recorded too
+            self.rec.snapshot(final)
+        return self.rec.report(final, outcome, wall_s, mode=mode, clock=clock,
                                pids=self.pids if mode == "distributed" else None)
 

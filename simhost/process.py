@@ -22,13 +22,16 @@ from cooplift import wire
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.wire import Command, JoinReply, JoinRequest, Keys, Plan, Progress
-from cooplift.zconfig import ZenohOptions, _first_line, open_session
+from cooplift.zconfig import LEASE_MS, ZenohOptions, _first_line, open_session
 from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
 TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to be seen
 TELEMETRY_HZ = 50.0  # --via-mavlink: the vehicles' telemetry rate, at least (PX4 streams its estimate at 30-50 Hz)
 VEHICLE_WAIT_S = 30.0  # --via-mavlink: a join waits this long for its vehicle to be armed in offboard
+LEASE_S = LEASE_MS / 1e3
+STALL_S = LEASE_S / 2  # the simhost's loop late by this much was itself stopped (logged; realtime resumes from it)
+STALL_BLAME_S = 3 * LEASE_S  # a peer lost this soon after a stall past the lease was lost to that stall
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,8 @@ class SimProcess:
         self.early: dict[str, dict[int, Command]] = {}  # per drone, commands sent ahead of their tick, by tick
         self._progress_at = 0.0
         self.wall_s = 0.0
+        self._awake = 0.0  # the wall time the inbox was last left (a gap since then is the simhost's own stall)
+        self.stall: tuple[float, float, float] | None = None  # the longest stall: (t_s, length s, wall time it ended)
 
     # --- Zenoh side: callbacks only enqueue -------------------------------------------------------------------
     def _declare(self, z) -> list:
@@ -158,9 +163,15 @@ class SimProcess:
               acts: dict | None = None) -> str | None:
         """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count only
         within a tick (tick given)."""
+        start = time.perf_counter()
+        self._stalled(start - self._awake if self._awake else 0.0)
         try:
             item = self.inbox.get(timeout=max(timeout, 0.0))
         except queue.Empty:
+            item = None
+        self._awake = time.perf_counter()
+        self._stalled(self._awake - start - max(timeout, 0.0))  # (an item too can come only once it resumed)
+        if item is None:
             return None
         kind = item[0]
         if kind == "join":
@@ -178,6 +189,23 @@ class SimProcess:
             if msg is not None:
                 self.external_states[msg.id] = np.array(msg.state)
         return kind
+
+    def _stalled(self, late_s: float) -> None:
+        """Note a stall of the simhost itself (SIGSTOP, a suspended machine, a starved CPU): this much longer than
+        its loop could take. Past the lease its peers' sessions expire, and a run that then ends must say why."""
+        if late_s < STALL_S:
+            return
+        _log(f"stalled for {late_s:.1f} s at t = {self.host.t_s:.1f} s (stopped or starved of CPU)")
+        if self.stall is None or late_s >= self.stall[1]:
+            self.stall = (self.host.t_s, late_s, time.perf_counter())
+
+    def _lost(self, who: str) -> str:
+        """Why the run ends with `who` gone: the simhost's own stall past the lease, if one came just before."""
+        if self.stall is not None and self.stall[1] >= LEASE_S and \
+                time.perf_counter() - self.stall[2] < STALL_BLAME_S:
+            return (f"the simhost itself stalled for {self.stall[1]:.1f} s at t = {self.stall[0]:.1f} s (stopped or "
+                    f"starved of CPU), past the {LEASE_S:g} s lease: {who}'s session expired")
+        return f"{who} vanished at t = {self.host.t_s:.1f} s"
 
     def _join_request(self, query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -390,7 +418,7 @@ class SimProcess:
                                  f"{opts.join_timeout_s:g} s"))
             return
         if self.planner_lost:
-            h.end(Outcome.failed(f"the planner vanished at t = {h.t_s:.1f} s"))
+            h.end(Outcome.failed(self._lost("the planner")))
             return
         tick_start = time.perf_counter()
         for drone_id, x in self.external_states.items():  # a real aircraft is where it says it is
@@ -410,6 +438,8 @@ class SimProcess:
         # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)
         # gets the lockstep deadline and starts the clock, so a slow start is not counted as misses
         paced = realtime and h.last_plan is not None
+        if paced and (behind := tick_start - self._due(k + 1)) > STALL_S:
+            self.t0 += behind  # the clock itself was stopped (a stall): go on from here, not race to catch up
         deadline = self._due(k + 1) if paced else tick_start + opts.deadline_s
         while (self.last_plan is None or not need <= cmds.keys() or not need_acts <= acts.keys()) \
                 and not self.planner_lost:
@@ -420,7 +450,7 @@ class SimProcess:
             need -= set(self.leaves)  # an agent that vanished is not waited for
             need_acts &= self.vehicles_ready
         if self.planner_lost:
-            h.end(Outcome.failed(f"the planner vanished at t = {h.t_s:.1f} s"))
+            h.end(Outcome.failed(self._lost("the planner")))
             return
         plan = self.last_plan
         if plan is None:  # the planner missed the deadline: hold its last references, no events
@@ -475,6 +505,9 @@ class SimProcess:
 
     def _end(self) -> dict:
         h = self.host
+        drain = time.perf_counter() + 0.1  # what already came (the leaves of a stall's expired sessions): recorded
+        while time.perf_counter() < drain and self._take(0.0) is not None:
+            pass
         self._boundary()
         for query, _, _ in self.joins:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))

@@ -349,6 +349,33 @@ def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(laun
     assert report["failure"].startswith("interrupted by SIGTERM at t = "), report["failure"]
 
 
+def _pid_of(run: str, role: str) -> int:
+    return next(p for p in processes_of(run)
+                if f" {role} " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+
+
+def test_a_simhost_frozen_past_the_lease_ends_the_run_naming_its_own_stall(launched, short_drones):
+    """SIGSTOP of the simhost for 5 s on the realtime clock, then SIGCONT: every peer's session expired meanwhile
+    (the lease is 1 s), so the run cannot go on; it fails naming the simhost's own stall (it blamed the planner,
+    'vanished', with 412 deadline misses as the clock raced to catch up) and records the agents' leaves."""
+    run = launched(short_drones, "--clock", "realtime")
+    run.wait_for(lambda p: p.t_s > 1.0)
+    sim = _pid_of(run.run, "sim")
+    os.kill(sim, signal.SIGSTOP)
+    try:
+        time.sleep(5.0)  # the fault's length (nothing to wait for: the simhost is stopped)
+    finally:
+        os.kill(sim, signal.SIGCONT)
+    code, report = run.finish(timeout_s=60.0)
+    assert code == 1 and report["status"] == "failed", (code, report["failure"])
+    assert report["failure"].startswith("the simhost itself stalled for ") and "past the 1 s lease" in \
+        report["failure"], report["failure"]
+    stalled_s = float(report["failure"].split("stalled for ")[1].split(" s")[0])
+    assert 4.0 <= stalled_s <= 30.0, report["failure"]
+    assert {e["id"] for e in report["events"] if e["kind"] == "leave"} == {"d1", "d2", "d3"}, report["events"]
+    assert report["deadline_misses"] <= 10, report["deadline_misses"]
+
+
 def test_an_agent_that_dies_in_start_up_fails_the_run_at_once_with_its_last_words(launched, short_drones):
     """d2's agent killed before the first tick: the run fails within seconds naming it and its log (it waited out
     the simhost's 120 s start timeout: 'd2 did not come up within 120 s')."""
