@@ -39,7 +39,7 @@ class PlannerNode:
                     p.join(e.id, pos)
                 except ValueError:  # the simhost admitted what the planner cannot fly: it stays on the ground
                     p.parked[e.id] = pos
-            elif e.kind == EventKind.LEAVE and e.id in p.ids:
+            elif e.kind == EventKind.LEAVE and (e.id in p.ids or e.id in p.approaching):
                 p.leave(e.id)
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
         box = snap.box

@@ -15,7 +15,8 @@ A join re-forms the team in two steps while the box reference is brought to rest
 minimum squared travel; the carrying drones hold where they are while the joiner flies to the slack version of its
 slot and hooks there (rope slack, so nothing jerks); then every drone moves to its N+1 loaded slot in one
 synchronised straight-line move over LOAD_S, the joiner taking up its share as the others give theirs, and the
-cruise resumes once the team has settled.
+cruise resumes once the team has settled. A joiner far away (FAR_JOIN_M) first flies in alone, outside the
+formation, while the team carries on; the re-form starts once it is near.
 """
 
 from __future__ import annotations
@@ -57,6 +58,9 @@ TRACK_WINDOW_S = 5.0  # the tracking error is measured over about this long (exp
 CREEP_MARGIN_M = 0.02  # while the box is on the ground its reference creeps (stretch + this) per LOAD_S
 HEIGHT_GAIN_1_S = 0.2  # integral gain of the height correction from the observed box
 HEIGHT_LIMIT_M = 0.3
+FAR_JOIN_M = 5.0  # a joiner farther than this (or 3 rope lengths) from the box flies in alone while the team carries
+# on, and joins the formation once this close (the team held the box for the whole flight in: minutes from 30 m)
+APPROACH_SPEED = 3.0  # ... at this many times plan.speed (it carries nothing)
 SWING_SHARE = 0.5  # the planner damps the box's swing once each drone's share of it is this fraction of its mass
 SWING_ZETA = 0.2  # ... to this damping ratio of the box's pendulum
 
@@ -102,6 +106,7 @@ class Planner:
         self.ids: list[str] = list(drone_starts_m)
         self.pending: set[str] = set()  # joined but not hooked yet
         self.parked: dict[str, np.ndarray] = {}  # joined too late to take part: held on the ground
+        self.approaching: dict[str, np.ndarray] = {}  # joined far away, flying in alone: its reference
         self.formation: Formation | None = None
         self._slot: dict[str, np.ndarray] = {}  # loaded slot offset of each drone (relative to the box reference)
         self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
@@ -128,13 +133,49 @@ class Planner:
     def join(self, drone_id: str, pos_m) -> None:
         """A drone joins (on the ground at pos_m): re-form around the box with one more slot. Once the box is
         being set down the team no longer changes: a late joiner stays parked where it is."""
-        if drone_id in self.ids or drone_id in self.parked:
+        if drone_id in self.ids or drone_id in self.parked or drone_id in self.approaching:
             raise ValueError(f"drone {drone_id!r} is already in the team")
         if self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE):
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
-        self._formation(len(self.ids) + 1)  # raises before any change
+        self._formation(len(self.ids) + 1 + len(self.approaching))  # raises before any change
+        if self._far(np.asarray(pos_m, dtype=float)):
+            self.approaching[drone_id] = np.asarray(pos_m, dtype=float)
+            return
+        self._join_now(drone_id, pos_m)
+
+    def _far(self, pos_m: np.ndarray) -> bool:
+        return float(np.linalg.norm((pos_m - self.box.pos)[:2])) > self.far_join_m
+
+    @property
+    def far_join_m(self) -> float:
+        return max(FAR_JOIN_M, 3.0 * self.geometry_payload.rope_length)
+
+    def _approach(self, obs: Observation) -> None:
+        """Fly each far joiner's reference in, at APPROACH_SPEED x plan.speed, towards a point on the ray from the
+        box to it, 0.8 far_join_m out and at the team's height (its path stays outside the formation); it joins once
+        its drone is within far_join_m. Once the box is being set down it lands where it is, parked."""
+        ended = self.phase in (Phase.SETDOWN, Phase.LANDING, Phase.DONE)
+        for i, ref in list(self.approaching.items()):
+            pos = obs.drone_pos_m.get(i, ref)
+            if ended:
+                del self.approaching[i]
+                self.parked[i] = np.array([ref[0], ref[1], 0.0])
+                self._events.append(Event(t=self._t, kind=EventKind.PARKED, id=i))
+            elif not self._far(pos):
+                del self.approaching[i]
+                self._join_now(i, ref)
+            else:
+                out = (ref - self.box.pos)[:2]
+                target = self.box.pos + np.r_[out / np.linalg.norm(out) * 0.8 * self.far_join_m, 0.0]
+                target[2] = self.box.pos[2] + float(np.mean([o[2] for o in self._slot.values()]))
+                step = target - ref
+                dist = float(np.linalg.norm(step))
+                self.approaching[i] = ref + step * min(1.0, APPROACH_SPEED * self.plan.speed * self.dt / dist) \
+                    if dist > 0 else ref
+
+    def _join_now(self, drone_id: str, pos_m) -> None:
         self.ids.append(drone_id)
         self.pending.add(drone_id)
         self._refs[drone_id] = np.asarray(pos_m, dtype=float)
@@ -167,6 +208,8 @@ class Planner:
     def leave(self, drone_id: str) -> None:
         """A drone leaves: the others re-form around the box, taking up its share over LOAD_S while the box is
         held, and the plan resumes once they have settled."""
+        if self.approaching.pop(drone_id, None) is not None:
+            return  # it never was in the formation
         self.ids.remove(drone_id)
         self.pending.discard(drone_id)
         self._refs.pop(drone_id, None)
@@ -254,6 +297,7 @@ class Planner:
     # --- one tick -------------------------------------------------------------------------------------------
     def step(self, obs: Observation) -> PlanStep:
         self._t = obs.t_s
+        self._approach(obs)
         self._next_move()
         self._events, self._queued = [msgspec.structs.replace(e, t=obs.t_s) for e in self._queued], []
         holding = bool(self.pending) or self.moving or self._await_settle
@@ -279,7 +323,7 @@ class Planner:
         self._advance(obs, box_obs, settled and not holding and not hooked)
         vels = {i: self.box.vel + self._offset_rate(i) + self._sw_v for i in self.ids}
         refs = {i: r.copy() for i, r in self._refs.items()}
-        for i, p in self.parked.items():
+        for i, p in [*self.parked.items(), *self.approaching.items()]:
             refs[i], vels[i] = p.copy(), np.zeros(3)
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
                         self.phase == Phase.DONE, not (self.pending or self.moving))

@@ -352,9 +352,18 @@ class SimHost:
     def _timeout(self) -> str:
         n = self.rec.waypoints_total
         if self.waypoint < n:
-            return (f"timeout: waypoint {min(self.waypoint + 1, n)} of {n} not reached within sim.duration = "
-                    f"{self.s.sim.duration:g} s (phase {self.phase})")
-        return f"timeout: the mission did not finish {self.phase} within sim.duration = {self.s.sim.duration:g} s"
+            why = (f"timeout: waypoint {min(self.waypoint + 1, n)} of {n} not reached within sim.duration = "
+                   f"{self.s.sim.duration:g} s (phase {self.phase})")
+        else:
+            why = f"timeout: the mission did not finish {self.phase} within sim.duration = {self.s.sim.duration:g} s"
+        return why + "".join(f"; {i} joined at t = {log.joined_at_s:.1f} s and is not hooked yet, "
+                             f"{self._distance_to_team(i):.1f} m away" for i, log in self.rec.drones.items()
+                             if i in self.joined and log.joined_at_s is not None and log.hooked_at_s is None)
+
+    def _distance_to_team(self, drone_id: str) -> float:
+        w = self.world
+        centre = w.box[:3] if w.payload is not None else np.mean([w.state(i)[POS] for i in self.team], axis=0)
+        return float(np.linalg.norm(w.state(drone_id)[POS] - centre))
 
     def report(self, wall_s: float, *, mode: str, clock: str) -> dict:
         outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")

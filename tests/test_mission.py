@@ -409,3 +409,23 @@ def test_a_run_needs_no_home_folder(tmp_path, short_drones):
     assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "completed"
     assert (tmp_path / "out" / "summary.png").is_file()
     assert not list((tmp_path / "no-such-home").rglob("*cooplift*")), "something of ours was cached under HOME"
+
+
+@pytest.mark.parametrize("duration_s", [25.0, 150.0])  # the mission takes 31 s
+def test_a_far_joiner_does_not_hold_the_team_and_a_timeout_names_it(short_three, duration_s):
+    """A scheduled join 30 m away (it passes `cooplift check`): the team carries on as without it, to the very
+    numbers of the run made beside it, while the joiner flies in alone (it held the box at 0/5 waypoints until the
+    timeout, which did not name it). A run that times out while it is on its way says so, naming it."""
+    from cooplift.scenario import parse_scenario
+
+    text = short_three.read_text().replace("duration = 150.0", f"duration = {duration_s}")
+    alone = run_local(parse_scenario(text, str(short_three)))
+    far = run_local(parse_scenario(text + '\n[[events]]\nat = 10.0\njoin = { id = "d9", start = [30.0, 0.0, 0.0] '
+                                   '}\n', str(short_three)))
+    assert (far["ok"], far["waypoints_reached"]) == (alone["ok"], alone["waypoints_reached"]), far["failure"]
+    assert far["box"]["waypoint_errors_m"] == alone["box"]["waypoint_errors_m"]
+    for i in ("d1", "d2", "d3"):
+        assert far["drones"][i]["tracking_rmse_m"] == alone["drones"][i]["tracking_rmse_m"]
+    assert far["drones"]["d9"]["joined_at_s"] == 10.0 and far["drones"]["d9"]["hooked_at_s"] is None
+    if not alone["ok"]:
+        assert far["failure"].startswith(alone["failure"] + "; d9 joined at t = 10.0 s and is not hooked yet, ")

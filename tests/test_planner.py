@@ -112,6 +112,34 @@ def test_join_reforms_hooks_the_joiner_and_keeps_drones_apart(join_s):
                 assert np.linalg.norm(s.refs_m[ids[a]] - s.refs_m[ids[b]]) > 0.3
 
 
+@pytest.mark.parametrize("join_s,dist_m", [(0.0, 30.0), (26.0, 12.0), (26.0, 30.0)])  # gathering, cruising
+def test_a_far_joiner_flies_in_alone_while_the_team_carries_on_and_hooks_once_near(join_s, dist_m):
+    """Far away, the team does not wait for it (it held the box for the whole flight in: minutes from 30 m); its
+    reference comes in at three times the plan's speed, outside the formation, and it joins, hooks and carries once
+    near. One still on its way when the box is set down lands where it is, parked."""
+    plan = Plan(waypoints=((0, 0, 1.5), (1, 0, 1.5), (2, 0, 1.5)), settle_s=0.5)
+    starts = {"a": np.array([0.3, 0, 0]), "b": np.array([-0.3, 0, 0]), "c": np.array([0, 0.4, 0])}
+    alone = _fly_ideally(Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts), ticks=4000)
+    planner = Planner(plan, Payload(), G, 0.1, (0, 0, 0), starts)
+    steps = _fly_ideally(planner, ticks=4000, joins=[(join_s, "far", (dist_m, 0.0, 0.0))])
+    events = [e for s in steps for e in s.events]
+    wps = lambda ss: [e.t for s in ss for e in s.events if e.kind == "waypoint"]  # noqa: E731
+    assert steps[-1].done and not planner.approaching
+    arrives_s = join_s + (dist_m - 4.0) / (3 * plan.speed)  # to 0.8 x 5 m (3 ropes of 1 m are less) at 0.9 m/s
+    if arrives_s < wps(alone)[-1]:
+        hooked = next(e.t for e in events if e.kind == "hooked" and e.id == "far")
+        assert hooked > arrives_s - 1.0 and planner.formation.n == 4  # it flew in first, then joined
+        assert [t for t in wps(steps) if t < arrives_s - 1.0] == [t for t in wps(alone) if t < arrives_s - 1.0]
+    else:  # the team carried on to the end without it
+        assert wps(steps) == wps(alone) and [e.id for e in events if e.kind == "parked"] == ["far"]
+        assert steps[-1].refs_m["far"][2] == 0.0 and planner.formation.n == 3
+    for s in steps:
+        ids = list(s.refs_m)
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                assert np.linalg.norm(s.refs_m[ids[a]] - s.refs_m[ids[b]]) > 0.3
+
+
 def test_planner_refuses_a_duplicate_join():
     planner = Planner(Plan(waypoints=((0, 0, 1),)), None, G, 0.1, (0, 0, 0), {"a": np.zeros(3)})
     with pytest.raises(ValueError):
