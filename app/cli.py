@@ -455,6 +455,8 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
                     via_mavlink=via_mavlink, external=external, secure=secure,
                     run=run)
     report, why = fly_distributed(launch, quiet=quiet)
+    if report is None and launch.refused:  # what the checks before the start would have refused (a port race)
+        raise _BadInput(launch.refused.removeprefix("cooplift: error: ") + f" (log: {launch.logs / 'sim.log'})")
     if report is None:
         print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
         return None, None, None

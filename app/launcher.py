@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from cooplift import wire
-from cooplift.report import Outcome, Status, fallback_path
+from cooplift.report import EXIT_CODES, Outcome, Status, fallback_path
 from cooplift.scenario import Scenario
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
@@ -70,6 +70,7 @@ class Launch:
     agent_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # more flags for an agent (a fault)
     children: list[Child] = field(default_factory=list)
     report_found_at: Path | None = None  # where the simhost's report was (report_path, or its fallback place)
+    refused: str | None = None  # the simhost refused its input at start (exit 2: a port taken since the check)
 
     def _spawn(self, name: str, *args: str) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -229,6 +230,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                                                   lambda s: progress.put(("view", None)), history=True),
             ]
             if not _wait_for(progress, "sim", sim.proc, 60.0):
+                _refused(launch, sim)
                 return None, _died("the simhost", sim)
             view = None
             if recorded:  # from tick 0: up before the team and the clock
@@ -264,8 +266,9 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
                 _wait(view.proc, 30.0)
     except KeyboardInterrupt as exc:
         interrupted = exc
-    except ZenohSetupError as exc:
+    except ZenohSetupError as exc:  # our own session: the simhost may have refused its input meanwhile
         launch.stop()
+        _refused(launch, sim)
         return None, str(exc)
     finally:
         launch.stop()
@@ -352,13 +355,20 @@ def _wait_for(q: queue.SimpleQueue, kind: str, proc: subprocess.Popen, timeout_s
     return False
 
 
+def _refused(launch: Launch, sim: Child) -> None:
+    """The simhost exited 2 in start-up (a bad input, as a check before would say: a port taken since): keep why."""
+    if sim.proc.poll() == EXIT_CODES[Status.BAD_INPUT]:
+        launch.refused = _last_line(sim.log)
+
+
 def _died(what: str, child: Child) -> str:
-    code = child.proc.poll()
-    tail = ""
-    if child.log.is_file():
-        lines = [ln for ln in child.log.read_text(errors="replace").splitlines() if ln.strip()]
-        tail = f": {lines[-1]}" if lines else ""
-    return f"{what} exited (code {code}){tail} (log: {child.log})"
+    last = _last_line(child.log)
+    return f"{what} exited (code {child.proc.poll()}){f': {last}' if last else ''} (log: {child.log})"
+
+
+def _last_line(log: Path) -> str:
+    lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()] if log.is_file() else []
+    return lines[-1] if lines else ""
 
 
 def die_with_parent() -> None:

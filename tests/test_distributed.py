@@ -482,3 +482,22 @@ def test_a_busy_port_is_refused_before_anything_starts(tmp_path):
 def test_role_commands_refuse_bad_arguments_in_one_line(args, needle):
     r = cli(*args)
     assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_run_that_loses_the_race_for_its_port_exits_2_like_the_port_check(short_drones, tmp_path, monkeypatch,
+                                                                            capsys):
+    """The port was free when checked and taken before the simhost listened (another run won the race): the same
+    exit 2 and one line as the check gives (it was exit 1, 'the run did not complete'), pointing at the log."""
+    import app.launcher
+    from app.cli import main
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        monkeypatch.setattr(app.launcher, "endpoint_problem", lambda endpoint: None)  # the check saw it free
+        code = main(["run", str(short_drones), "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
+                     "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, (code, err)
+    assert err.startswith(f"cooplift: error: cannot listen on tcp/127.0.0.1:{port}") and "sim.log" in err, err
