@@ -407,8 +407,8 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
 
     flight["run"] = flight.get("run") or new_run_id()  # (also names the report's one fallback place)
     try:
-        report, arrays, found = _flight(scenario, scenario_path, folder, path, rrd=rrd_path, stream=stream,
-                                        **flight)
+        report, arrays, found, stopped_by = _flight(scenario, scenario_path, folder, path, rrd=rrd_path,
+                                                    stream=stream, **flight)
     except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
         if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
@@ -429,6 +429,12 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
             print(f"trace: {folder / 'trace.npz'} (numpy.load)   plot: {folder / 'summary.png'}")
         except (OSError, ValueError, KeyboardInterrupt) as exc:
             print(f"cooplift: warning: trace and plot not saved: {type(exc).__name__}: {exc}", file=sys.stderr)
+            if isinstance(exc, KeyboardInterrupt):
+                stopped_by = getattr(exc, "signal_name", "SIGINT")
+    if stopped_by is not None:  # a signal in teardown: the mission's report stands, the command was stopped
+        print(f"cooplift: interrupted{'' if stopped_by == 'SIGINT' else ' by ' + stopped_by} after the mission "
+              f"ended (its report is complete)", file=sys.stderr)
+        return exit_code(Status.INTERRUPTED, stopped_by)
     return report_exit_code(report)
 
 
@@ -437,15 +443,15 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
             rrd: Path | None = None, stream: str | None = None,
             via_mavlink: bool = False, external: tuple[str, ...] = (),
-            secure: str | None = None) -> tuple[dict | None, dict | None]:
+            secure: str | None = None) -> tuple:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
-    trace arrays when asked)."""
+    trace arrays when asked; where the report was found; the signal that stopped the launcher in teardown)."""
     from app.display import fly_distributed, fly_local
 
     if endpoint is None:
         report, mission = fly_local(scenario, realtime=clock == "realtime", speed=speed, quiet=quiet, trace=trace,
                                     rrd=rrd, stream=stream)
-        return report, mission.host.trace.arrays() if trace else None, None
+        return report, mission.host.trace.arrays() if trace else None, None, None
     from app.launcher import Launch
 
     logs = _logs(folder, path)
@@ -459,32 +465,37 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
         raise _BadInput(launch.refused.removeprefix("cooplift: error: ") + f" (log: {launch.logs / 'sim.log'})")
     if report is None:
         print(f"cooplift: error: the run did not complete: {why}", file=sys.stderr)
-        return None, None, None
+        return None, None, None, None
     arrays = None
     if trace_path is not None and trace_path.is_file():
         import zipfile
+        import zlib
 
         import numpy as np
 
         try:
             with np.load(trace_path) as npz:
                 arrays = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # a truncated file (a full disk)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated (a full disk)
             print(f"cooplift: warning: the trace {trace_path} is unreadable ({type(exc).__name__}: {exc}): no "
                   f"trace or plot", file=sys.stderr)
-    return report, arrays, launch.report_found_at
+    return report, arrays, launch.report_found_at, launch.stopped_by
 
 
 def _save_trace(path: Path, arrays: dict) -> None:
     """--trace of the simhost: the time series, or a warning and no partial file (a full disk)."""
     import numpy as np
 
+    part = path.with_name(path.name + ".part")  # renamed once whole: a reader never finds half a trace
     try:
-        np.savez_compressed(path, **arrays)
+        with open(part, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(part, path)
     except OSError as exc:
-        path.unlink(missing_ok=True)
         print(f"cooplift: warning: the trace could not be written to {path}: {exc.strerror or exc}",
               file=sys.stderr)
+    finally:
+        part.unlink(missing_ok=True)
 
 
 def _logs(folder: Path | None, report_path: Path) -> Path:
@@ -547,6 +558,7 @@ def _sim(args: argparse.Namespace) -> int:
                       via_mavlink=args.via_mavlink, external=tuple(args.external))
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
+    _signalled.append(_signalled[0] if _signalled else "the run has ended")  # a signal now would lose the outputs
     if report_path is not None:
         report_path = _keep_report(report, report_path, opts.zenoh.run)
     if args.trace and proc.host.trace is not None:

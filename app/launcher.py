@@ -71,6 +71,7 @@ class Launch:
     children: list[Child] = field(default_factory=list)
     report_found_at: Path | None = None  # where the simhost's report was (report_path, or its fallback place)
     refused: str | None = None  # the simhost refused its input at start (exit 2: a port taken since the check)
+    stopped_by: str | None = None  # the signal that stopped the launcher in teardown (after the mission ended)
 
     def _spawn(self, name: str, *args: str) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -294,6 +295,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     if interrupted is not None and report["status"] == Status.INTERRUPTED:  # our stop (SIGINT) ended it: say why
         outcome = Outcome.interrupted(signal_name, report["sim_time_s"])
         report.update(failure=outcome.failure, signal=outcome.signal)
+    elif interrupted is not None:  # in teardown: the mission had ended, its report stands; the command was stopped
+        launch.stopped_by = signal_name
     return report, None
 
 

@@ -79,6 +79,7 @@ class Launched:
 
     def finish(self, timeout_s: float = 180.0) -> tuple[int, dict]:
         _, err = self.proc.communicate(timeout=timeout_s)
+        self.err = err
         self.close()
         assert self.report.is_file(), err
         return self.proc.returncode, json.loads(self.report.read_text())
@@ -250,44 +251,46 @@ def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tm
 
 # The signal tests pace the lockstep clock (--speed 2): the signal must reach a run still flying, however late a
 # loaded machine delivers the progress message the test waits for (unpaced, the mission could end first: exit 0).
-def test_sigint_to_the_launcher_stops_every_child_and_reports(launched):
-    run = launched(SCENARIOS / "paper-three.toml", "--speed", "2")
-    run.wait_for(lambda p: p.t_s > 2.0)
-    children = processes_of(run.run)
-    assert len(children) >= 5  # simhost, planner, three agents
-    run.proc.send_signal(signal.SIGINT)
-    code, report = run.finish(timeout_s=60.0)
-    assert code == 130 and report["failure"].startswith("interrupted at t = "), report["failure"]
-    assert (report["status"], report["signal"]) == ("interrupted", "SIGINT")
-    assert all(not Path(f"/proc/{p}").exists() or _zombie(p) for p in children)
+SIGNALLED = [(phase, sig) for phase in ("start-up", "flight") for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]
 
 
-@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
-def test_sigterm_and_sighup_end_a_run_like_ctrl_c(launched, sig, code):
-    run = launched(SCENARIOS / "drones-only.toml", "--speed", "2")
-    run.wait_for(lambda p: p.t_s > 1.0)
+@pytest.mark.parametrize("phase,sig", [*SIGNALLED, ("teardown", signal.SIGINT), ("teardown", signal.SIGTERM)],
+                         ids=lambda v: v if isinstance(v, str) else signal.Signals(v).name)
+def test_a_signal_to_the_launcher_exits_128_plus_n_in_every_phase(launched, short_drones, phase, sig):
+    """The README's codes (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP) in every phase of a run, each with a report:
+    - start-up (the simhost's progress says tick 0: it waits for the team): the simhost's own report at t = 0 (it
+      was exit 1 with a 'lost simhost' report: the simhost died of the launcher's stop outside its run loop);
+    - flight: every child stopped, the report says by which signal (once: 'by SIGTERM by SIGTERM' was seen);
+    - teardown (the simhost has written its report; the launcher stops the rest and plots the trace): the mission's
+      own report stands, completed, and the command still exits 128 + N (it exited 0)."""
+    name = signal.Signals(sig).name
+    if phase == "start-up":
+        run = launched(short_drones)
+        run.wait_for(lambda p: p.tick == 0)
+    elif phase == "flight":  # paced (--speed 2): the signal must reach a run still flying, however late a loaded
+        run = launched(short_drones, "--speed", "2")  # machine delivers the progress awaited (unpaced: exit 0)
+        run.wait_for(lambda p: p.t_s > 1.0)
+        children = processes_of(run.run)
+        assert len(children) >= 5  # simhost, planner, three agents
+    else:
+        run = launched(short_drones, "--trace")
+        end = time.monotonic() + 120.0
+        while not run.report.is_file() and run.proc.poll() is None and time.monotonic() < end:
+            time.sleep(0.005)  # polls for the simhost's report (written atomically at the end of its run)
     run.proc.send_signal(sig)
     got, report = run.finish(timeout_s=60.0)
-    name = signal.Signals(sig).name
-    assert got == code and report["failure"].startswith(f"interrupted by {name} at t = "), (got, report["failure"])
-    assert report["failure"].count(" by ") == 1 and (report["status"], report["signal"]) == ("interrupted", name)
-
-
-@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGHUP, 129)])
-def test_a_signal_in_start_up_ends_the_run_with_its_code_and_a_report(launched, short_drones, sig, code):
-    """In start-up (the simhost's progress says tick 0: it waits for the team) a signal ends the run as in flight:
-    128 + N and a report at t = 0 (it was exit 1 with a 'lost simhost' report: the simhost died of the launcher's stop
-    outside its run loop)."""
-    run = launched(short_drones)
-    run.wait_for(lambda p: p.tick == 0)
-    run.proc.send_signal(sig)
-    got, report = run.finish(timeout_s=60.0)
-    name = signal.Signals(sig).name
-    assert got == code, (got, report["failure"])
-    assert (report["status"], report["signal"], report["sim_time_s"]) == ("interrupted", name, 0.0), report
+    assert got == 128 + sig, (got, report["failure"], run.err)
     by = "" if name == "SIGINT" else f" by {name}"
-    assert report["failure"] == f"interrupted{by} at t = 0.0 s", report["failure"]  # the simhost's own report (not
-    # the launcher's account of a simhost that died without one)
+    if phase == "teardown":
+        assert report["status"] == "completed" and report["ok"], report["failure"]
+        assert f"interrupted{by} after the mission ended (its report is complete)" in run.err, run.err
+        return
+    assert (report["status"], report["signal"]) == ("interrupted", name), report
+    if phase == "start-up":
+        assert report["sim_time_s"] == 0.0 and report["failure"] == f"interrupted{by} at t = 0.0 s", report["failure"]
+    else:
+        assert report["failure"].startswith(f"interrupted{by} at t = ") and report["failure"].count(" by ") <= 1
+        assert all(not Path(f"/proc/{p}").exists() or _zombie(p) for p in children)
 
 
 def test_a_simhost_signalled_while_it_waits_for_its_team_writes_its_report(tmp_path):
