@@ -45,7 +45,9 @@ class Chromium:
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
             start_new_session=True)
         self.port = self._devtools_port()
-        self.ws = websocket.create_connection(self._page_socket(), timeout=30)
+        # one answer may wait long: the page's JS thread, busy loading the viewer's wasm on a software renderer,
+        # answered no Runtime.evaluate for over 30 s beside a CPU hog; the wait is bounded by open_viewer's timeout
+        self.ws = websocket.create_connection(self._page_socket(), timeout=150)
         self.ids = itertools.count(1)
         self.events: list[dict] = []
 
@@ -77,7 +79,7 @@ class Chromium:
     def evaluate(self, expression: str):
         return self.call("Runtime.evaluate", expression=expression, returnByValue=True)["result"].get("value")
 
-    def open_viewer(self, url: str, timeout_s: float = 90.0) -> PageResult:
+    def open_viewer(self, url: str, timeout_s: float = 150.0) -> PageResult:
         """Load url and wait until the viewer holds data (or panics, or time runs out)."""
         self.call("Page.enable")
         self.call("Runtime.enable")
