@@ -38,6 +38,7 @@ from cooplift.scenario import ControllerConfig, DroneId, Vehicle
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
 MAX_DRONES = 1024
+MAX_PAYLOAD_BYTES = 1 << 20  # a message larger is refused unread (the largest, a snapshot of MAX_DRONES, is ~150 kB)
 MAX_LEAD_TICKS = 3  # an agent whose commands come late may send them this many ticks ahead of the state they
                     # answer (its controller then plans from the state predicted at the tick they will fly)
 TICK_WINDOW = 1000  # a role accepts ticks at most this far ahead of the last it saw (a forged far-future tick
@@ -308,6 +309,8 @@ def encode(msg: msgspec.Struct) -> bytes:
 
 def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
     """(message, None) or (None, reason): never raises on bad bytes."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None, f"{kind.__name__}: {len(payload)} bytes, over the {MAX_PAYLOAD_BYTES} bytes a message may have"
     dec = _DECODERS.get(kind)
     if dec is None:
         dec = _DECODERS[kind] = msgspec.msgpack.Decoder(kind)

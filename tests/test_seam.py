@@ -225,3 +225,13 @@ def test_liveliness_keys_name_their_role_drone_and_token():
     assert keys.liveliness_of(keys.alive_planner) == ("planner", None, None)
     assert keys.liveliness_of("cooplift/other/alive/planner")[0] == ""  # another run's token is not ours
     assert wire.Keys.drone_of(keys.cmd("d7")) == "d7"
+
+
+def test_a_payload_over_the_bound_is_refused_unread():
+    """What no cooplift message can be (a snapshot of MAX_DRONES is ~150 kB) is refused before it is decoded."""
+    from cooplift import wire
+
+    big = wire.encode(wire.Command(tick=1, id="d1", rotor_forces_n=(0.1,) * 4)) + b"\0" * wire.MAX_PAYLOAD_BYTES
+    msg, reason = wire.decode(wire.Command, big)
+    assert msg is None and reason == (f"Command: {len(big)} bytes, over the {wire.MAX_PAYLOAD_BYTES} bytes a message "
+                                      f"may have")
