@@ -137,14 +137,23 @@ class Frame:
         return self.msg.get_type()
 
 
+MAX_BACKLOG = 256  # frames waiting for the main loop (a few ticks of a busy link); a flood beyond is dropped
+# unparsed bytes pymavlink may hold: it skips garbage one byte per parse but takes a whole datagram per read, so a
+# flood of it grew its buffer without bound (48 MB in 10 s from 50 sockets); past this the backlog is dropped
+MAX_UNPARSED_BYTES = 1 << 16
+
+
 class Reader:
     """Reads frames on a thread and hands the ones addressed to us (or to everyone) to `put`; what is not ours,
     not parsable or not signed right is dropped and counted."""
 
-    def __init__(self, conn, own_sysid: int | None, put, peer_sysid: int | None = None) -> None:
+    def __init__(self, conn, own_sysid: int | None, put, peer_sysid: int | None = None, backlog=None) -> None:
+        """backlog(): how many frames wait to be handled; past MAX_BACKLOG a flood's frames are dropped, not kept."""
         self.conn, self.own, self.peer, self.put = conn, own_sysid, peer_sysid, put
+        self.backlog = backlog or (lambda: 0)
         self.ignored = 0  # another system's traffic, or addressed to another system
         self.bad = 0  # unparsable bytes
+        self.dropped = 0  # ours, but more than MAX_BACKLOG were waiting
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, name="mavlink-reader", daemon=True)
 
@@ -162,6 +171,10 @@ class Reader:
             except Exception:  # a socket error or a frame pymavlink could not take: counted, the link lives on
                 self.bad += 1
                 continue
+            mav = self.conn.mav
+            if mav.buf_len() > MAX_UNPARSED_BYTES:
+                mav.buf, mav.buf_index = bytearray(), 0
+                self.bad += 1
             if msg is None:
                 continue
             if msg.get_type() == "BAD_DATA":
@@ -171,5 +184,8 @@ class Reader:
             target = getattr(msg, "target_system", 0)
             if (self.peer is not None and src != self.peer) or (self.own is not None and target not in (0, self.own)):
                 self.ignored += 1
+                continue
+            if self.backlog() >= MAX_BACKLOG:
+                self.dropped += 1
                 continue
             self.put(("mavlink", Frame(msg, src, msg.get_srcComponent())))

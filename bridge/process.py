@@ -372,7 +372,7 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     log = lambda m: _log(drone_id, m)  # noqa: E731
     conn = open_link(url, sysid, ONBOARD_COMPONENT, key)
-    reader = Reader(conn, sysid, inbox.put, peer_sysid=sysid).start()
+    reader = Reader(conn, sysid, inbox.put, peer_sysid=sysid, backlog=inbox.qsize).start()
     bridge = Bridge(conn, drone_id, target=sysid, autopilot=autopilot, arm=arm, on_stale=on_stale, stamp=stamp,
                     log=log)
     log(f"MAVLink {url} -> system {sysid} ({autopilot}{', signed' if key else ''}); waiting for its heartbeat")

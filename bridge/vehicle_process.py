@@ -90,9 +90,9 @@ class VehicleNode:
         return t_ms
 
 
-def _open(drone_id: str, url: str, sysid: int, key: bytes | None, put):
+def _open(drone_id: str, url: str, sysid: int, key: bytes | None, inbox: queue.SimpleQueue):
     conn = open_link(url, sysid, AUTOPILOT_COMPONENT, key)
-    reader = Reader(conn, sysid, put).start()
+    reader = Reader(conn, sysid, inbox.put, backlog=inbox.qsize).start()
     _log(drone_id, f"MAVLink system {sysid} on {url}{' (signed)' if key else ''}")
     return conn, reader
 
@@ -109,7 +109,7 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
         keys = Keys(run)
         s = fetch_scenario(z, keys)
         ap = Autopilot(s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt)
-        conn, reader = _open(drone_id, url, sysid, key, inbox.put)
+        conn, reader = _open(drone_id, url, sysid, key, inbox)
         node = VehicleNode(ap, conn, sysid, drone_id, s.sim.gravity)
         gate = wire.Gate(lambda m: _log(drone_id, m))
         keep = [watch_sim(z, run, lambda: inbox.put(("gone", None))),
@@ -190,7 +190,7 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
     scratch.step(np.zeros((1, 4)))  # compile (or load) the physics now: the link opens on a vehicle ready to fly
     ap = Autopilot(vehicle, s.sim.gravity, s.sim.control_dt, loop_dt_s)  # a setpoint plans one control tick ahead
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    conn, reader = _open(drone_id, url, sysid, key, inbox.put)
+    conn, reader = _open(drone_id, url, sysid, key, inbox)
     node = VehicleNode(ap, conn, sysid, drone_id, s.sim.gravity)
     t0 = time.monotonic()
     try:

@@ -548,3 +548,47 @@ def test_a_joiners_vehicle_counts_its_loss_of_offboard_timer_from_the_tick_its_d
     assert ap.mode == "offboard" and not ap.failsafe
     ap.actuate(at_rest, 25.0 + OFFBOARD_LOSS_S, None)  # a second with none: now it is lost
     assert ap.mode == "auto.loiter" and ap.failsafe
+
+
+def test_a_udp_flood_leaves_the_reader_bounded_and_the_link_alive():
+    """Garbage and valid frames from 20 sockets for 3 s, nobody draining: pymavlink's buffer of unparsed bytes and
+    the frames waiting for the main loop stay bounded (the buffer grew to 48 MB in 10 s, and the standalone vehicle
+    kept +43-120 MB after such floods), and a heartbeat sent after the flood still comes through."""
+    from pymavlink.dialects.v20 import common
+
+    from bridge.link import MAX_BACKLOG, MAX_UNPARSED_BYTES
+
+    port = free_udp_port()
+    conn = open_link(f"udpin:127.0.0.1:{port}", 1, 1)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    reader = Reader(conn, 1, inbox.put, backlog=inbox.qsize).start()
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(20)]
+    mav = common.MAVLink(None, srcSystem=255)
+    beat = mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav)
+    rng, most = np.random.default_rng(1), 0
+    try:
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            for s in socks:
+                s.sendto(beat if rng.random() < 0.3 else rng.bytes(int(rng.integers(1, 1400))), ("127.0.0.1", port))
+            most = max(most, conn.mav.buf_len())
+        assert most <= MAX_UNPARSED_BYTES + 1400 and inbox.qsize() <= MAX_BACKLOG, (most, inbox.qsize())
+        assert reader.bad > 0 and reader.dropped > 0, (reader.bad, reader.dropped)
+        while not inbox.empty():
+            inbox.get()
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end:  # the link still takes frames: a heartbeat comes through
+            socks[0].sendto(beat, ("127.0.0.1", port))
+            try:
+                if inbox.get(timeout=0.1)[1].kind == "HEARTBEAT":
+                    break
+            except queue.Empty:
+                continue
+        else:
+            raise AssertionError("no heartbeat came through after the flood")
+    finally:
+        reader.stop()
+        reader.thread.join(timeout=5)
+        conn.close()
+        for s in socks:
+            s.close()
