@@ -12,7 +12,18 @@ from agents.observer import augmented, observer_gain
 from agents.target import SteadyStateTarget
 from benchmarks import cvxpy_mpc
 from cooplift.scenario import ControllerConfig
-from cooplift.state import LIN_DIM, PITCH, PITCH_RATE, RATE, ROLL, ROLL_RATE, VEL, drone_at_rest, from_linear
+from cooplift.state import (
+    LIN_DIM,
+    N_INPUTS,
+    PITCH,
+    PITCH_RATE,
+    RATE,
+    ROLL,
+    ROLL_RATE,
+    VEL,
+    drone_at_rest,
+    from_linear,
+)
 from simhost.physics import drone_derivative
 from simhost.world import World
 from tests.helpers import DT, G, V, fly
@@ -211,10 +222,14 @@ def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps
     solver = DaqpBackend(problem)
     model = problem.model
     exact = near_boundary = 0
+    data = {k: cp.Parameter(n) for k, n in (("x0", LIN_DIM), ("c", LIN_DIM), ("xinf", LIN_DIM), ("uinf", N_INPUTS),
+                                            ("vref", 3))}
+    prob, U, s, soft = cvxpy_mpc._mpc(problem, *data.values())  # built once (it was per QP: 25 s of the test)
+    hard = cp.Problem(prob.objective, prob.constraints + [s == 0])
     for w in ws[::10]:
-        c = model.b + model.Bd @ w[W_D]
-        prob, U, s, soft = cvxpy_mpc._mpc(problem, w[W_X0], c, w[W_XINF], w[W_UINF], w[W_VREF])
-        hard = cp.Problem(prob.objective, prob.constraints + [s == 0])
+        for k, v in (("x0", w[W_X0]), ("c", model.b + model.Bd @ w[W_D]), ("xinf", w[W_XINF]),
+                     ("uinf", w[W_UINF]), ("vref", w[W_VREF])):
+            data[k].value = v
         hard.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         if hard.status != "optimal":
             continue

@@ -4,6 +4,7 @@ read. Nothing may raise, nothing unfit may pass, no process may die, and the mis
 
 from __future__ import annotations
 
+import functools
 import random
 
 import pytest
@@ -89,13 +90,18 @@ TOKENS = ["run", "demo", "check", "sim", "agent", "bridge", "vehicle", "bench", 
           "--json", "\x00", "-", "--", "inf"]
 
 
+@functools.cache
+def _built_parser():
+    return _parser()  # once: building it took most of the 15 s of 1000 examples (parsing keeps no state)
+
+
 @seed(20261215)
 @settings(max_examples=1000, deadline=None, database=None)
 @given(argv=st.lists(st.sampled_from(TOKENS), max_size=8))
 @pytest.mark.slow
 def test_the_argument_parser_takes_any_argv_or_refuses_it_with_exit_2(argv):
     try:
-        _parser().parse_args(argv)
+        _built_parser().parse_args(argv)
     except SystemExit as exc:
         assert exc.code in (0, 2)  # --help: 0, anything else refused: 2
 
