@@ -867,5 +867,15 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERNAL
 
 
+# Roles that leave nothing to the interpreter's shutdown (their files are closed and their Zenoh session too) end at
+# once: the shutdown of numba, scipy and zenoh took 0.2-0.4 s, and a run waits for its simhost's exit. Not the
+# viewer (rerun writes the end of its recording as the interpreter shuts down) nor the launcher.
+FAST_EXIT = ("sim", "planner", "agent", "bridge", "vehicle")
+
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if len(sys.argv) > 1 and sys.argv[1] in FAST_EXIT:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code if isinstance(code, int) else 1)
+    sys.exit(code)

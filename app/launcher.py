@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -221,6 +222,8 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
     try:
         sim = launch.start_sim()  # the team only once it is up: started beside it, eight agents' imports slowed
         # its start past the clients' 10 s connect timeout (bench swarm, the external-vehicle test)
+        threading.Thread(target=lambda: (sim.proc.wait(), progress.put(("exit", None))), daemon=True).start()  # (the
+        # loop below then sees the simhost's exit at once, not at its next 0.25 s poll)
         with open_session(ZenohOptions(run=launch.run, connect=(launch.endpoint,), secure=launch.secure)) as z:
             keys = Keys(launch.run)
             keep = [  # noqa: F841 (kept for the session's life)
