@@ -201,11 +201,15 @@ class SimProcess:
 
     def _lost(self, who: str) -> str:
         """Why the run ends with `who` gone: the simhost's own stall past the lease, if one came just before."""
-        if self.stall is not None and self.stall[1] >= LEASE_S and \
-                time.perf_counter() - self.stall[2] < STALL_BLAME_S:
+        if self._stall_blamed():
             return (f"the simhost itself stalled for {self.stall[1]:.1f} s at t = {self.stall[0]:.1f} s (stopped or "
                     f"starved of CPU), past the {LEASE_S:g} s lease: {who}'s session expired")
         return f"{who} vanished at t = {self.host.t_s:.1f} s"
+
+    def _stall_blamed(self) -> bool:
+        """A stall past the lease ended just now: what is lost now was lost to it."""
+        return self.stall is not None and self.stall[1] >= LEASE_S and \
+            time.perf_counter() - self.stall[2] < STALL_BLAME_S
 
     def _join_request(self, query) -> None:
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -505,9 +509,8 @@ class SimProcess:
 
     def _end(self) -> dict:
         h = self.host
-        drain = time.perf_counter() + 0.1  # what already came (the leaves of a stall's expired sessions): recorded
-        while time.perf_counter() < drain and self._take(0.0) is not None:
-            pass
+        if self._stall_blamed():  # the sessions it cost expire one by one: their leaves are recorded too
+            self._wait(lambda: h.joined <= set(self.leaves), LEASE_S)
         self._boundary()
         for query, _, _ in self.joins:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))
