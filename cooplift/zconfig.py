@@ -12,8 +12,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from cooplift.wire import MAX_PAYLOAD_BYTES
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # CONTRACT.md: a run's simhost listens here unless told otherwise
 DEFAULT_RUN = "default"
+# Zenoh drops a message larger than this as it reassembles it: twice the wire's own bound, so that every message
+# cooplift sends gets through. Its shared memory is off: with it (the default) a payload over 3 kB from a process on
+# the same host came through a shared pool, past this bound, and ten 10 MB ones left the simhost +31-48 MB for good
+# (our messages are small; a 64-drone snapshot is ~10 kB)
+MAX_MESSAGE_BYTES = 2 * MAX_PAYLOAD_BYTES
 LEASE_MS = 1000  # a frozen peer is declared gone after this (Zenoh's default, 10 s, is too slow for a failsafe)
 CONNECT_TIMEOUT_MS = 10000  # a client waits this long for the router to come up
 
@@ -38,7 +45,9 @@ def config_dict(opts: ZenohOptions, router: bool) -> dict:
     conf: dict = {
         "mode": "router" if router else "client",
         "scouting": {"multicast": {"enabled": opts.multicast}, "gossip": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": 4}}},
+        "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": 4},
+                               "rx": {"max_message_size": MAX_MESSAGE_BYTES}},
+                      "shared_memory": {"enabled": False}},
     }
     ends = (lambda e: [_tls(x) for x in e]) if opts.secure else list
     if router:

@@ -504,3 +504,46 @@ def test_a_run_that_loses_the_race_for_its_port_exits_2_like_the_port_check(shor
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1, (code, err)
     assert err.startswith(f"cooplift: error: cannot listen on tcp/127.0.0.1:{port}") and "sim.log" in err, err
+
+
+def _rss_mb(pid: int) -> float:
+    line = next(ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines() if ln.startswith("VmRSS"))
+    return int(line.split()[1]) / 1024
+
+
+def test_ten_10_mb_payloads_leave_the_simhost_as_it_was(tmp_path):
+    """From a stranger's session with Zenoh's defaults (shared memory on): ten 10 MB payloads on a key the simhost
+    reads are dropped by its transport (over 2 MiB), and its memory stays as it was (they kept +31-48 MB for good);
+    the small bad message sent after them is rejected and counted as any."""
+    import zenoh
+
+    port, report = free_port(), tmp_path / "report.json"
+    run = f"m{os.getpid()}-{port}"
+    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
+                            "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        conf = zenoh.Config()
+        for key, value in (("mode", "client"), ("scouting/multicast/enabled", False),
+                           ("connect/endpoints", [f"tcp/127.0.0.1:{port}"])):
+            conf.insert_json5(key, json.dumps(value))
+        with open_session(ZenohOptions(run=run, connect=(f"tcp/127.0.0.1:{port}",))) as z:
+            seen: queue.SimpleQueue = queue.SimpleQueue()
+            progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
+            seen.get(timeout=60)  # it is up and waits for its team
+            progress.undeclare()
+        before = _rss_mb(sim.pid)
+        with zenoh.open(conf) as stranger:
+            for _ in range(10):
+                stranger.put(Keys(run).cmd("d1"), os.urandom(10_000_000))
+            stranger.put(Keys(run).cmd("d1"), b"\x00" * 1000)
+            for line in sim.stderr:  # the small one, handled after the big ones had come (or been dropped)
+                if "rejected message on" in line:
+                    break
+        grown = _rss_mb(sim.pid) - before
+        sim.send_signal(signal.SIGTERM)
+        sim.communicate(timeout=60)
+    finally:
+        reap(sim)
+    assert grown < 10.0, f"the simhost kept +{grown:.1f} MB"
+    assert json.loads(report.read_text())["rejected_messages"] == 1
