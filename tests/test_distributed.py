@@ -494,10 +494,8 @@ def test_a_run_that_loses_the_race_for_its_port_exits_2_like_the_port_check(shor
     import app.launcher
     from app.cli import main
 
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
+    port = free_port()
+    with open_session(ZenohOptions(run="the-winner", listen=(f"tcp/127.0.0.1:{port}",)), router=True):  # won it
         monkeypatch.setattr(app.launcher, "endpoint_problem", lambda endpoint: None)  # the check saw it free
         code = main(["run", str(short_drones), "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
                      "--out", str(tmp_path / "out")])
