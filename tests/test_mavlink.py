@@ -188,8 +188,11 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
         span = got[-1][0] - got[0][0]
         assert len(pos) / span >= 50, f"telemetry at {len(pos) / span:.0f} Hz"
         stream_for(peer, 1.0, 0.5, roll_deg=10.0)
-        att = [f.msg for _, f in peer.drain() if f.kind == "ATTITUDE"][-1]
-        assert abs(math.degrees(att.roll) - 10.0) < 1.0, f"rolled to {math.degrees(att.roll):.1f} deg"
+        got = peer.drain()
+        att = [f.msg for _, f in got if f.kind == "ATTITUDE"][-1]
+        modes = sorted({px4_mode_name(f.msg.custom_mode) for _, f in got if f.kind == "HEARTBEAT"})
+        assert abs(math.degrees(att.roll) - 10.0) < 1.0, \
+            f"rolled to {math.degrees(att.roll):.1f} deg ({len(got)} frames, modes {modes})"  # (0.0 once in a full run)
         armed_hb = peer.wait("HEARTBEAT", 2.0, during=lambda: level_setpoint(peer, 0.5, 10.0))
         assert px4_mode_name(armed_hb.custom_mode) == "offboard" and armed_hb.base_mode & 128
         level_setpoint(peer, 0.5)
