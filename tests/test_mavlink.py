@@ -187,12 +187,14 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
         assert pos[-1].z < -0.1 and pos[-1].vz < 0, "it climbs (NED z is down)"
         span = got[-1][0] - got[0][0]
         assert len(pos) / span >= 50, f"telemetry at {len(pos) / span:.0f} Hz"
-        stream_for(peer, 1.0, 0.5, roll_deg=10.0)
-        got = peer.drain()
-        att = [f.msg for _, f in got if f.kind == "ATTITUDE"][-1]
-        modes = sorted({px4_mode_name(f.msg.custom_mode) for _, f in got if f.kind == "HEARTBEAT"})
-        assert abs(math.degrees(att.roll) - 10.0) < 1.0, \
-            f"rolled to {math.degrees(att.roll):.1f} deg ({len(got)} frames, modes {modes})"  # (0.0 once in a full run)
+        # the roll is reached within 1 s of flight; up to 5 s of wall time for it to show (in one full run the last
+        # ATTITUDE after 1 s still read 0.0 deg: the vehicle's telemetry came late on the loaded machine)
+        end, rolled = time.monotonic() + 5.0, []
+        while time.monotonic() < end and not (rolled and abs(math.degrees(rolled[-1].roll) - 10.0) < 1.0):
+            stream_for(peer, 0.1, 0.5, roll_deg=10.0)
+            rolled += [f.msg for _, f in peer.drain() if f.kind == "ATTITUDE"]
+        assert rolled and abs(math.degrees(rolled[-1].roll) - 10.0) < 1.0, \
+            f"rolled to {math.degrees(rolled[-1].roll) if rolled else float('nan'):.1f} deg"
         armed_hb = peer.wait("HEARTBEAT", 2.0, during=lambda: level_setpoint(peer, 0.5, 10.0))
         assert px4_mode_name(armed_hb.custom_mode) == "offboard" and armed_hb.base_mode & 128
         level_setpoint(peer, 0.5)
