@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -530,18 +531,27 @@ def test_ten_10_mb_payloads_leave_the_simhost_as_it_was(tmp_path):
             progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
             seen.get(timeout=60)  # it is up and waits for its team
             progress.undeclare()
-        before = _rss_mb(sim.pid)
+        lines: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=lambda: [lines.put(ln) for ln in sim.stderr], daemon=True).start()
+        before, small = _rss_mb(sim.pid), 0
         with zenoh.open(conf) as stranger:
             for _ in range(10):
                 stranger.put(Keys(run).cmd("d1"), os.urandom(10_000_000))
-            stranger.put(Keys(run).cmd("d1"), b"\x00" * 1000)
-            for line in sim.stderr:  # the small one, handled after the big ones had come (or been dropped)
-                if "rejected message on" in line:
-                    break
+            end = time.monotonic() + 60.0
+            while time.monotonic() < end:  # a small bad one, until the simhost says it rejected it (the sender's
+                small += 1  # congestion control may drop one queued behind the big ones)
+                stranger.put(Keys(run).cmd("d1"), b"\x00" * 1000, congestion_control=zenoh.CongestionControl.BLOCK)
+                try:
+                    if "rejected message on" in lines.get(timeout=1.0):
+                        break
+                except queue.Empty:
+                    continue
+            else:
+                raise AssertionError("the simhost never rejected the small bad message")
         grown = _rss_mb(sim.pid) - before
         sim.send_signal(signal.SIGTERM)
         sim.communicate(timeout=60)
     finally:
         reap(sim)
     assert grown < 10.0, f"the simhost kept +{grown:.1f} MB"
-    assert json.loads(report.read_text())["rejected_messages"] == 1
+    assert 1 <= json.loads(report.read_text())["rejected_messages"] <= small  # the big ones never reached it
