@@ -558,7 +558,8 @@ def _sim(args: argparse.Namespace) -> int:
                       via_mavlink=args.via_mavlink, external=tuple(args.external))
     proc = SimProcess(scenario, opts, failsafe_factory=Controller)
     report = proc.run()
-    _signalled.append(_signalled[0] if _signalled else "the run has ended")  # a signal now would lose the outputs
+    if not _signalled:  # from now on a signal is noted, not obeyed: it would cut the report or the trace short
+        _signalled.append("the run has ended")
     if report_path is not None:
         report_path = _keep_report(report, report_path, opts.zenoh.run)
     if args.trace and proc.host.trace is not None:

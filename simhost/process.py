@@ -509,8 +509,9 @@ class SimProcess:
 
     def _end(self) -> dict:
         h = self.host
-        if self._stall_blamed():  # the sessions it cost expire one by one: their leaves are recorded too
-            self._wait(lambda: h.joined <= set(self.leaves), LEASE_S)
+        if self._stall_blamed():  # the sessions it cost expire one by one: their leaves are recorded too (each
+            # leave builds its drone's failsafe controller: under load 0.5 s, so the lease alone was too short a wait)
+            self._wait(lambda: h.joined <= set(self.leaves), STALL_BLAME_S)
         self._boundary()
         for query, _, _ in self.joins:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))

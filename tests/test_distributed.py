@@ -91,6 +91,32 @@ class Launched:
         reap(self.proc)
 
 
+def _pids_of(run: str, needle: str) -> list[int]:
+    """The run's processes whose command line holds needle (" sim ", "--id d2")."""
+    return [p for p in processes_of(run)
+            if needle in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")]
+
+
+def _lone_simhost(tmp_path: Path, prefix: str, stdout=subprocess.PIPE) -> tuple[subprocess.Popen, int, str, Path]:
+    """`cooplift sim` alone (no planner, no agents: it waits in start-up), returned once its progress says it is up:
+    (process, port, run id, its report's path)."""
+    port, report = free_port(), tmp_path / "report.json"
+    run = f"{prefix}{os.getpid()}-{port}"
+    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
+                            "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
+                           stdout=stdout, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with open_session(ZenohOptions(run=run, connect=(f"tcp/127.0.0.1:{port}",))) as z:
+            seen: queue.SimpleQueue = queue.SimpleQueue()
+            progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
+            seen.get(timeout=60)  # it publishes progress while it waits for its team
+            progress.undeclare()
+    except BaseException:
+        reap(sim)
+        raise
+    return sim, port, run, report
+
+
 @pytest.fixture
 def launched(tmp_path):
     runs: list[Launched] = []
@@ -212,8 +238,7 @@ def test_bad_messages_are_rejected_counted_and_survived(launched, short_drones):
 def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched, short_three):
     run = launched(short_three)
     run.wait_for(lambda p: p.phase == "cruise")
-    victims = [p for p in processes_of(run.run)
-               if "--id d2" in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()]
+    victims = _pids_of(run.run, "--id d2")
     assert len(victims) == 1
     os.kill(victims[0], signal.SIGKILL)
     code, report = run.finish()
@@ -296,17 +321,8 @@ def test_a_signal_to_the_launcher_exits_128_plus_n_in_every_phase(launched, shor
 
 def test_a_simhost_signalled_while_it_waits_for_its_team_writes_its_report(tmp_path):
     """`cooplift sim` alone (no planner, no agents: it waits in start-up) and SIGTERM: exit 143 and a report."""
-    port, report = free_port(), tmp_path / "report.json"
-    run = f"w{os.getpid()}-{port}"
-    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
-                            "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sim, port, run, report = _lone_simhost(tmp_path, "w")
     try:
-        with open_session(ZenohOptions(run=run, connect=(f"tcp/127.0.0.1:{port}",))) as z:
-            seen: queue.SimpleQueue = queue.SimpleQueue()
-            progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
-            seen.get(timeout=60)  # it publishes progress while it waits for its team
-            progress.undeclare()
         goal = cli("goal", "1,1,1", "--connect", f"tcp/127.0.0.1:{port}", "--run", run)
         assert goal.returncode == 2 and "no planner is running" in goal.stderr, goal.stderr  # not "within 10 s"
         sim.send_signal(signal.SIGTERM)
@@ -340,8 +356,7 @@ def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(laun
     launcher's children several when it was killed with -9, and one landing in the report's statistics lost it)."""
     run = launched(short_drones, "--speed", "2")
     run.wait_for(lambda p: p.t_s > 2.0)
-    sim = next(p for p in processes_of(run.run)
-               if " sim " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+    sim = _pids_of(run.run, " sim ")[0]
     for _ in range(200):  # 2 ms apart, for 0.4 s: over the end of the run and the writing of its report
         try:
             os.kill(sim, signal.SIGTERM)
@@ -353,18 +368,13 @@ def test_a_burst_of_signals_ends_the_simhost_once_and_its_report_is_written(laun
     assert report["failure"].startswith("interrupted by SIGTERM at t = "), report["failure"]
 
 
-def _pid_of(run: str, role: str) -> int:
-    return next(p for p in processes_of(run)
-                if f" {role} " in Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode())
-
-
 def test_a_simhost_frozen_past_the_lease_ends_the_run_naming_its_own_stall(launched, short_drones):
     """SIGSTOP of the simhost for 5 s on the realtime clock, then SIGCONT: every peer's session expired meanwhile
     (the lease is 1 s), so the run cannot go on; it fails naming the simhost's own stall (it blamed the planner,
     'vanished', with 412 deadline misses as the clock raced to catch up) and records the agents' leaves."""
     run = launched(short_drones, "--clock", "realtime")
     run.wait_for(lambda p: p.t_s > 1.0)
-    sim = _pid_of(run.run, "sim")
+    sim = _pids_of(run.run, " sim ")[0]
     os.kill(sim, signal.SIGSTOP)
     try:
         time.sleep(5.0)  # the fault's length (nothing to wait for: the simhost is stopped)
@@ -385,12 +395,11 @@ def test_an_agent_that_dies_in_start_up_fails_the_run_at_once_with_its_last_word
     the simhost's 120 s start timeout: 'd2 did not come up within 120 s')."""
     start = time.monotonic()
     run = launched(short_drones)
-    victim = None
-    while victim is None and time.monotonic() - start < 30.0:
-        victim = next((p for p in processes_of(run.run) if "--id d2" in
-                       Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")), None)
-    assert victim is not None, "agent d2 never started"
-    os.kill(victim, signal.SIGKILL)
+    victims: list[int] = []
+    while not victims and time.monotonic() - start < 30.0:
+        victims = _pids_of(run.run, "--id d2")
+    assert victims, "agent d2 never started"
+    os.kill(victims[0], signal.SIGKILL)
     code, report = run.finish(timeout_s=60.0)
     assert code == 1 and report["status"] == "failed", (code, report["failure"])
     assert report["failure"].startswith("not started: agent-d2 exited (code -9)"), report["failure"]
@@ -516,21 +525,12 @@ def test_ten_10_mb_payloads_leave_the_simhost_as_it_was(tmp_path):
     the small bad message sent after them is rejected and counted as any."""
     import zenoh
 
-    port, report = free_port(), tmp_path / "report.json"
-    run = f"m{os.getpid()}-{port}"
-    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
-                            "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    sim, port, run, report = _lone_simhost(tmp_path, "m", stdout=subprocess.DEVNULL)
     try:
         conf = zenoh.Config()
         for key, value in (("mode", "client"), ("scouting/multicast/enabled", False),
                            ("connect/endpoints", [f"tcp/127.0.0.1:{port}"])):
             conf.insert_json5(key, json.dumps(value))
-        with open_session(ZenohOptions(run=run, connect=(f"tcp/127.0.0.1:{port}",))) as z:
-            seen: queue.SimpleQueue = queue.SimpleQueue()
-            progress = z.declare_subscriber(Keys(run).progress, lambda s: seen.put(s.payload.to_bytes()))
-            seen.get(timeout=60)  # it is up and waits for its team
-            progress.undeclare()
         lines: queue.SimpleQueue = queue.SimpleQueue()
         threading.Thread(target=lambda: [lines.put(ln) for ln in sim.stderr], daemon=True).start()
         before, small = _rss_mb(sim.pid), 0
