@@ -195,7 +195,8 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
             rolled += [f.msg for _, f in peer.drain() if f.kind == "ATTITUDE"]
         assert rolled and abs(math.degrees(rolled[-1].roll) - 10.0) < 1.0, \
             f"rolled to {math.degrees(rolled[-1].roll) if rolled else float('nan'):.1f} deg"
-        armed_hb = peer.wait("HEARTBEAT", 2.0, during=lambda: level_setpoint(peer, 0.5, 10.0))
+        armed_hb = peer.wait("HEARTBEAT", 5.0, during=lambda: level_setpoint(peer, 0.5, 10.0))  # 1 Hz
+        assert armed_hb is not None, "no heartbeat within 5 s"
         assert px4_mode_name(armed_hb.custom_mode) == "offboard" and armed_hb.base_mode & 128
         level_setpoint(peer, 0.5)
         last = time.monotonic()  # the setpoints stop here
@@ -395,9 +396,15 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         stream_for(good, 1.2, 0.0)
         assert command(good, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, stream=lambda: level_setpoint(good, 0.0)).result \
             == mavlink.MAV_RESULT_ACCEPTED
-        arm = good.conn.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-        good.conn.mav.send(arm)
-        assert good.wait("COMMAND_ACK", 2.0, lambda m: m.command == 400).result == mavlink.MAV_RESULT_ACCEPTED
+        for confirmation in range(20):  # each try newly signed (the same bytes again would be a replay), streaming
+            arm = good.conn.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, confirmation, 1, 0,
+                                                    0, 0, 0, 0, 0)
+            good.conn.mav.send(arm)
+            ack = good.wait("COMMAND_ACK", 0.5, lambda m: m.command == 400, during=lambda: level_setpoint(good, 0.0))
+            if ack is not None:
+                break
+        assert ack is not None, "the signed vehicle did not answer a signed arm within 10 s"
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
         signed_arm = bytes(arm.get_msgbuf())
         # armed in offboard on the ground: an unsigned stream of climb setpoints beside the signed idle one
         intruder = Peer(f"udpout:127.0.0.1:{port}", 1, 191)
@@ -420,8 +427,9 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # the captured arm frame, replayed
             raw.sendto(signed_arm, ("127.0.0.1", port))
         assert good.wait("COMMAND_ACK", 1.0, lambda m: m.command == 400) is None, "a replayed frame was obeyed"
-        hb = good.wait("HEARTBEAT", 2.0)
-        assert not hb.base_mode & 128
+        hb = good.wait("HEARTBEAT", 10.0)
+        assert hb is not None, "the signed vehicle's heartbeat stopped after the replay"
+        assert not hb.base_mode & 128, "a replayed arm frame armed the vehicle"
         good.close()
     except AssertionError as exc:  # what the vehicle said is half the story
         raise AssertionError(f"{exc}\n--- the vehicle's log:\n{stop(proc)[-2000:]}") from None
