@@ -1,4 +1,5 @@
-"""A plain (non-editable) install finds the demo's scenario: the scenarios ship as package data."""
+"""The demo as a user runs it, from a plain (non-editable) install and another folder: the scenarios ship as package
+data, and the launcher's children find the installed code."""
 
 from __future__ import annotations
 
@@ -10,13 +11,19 @@ import sys
 import pytest
 
 from tests.conftest import ROOT
+from tests.goldens import assert_same_flight
 from tests.helpers import free_port
+from tests.test_viewer import rows_per_entity, verify
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
 
 @pytest.mark.timeout(600)
-def test_a_plain_install_runs_the_demo_from_another_folder(tmp_path):
+def test_a_plain_install_runs_the_demo_from_another_folder_and_flies_the_local_runs_very_numbers(tmp_path,
+                                                                                               local_report):
+    """One process per drone over Zenoh (on a free port here), lockstep. Every flown figure and the final state equal
+    those of a --local run of the checkout made in this session, to the last bits (EXACT): the transport adds nothing
+    and loses nothing. (One test for both: the demo's distributed mission is the suite's costliest run.)"""
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(ROOT)],
                    check=True, capture_output=True)
@@ -27,8 +34,20 @@ def test_a_plain_install_runs_the_demo_from_another_folder(tmp_path):
     where = subprocess.run([sys.executable, "-c", "import app; print(app.__file__)"], cwd=elsewhere, env=env,
                            capture_output=True, text=True, check=True).stdout
     assert where.startswith(str(site))  # the installed copy, not the checkout
-    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--listen", f"tcp/127.0.0.1:{free_port()}", "--out",
-                        "run"],
+    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert json.loads((elsewhere / "run" / "report.json").read_text())["ok"]
+    latest = elsewhere / "runs" / "latest"
+    assert latest.is_symlink() and (latest / "report.json").is_file()
+    assert (latest / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (latest / "trace.npz").is_file()
+    report = json.loads((latest / "report.json").read_text())
+    assert report["ok"] and report["scenario"] == "paper-lift" and report["mode"] == "distributed"
+    assert report["clock"] == "lockstep" and report["deadline_misses"] == 0 and report["rejected_messages"] == 0
+    assert_same_flight(report, local_report("paper.toml"), exact=True)
+    pids = {i: d["pid"] for i, d in report["drones"].items()}
+    assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
+    assert (latest / "logs" / "agent-d4.log").is_file()
+    verify(latest / "recording.rrd")  # recorded by a `cooplift view` process
+    rows = rows_per_entity(latest / "recording.rrd")
+    assert rows["/world/drones/d1"] == round(report["sim_time_s"] / 0.1) + 1 and rows["/world/drones/d4"] > 0
+    assert "waypoints 5/5" in r.stdout and "report:" in r.stdout and "open it with: rerun" in r.stdout

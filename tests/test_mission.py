@@ -164,36 +164,6 @@ def test_report_is_a_plain_json_struct(paper_report):
     assert msgspec.json.decode(msgspec.json.encode(paper_report)) == json.loads(json.dumps(paper_report))
 
 
-@pytest.mark.network
-@pytest.mark.slow
-def test_the_demo_writes_its_run_folder_and_flies_the_local_runs_very_numbers(tmp_path, monkeypatch, capsys,
-                                                                               local_report):
-    """The demo as the user runs it: one process per drone over Zenoh (on a free port here), lockstep. Every flown
-    figure and the final state equal those of a --local run made in this session, to the last bits (EXACT): the
-    transport adds nothing and loses nothing."""
-    from tests.helpers import free_port
-
-    monkeypatch.chdir(tmp_path)
-    assert main(["demo", "--listen", f"tcp/127.0.0.1:{free_port()}"]) == 0
-    latest = tmp_path / "runs" / "latest"
-    assert latest.is_symlink() and (latest / "report.json").is_file()
-    assert (latest / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (latest / "trace.npz").is_file()
-    report = json.loads((latest / "report.json").read_text())
-    assert report["ok"] and report["scenario"] == "paper-lift" and report["mode"] == "distributed"
-    assert report["clock"] == "lockstep" and report["deadline_misses"] == 0 and report["rejected_messages"] == 0
-    assert_same_flight(report, local_report("paper.toml"), exact=True)
-    pids = {i: d["pid"] for i, d in report["drones"].items()}
-    assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
-    assert (latest / "logs" / "agent-d4.log").is_file()
-    from tests.test_viewer import rows_per_entity, verify  # recorded by a `cooplift view` process
-
-    verify(latest / "recording.rrd")
-    rows = rows_per_entity(latest / "recording.rrd")
-    assert rows["/world/drones/d1"] == round(report["sim_time_s"] / 0.1) + 1 and rows["/world/drones/d4"] > 0
-    out = capsys.readouterr().out
-    assert "waypoints 5/5" in out and "report:" in out and "open it with: rerun" in out
-
-
 @pytest.mark.slow
 def test_the_readme_example_scenario_flies(tmp_path):
     import re
