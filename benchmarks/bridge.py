@@ -133,12 +133,21 @@ def mission(scenario_path: Path) -> dict:
     return row
 
 
+def _one_drone(path: Path) -> Path:
+    """The scenario file at path with its first drone alone (its other [[drones]] tables cut from the text)."""
+    text = path.read_text()
+    first = text.index("[[drones]]")
+    rest = text.index("[[drones]]", first + 1)
+    path.write_text(text[:rest] + text[text.index("[plan]", rest):])
+    return path
+
+
 def run(json_path: str | None = None, quick: bool = False) -> dict:
     from app.cli import DEFAULT_SCENARIO
 
     scenarios = DEFAULT_SCENARIO.parent
-    with tempfile.TemporaryDirectory() as tmp:  # --quick: the drones alone, to their first waypoint and down
-        route = cut_route(scenarios / "drones-only.toml", [(0.0, 0.0, 1.0)], Path(tmp)) if quick else \
+    with tempfile.TemporaryDirectory() as tmp:  # --quick: one drone, no box, to 1 m and down (a smoke test)
+        route = _one_drone(cut_route(scenarios / "drones-only.toml", [(0.0, 0.0, 1.0)], Path(tmp))) if quick else \
             scenarios / "paper-three.toml"
         rows = [latency(200 if quick else 5000), throughput(0.5 if quick else 5.0), mission(route)]
     return emit("bridge", rows, json_path, notes={
