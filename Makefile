@@ -20,11 +20,12 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.installed-run
 	$(BIN)/cooplift demo
 
-# Both cores, test by test (pytest-xdist); tests that share a fixture which flies a mission keep to one worker
-# (xdist_group). Four workers were 20 % faster but loaded the machine to 10 runnable processes per core, and the
-# realtime fault and MAVLink tests then failed.
+# Four workers on two cores, test by test (pytest-xdist); tests that share a fixture which flies a mission keep to
+# one worker (xdist_group). Many tests wait on a realtime clock or a wall-clock pace (MAVLink, the realtime faults),
+# so two workers left the cores idle: 9:24-9:55 with -n 2, 8:27 with -n 3, 7:15-8:13 with -n 4 (342 tests, one
+# afternoon); beside `stress-ng --cpu 2` -n 4 passed too (10:29).
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=15
+	$(BIN)/python -m pytest -q -n 4 --dist loadgroup --durations=15
 
 # The edit loop: unit and property tests, no mission flown, no process started (under a minute).
 test-fast: $(VENV)/.installed-test

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
+from agents.linalg import solve_dare
 from agents.model import hover_input, hover_model
 from agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
 from agents.observer import DisturbanceObserver, thrust_residual_n
@@ -96,7 +96,7 @@ class Controller:
         self.cfg, self.vehicle, self.gravity, self.dt = cfg, vehicle, gravity, dt
         self.model = hover_model(vehicle, gravity, dt, cfg.discretization)
         Q, R = weights(cfg, vehicle, gravity)
-        P = solve_discrete_are(self.model.A, self.model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
+        P = solve_dare(self.model.A, self.model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
         self.problem = MPCProblem(self.model, Q, R, 0.5 * (P + P.T), cfg.horizon, vehicle.max_rotor_force,
                                   np.deg2rad(cfg.max_tilt_deg), np.deg2rad(cfg.max_rate_deg_s))
         self.backend = make_backend(cfg.backend, self.problem)

@@ -9,8 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
+from agents.linalg import expm
 from cooplift.scenario import Vehicle
 from cooplift.state import L_ANG, L_POS, L_RATE, L_VEL, LIN_DIM, N_DIST, N_INPUTS, PITCH, ROLL
 

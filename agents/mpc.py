@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import scipy.sparse as sp
 
 from agents.model import LinearModel
 from cooplift.state import LIN_DIM, N_DIST, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE
@@ -75,7 +74,10 @@ class MPCProblem:
 
     def stage_weights(self) -> np.ndarray:
         """(N*12, N*12) block diagonal of Q (steps 1..N-1) and P (step N)."""
-        return sp.block_diag([self.Q] * (self.horizon - 1) + [self.P]).toarray()
+        n = LIN_DIM * self.horizon
+        out = np.kron(np.eye(self.horizon), self.Q)
+        out[n - LIN_DIM:, n - LIN_DIM:] = self.P
+        return out
 
 
 @dataclass(frozen=True)
@@ -205,6 +207,7 @@ class OsqpBackend:
 
     def __init__(self, problem: MPCProblem, eps: float = 1e-5, max_iter: int = 20000, slack_unit: float = 1e-2) -> None:
         import osqp  # noqa: PLC0415
+        import scipy.sparse as sp  # noqa: PLC0415  (not at import: an agent on DAQP starts without scipy)
 
         self.slack_unit = slack_unit
         self.problem = problem

@@ -313,6 +313,32 @@ def test_predicted_plan_respects_the_limits_in_a_step():
     assert np.abs(out.predicted_states[1:-1, [ROLL_RATE, PITCH_RATE]]).max() <= lim_r + 1e-6
 
 
+@pytest.mark.parametrize("name", ["paper.toml", "classes/crazyflie.toml", "classes/heavy.toml"])
+def test_the_agents_own_expm_and_riccati_solver_equal_scipys(name):
+    """agents/linalg.py (an agent starts without scipy) against scipy.linalg, on each class's hover model at its
+    control period and at 1 s (a larger norm: more squarings); and on a random matrix."""
+    import scipy.linalg as sl
+
+    from agents.controller import weights
+    from agents.linalg import expm, solve_dare
+    from cooplift.scenario import load_scenario
+    from tests.conftest import ROOT
+
+    s = load_scenario(ROOT / "scenarios" / name)
+    c = continuous(s.vehicle, G)
+    inputs = np.hstack([c.B, c.b[:, None], c.Bd])
+    block = np.zeros((LIN_DIM + inputs.shape[1],) * 2)
+    block[:LIN_DIM, :LIN_DIM], block[:LIN_DIM, LIN_DIM:] = c.A, inputs
+    for M in (block * s.sim.control_dt, block * 1.0, np.random.default_rng(0).normal(0.0, 3.0, (8, 8))):
+        np.testing.assert_allclose(expm(M), sl.expm(M), rtol=0, atol=1e-13 * np.abs(sl.expm(M)).max())
+    m = hover_model(s.vehicle, G, s.sim.control_dt)
+    Q, R = weights(s.controller, s.vehicle, G)
+    P = sl.solve_discrete_are(m.A, m.B, Q, R)
+    np.testing.assert_allclose(solve_dare(m.A, m.B, Q, R), P, rtol=0, atol=1e-12 * np.abs(P).max())
+    with pytest.raises(ArithmeticError, match="did not converge"):  # an unstabilisable pair: no solution
+        solve_dare(np.diag([2.0, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))
+
+
 def test_lqr_backend_is_the_infinite_horizon_lqr_law():
     """Unconstrained, with the Riccati terminal cost, the condensed problem's first input is u_inf - K (x0 - x_inf)
     with K the infinite-horizon LQR gain: an independent check of the condensed cost."""
