@@ -107,13 +107,21 @@ def fly_late(delays: list[int], victim: str = "d2", seed: int = 0) -> tuple[dict
     return fly(Link(lambda: 0.0), ticks_late(rng, delays), victim)
 
 
+@pytest.fixture(scope="module")
+def clean():
+    """The clean run every lagged one is compared with (the same each time: flown once per worker)."""
+    report, agent, _ = fly_late([0])
+    return report, agent
+
+
 def _ratio(late: dict, clean: dict) -> float:
     return late["drones"]["d2"]["tracking_rmse_m"] / clean["drones"]["d2"]["tracking_rmse_m"]
 
 
 @pytest.mark.timeout(120)
-def test_an_agent_whose_commands_come_0_to_3_ticks_late_sends_them_ahead_and_flies_nearly_as_well():
-    clean, agent, _ = fly_late([0])
+@pytest.mark.xdist_group("latency-clean")  # one worker flies the clean run once
+def test_an_agent_whose_commands_come_0_to_3_ticks_late_sends_them_ahead_and_flies_nearly_as_well(clean):
+    clean, agent = clean
     assert agent.max_lead == 0 and clean["ok"]
     late, agent, sent = fly_late([0, 1, 2, 3])
     assert late["ok"] and late["waypoints_reached"] == clean["waypoints_reached"], late["failure"]
@@ -126,8 +134,9 @@ def test_an_agent_whose_commands_come_0_to_3_ticks_late_sends_them_ahead_and_fli
 
 
 @pytest.mark.timeout(120)
-def test_a_steady_lag_costs_little_because_the_reference_is_extrapolated_with_its_acceleration():
-    clean, _, _ = fly_late([0])
+@pytest.mark.xdist_group("latency-clean")
+def test_a_steady_lag_costs_little_because_the_reference_is_extrapolated_with_its_acceleration(clean):
+    clean, _ = clean
     late, agent, _ = fly_late([2])
     assert agent.max_lead == 3 and agent.lead == 2 and late["ok"]  # (the first sign of a late link counts as the
     # longest lag, until 30 s of lags say otherwise)
@@ -149,9 +158,10 @@ def test_a_drone_without_a_command_for_its_tick_flies_the_plan_of_the_last_one()
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.xdist_group("latency-clean")
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_behind_the_benchmarks_lossy_link_a_drone_tracks_within_one_and_a_half_times_its_clean_run(seed):
-    clean, _, _ = fly_late([0])
+def test_behind_the_benchmarks_lossy_link_a_drone_tracks_within_one_and_a_half_times_its_clean_run(seed, clean):
+    clean, _ = clean
     rng = random.Random(seed)
     late, agent, _ = fly(lossy_tcp(rng), lossy_tcp(rng))
     assert late["ok"], late["failure"]
