@@ -21,6 +21,7 @@ from datetime import datetime
 from pathlib import Path
 
 from cooplift import wire
+from cooplift.ports import free_port
 from cooplift.report import EXIT_CODES, Outcome, Status, fallback_path
 from cooplift.scenario import Scenario
 from cooplift.wire import Keys, Progress
@@ -116,13 +117,13 @@ class Launch:
     def start_drone(self, drone_id: str, start=None) -> None:
         """A drone's agent and, --via-mavlink, its emulated vehicle and its bridge on a UDP port of their own."""
         if drone_id in self.external:
-            port = _free_udp_port()
+            port = free_port("udp")
             self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
                         "--standalone", str(self.scenario_path))
             self._spawn(f"bridge-{drone_id}", "bridge", "--id", drone_id, "--mavlink", f"udpout:127.0.0.1:{port}",
                         "--arm", "--stamp", "ref", *self._zenoh_args())
         elif self.via_mavlink:
-            port, sysid = _free_udp_port(), len([c for c in self.children if c.name.startswith("vehicle-")]) + 1
+            port, sysid = free_port("udp"), len([c for c in self.children if c.name.startswith("vehicle-")]) + 1
             wait_ms = 500.0 if self.clock == "lockstep" else \
                 500.0 * self.scenario.sim.control_dt / (self.speed or 1.0)
             self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
@@ -168,13 +169,6 @@ def processes_of(run: str) -> list[int]:
     """Live processes started for this run (their command line names it): none may outlive it."""
     out = subprocess.run(["pgrep", "-f", "--", f"--run {run}"], capture_output=True, text=True).stdout
     return [int(p) for p in out.split() if int(p) != os.getpid()]
-
-
-def _free_udp_port() -> int:
-    """A UDP port on loopback that nothing holds now (the kernel's choice)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

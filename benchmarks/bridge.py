@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import queue
-import socket
 import tempfile
 import threading
 import time
@@ -22,6 +21,7 @@ from bridge.link import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Reader, open_lin
 from bridge.process import Bridge
 from bridge.vehicle import Autopilot
 from bridge.vehicle_process import VehicleNode
+from cooplift.ports import free_port
 from cooplift.scenario import Vehicle
 from cooplift.state import drone_at_rest
 from cooplift.wire import Command
@@ -32,9 +32,7 @@ DT = 0.1
 
 def _pair():
     """A bridge and an emulated vehicle (armed, in offboard) on a fresh UDP port of loopback."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port("udp")
     vehicle = Vehicle()
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     vconn = open_link(f"udpin:127.0.0.1:{port}", 1, AUTOPILOT_COMPONENT)
@@ -118,9 +116,7 @@ def mission(scenario_path: Path) -> dict:
     scenario = load_scenario(scenario_path)
     row = {"metric": "mission", "scenario": scenario.name}
     for name, via in (("direct", False), ("mavlink", True)):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = free_port()
         with tempfile.TemporaryDirectory() as tmp:
             launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",
                             endpoint=f"tcp/127.0.0.1:{port}", run=f"bench-bridge-{name}-{port}", via_mavlink=via)

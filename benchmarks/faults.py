@@ -25,7 +25,6 @@ import json
 import os
 import random
 import signal
-import socket
 import tempfile
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np
 
 from app.launcher import processes_of
 from benchmarks.common import emit
+from cooplift.ports import free_port
 from cooplift.wire import Phase
 
 SIGNALS = {"agent_kill": signal.SIGKILL, "agent_freeze": signal.SIGSTOP, "sim_kill": signal.SIGKILL,
@@ -46,12 +46,6 @@ TARGETS = {"agent_kill": "detected <= 0.5 s, >= 19 of 20 complete with the box n
            "lossy_link": "mission ok, tracking <= 1.5x the clean run's",
            "fuzz": "0 crashes in 10,000"}
 SPEED = 4.0  # simulated s per wall s of the realtime trials
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _outcome(kind: str, seed: int, victim: str, report: dict | None, why: str | None, run: str) -> dict:
@@ -79,7 +73,7 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = SPEED, windo
     into_cruise_s = rng.uniform(*window_s)
     hit: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        port = _port()
+        port = free_port()
         run = f"faults-{kind.replace('_', '-')}-{seed}-{port}"
         launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs", clock="realtime",
                         speed=speed, endpoint=f"tcp/127.0.0.1:{port}", run=run,
@@ -124,7 +118,7 @@ def slow(seed: int, scenario_path: Path, deadline_ms: float = 20.0, over: float 
     lockstep = seed % 2 == 0
     tick_ms = scenario.sim.control_dt * 1e3 / speed
     with tempfile.TemporaryDirectory() as tmp:
-        port = _port()
+        port = free_port()
         run = f"faults-slow-{seed}-{port}"
         launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",
                         clock="lockstep" if lockstep else "realtime", speed=None if lockstep else speed,
@@ -147,7 +141,7 @@ def lossy(seed: int, scenario_path: Path, link: dict | None = None) -> dict:
     agent = random.Random(seed).choice([d.id for d in scenario.drones])
     out: dict = {}
     for name in ("clean", "bad"):
-        port = _port()
+        port = free_port()
         run = f"faults-lossy-{name}-{seed}-{port}"
         with tempfile.TemporaryDirectory() as tmp, BadLink(port, seed=seed, **(link or {})) as bad:
             launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs", clock="realtime",
@@ -176,7 +170,7 @@ def fuzz(seed: int, scenario_path: Path) -> dict:
     scenario = load_scenario(scenario_path)
     sent: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        port = _port()
+        port = free_port()
         run = f"faults-fuzz-{seed}-{port}"
         endpoint = f"tcp/127.0.0.1:{port}"
         launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import random
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
+
+from cooplift.ports import free_port
 
 RTO_S = 0.2  # Linux's minimum TCP retransmission timeout: what one lost segment costs
 
@@ -34,9 +35,7 @@ class BadLink:
 
     def __enter__(self) -> BadLink:
         self._rng.seed(self.seed)
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
+        self.port = free_port()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()

@@ -7,13 +7,13 @@ circuits: measured first by flying one and two circuits in one process)."""
 
 from __future__ import annotations
 
-import socket
 import tempfile
 import time
 from pathlib import Path
 
 from benchmarks.common import emit
 from benchmarks.proxy import BadLink
+from cooplift.ports import free_port
 
 FLAP_S = 0.5
 CIRCUIT = [(0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (1.0, 1.0, 1.2), (0.0, 1.0, 1.0)]
@@ -46,9 +46,7 @@ def run(json_path: str | None = None, quick: bool = False, minutes: float | None
     one, two = (run_local(parse_scenario(scenario_text(k, 600.0), "soak.toml"))["sim_time_s"] for k in (1, 2))
     circuits = max(1, 1 + round((minutes * 60.0 - one) / (two - one)))  # the first includes the climb
     text = scenario_text(circuits, (one + (circuits - 1) * (two - one)) * 1.5 + 60.0)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     rss: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as tmp, BadLink(port, delay_s=0.0, jitter_s=0.0, loss=0.0,
                                                        flap_every_s=60.0, flap_s=FLAP_S) as link:

@@ -7,13 +7,13 @@ the planner and wake-ups), and each agent process's peak resident memory."""
 from __future__ import annotations
 
 import math
-import socket
 import tempfile
 import time
 from pathlib import Path
 
 from benchmarks.common import emit
 from cooplift.geometry import check_formations
+from cooplift.ports import free_port
 from cooplift.scenario import parse_scenario
 
 TEAMS = (3, 8, 16, 32, 64)
@@ -59,15 +59,9 @@ def measure(n: int, duration_s: float, port: int) -> dict:
                                   "gather")}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run(json_path: str | None = None, quick: bool = False) -> dict:
     teams = (3, 8) if quick else TEAMS
-    rows = [measure(n, 2.0 if quick else 30.0, _free_port()) for n in teams]
+    rows = [measure(n, 2.0 if quick else 30.0, free_port()) for n in teams]
     return emit("swarm", rows, json_path, notes={
         "setup": "lockstep, control_dt 0.1 s, physics_dt 1 ms, each agent its own process, simhost a Zenoh router "
                  "on loopback, every other role a client; realtime_factor over the ticking only",

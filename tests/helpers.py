@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import socket
-
 import numpy as np
 
 from agents.controller import Controller
+from cooplift.ports import free_port  # noqa: F401  (the tests take it from here)
 from cooplift.scenario import ControllerConfig, Vehicle
 from cooplift.state import quat_to_euler
 from simhost.world import World
@@ -42,13 +41,6 @@ def fly(target, seconds, start=(0.0, 0.0, 0.0), force_n=None, onset_s=0.0, cfg=N
     if record_w:
         result["ws"] = ws
     return result
-
-
-def free_port() -> int:
-    """A TCP port on loopback that nothing listens on now (the OS picks it)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def reap(proc) -> None:

@@ -33,12 +33,6 @@ pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(240)]
 G = 9.81
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Peer:
     """The other end of a link, written with plain pymavlink: frames land in a queue, with their arrival time."""
 
@@ -164,7 +158,7 @@ def stream_for(peer: Peer, seconds: float, thrust: float, roll_deg: float = 0.0)
 
 
 def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_stop():
-    port = free_udp_port()
+    port = free_port("udp")
     proc = start_vehicle(port=port)
     peer = Peer(f"udpout:127.0.0.1:{port}", 1, 191)
     try:
@@ -295,7 +289,7 @@ def hover_command(tick: int = 0, **over) -> Command:
 
 
 def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_a_second_of_them():
-    port = free_udp_port()
+    port = free_port("udp")
     px4 = FakePx4(port)
     log: list = []
     bridge, inbox = make_bridge(port, log)
@@ -335,7 +329,7 @@ def test_the_bridge_streams_only_fresh_finite_setpoints_and_switches_mode_after_
 
 
 def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_ignored():
-    port = free_udp_port()
+    port = free_port("udp")
     px4 = FakePx4(port)
     out: list = []
     bridge, inbox = make_bridge(port, out)
@@ -380,7 +374,7 @@ def test_telemetry_becomes_the_drones_state_and_bad_or_foreign_telemetry_is_igno
 def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tmp_path):
     key = os.urandom(32)
     (tmp_path / "key").write_text(key.hex())
-    port = free_udp_port()
+    port = free_port("udp")
     proc = start_vehicle("--signing-key", str(tmp_path / "key"), port=port)
     try:
         for name, peer_key in (("unsigned", None), ("wrongly signed", os.urandom(32))):
@@ -439,7 +433,7 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
 
 
 def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
-    port = free_udp_port()
+    port = free_port("udp")
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "app.cli", "bridge", "--id", "d1", "--mavlink",
                            f"udpout:127.0.0.1:{port}", "--connect-timeout", "1.5"], capture_output=True, text=True,
@@ -520,7 +514,7 @@ def test_an_agent_flies_a_vehicle_the_simhost_does_not_own(tmp_path):
 
 
 def test_the_bridge_ends_with_the_reason_when_the_vehicle_refuses_offboard():
-    port = free_udp_port()
+    port = free_port("udp")
     px4 = FakePx4(port, deny=(mavlink.MAV_CMD_DO_SET_MODE,))
     bridge, inbox = make_bridge(port, [])
     try:
@@ -533,7 +527,7 @@ def test_the_bridge_ends_with_the_reason_when_the_vehicle_refuses_offboard():
 def test_a_signed_bridge_talks_only_to_a_signed_vehicle():
     key = os.urandom(32)
     for vehicle_key, talks in ((key, True), (None, False), (os.urandom(32), False)):
-        port = free_udp_port()
+        port = free_port("udp")
         px4 = FakePx4(port, key=vehicle_key)
         bridge, inbox = make_bridge(port, [], key=key)
         try:
@@ -574,7 +568,7 @@ def test_a_udp_flood_leaves_the_reader_bounded_and_the_link_alive():
 
     from bridge.link import MAX_BACKLOG, MAX_UNPARSED_BYTES
 
-    port = free_udp_port()
+    port = free_port("udp")
     conn = open_link(f"udpin:127.0.0.1:{port}", 1, 1)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     reader = Reader(conn, 1, inbox.put, backlog=inbox.qsize).start()

@@ -18,7 +18,8 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from bridge import frames
 from cooplift.scenario import Vehicle, load_scenario
 from tests.conftest import ROOT
-from tests.test_mavlink import free_udp_port, hover_command, pump, start_vehicle, stop
+from tests.helpers import free_port
+from tests.test_mavlink import hover_command, pump, start_vehicle, stop
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(120)]
 G = 9.81
@@ -41,7 +42,7 @@ def test_mavsdk_as_ground_station_discovers_arms_and_flies_the_emulated_vehicle_
     from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    port = free_udp_port()
+    port = free_port("udp")
     proc = start_vehicle(port=port)
 
     async def fly() -> dict:
@@ -92,7 +93,7 @@ def test_mavsdk_as_the_autopilot_receives_the_bridges_arm_mode_switch_and_exact_
     from bridge.link import Reader, open_link
     from bridge.process import Bridge
 
-    port = free_udp_port()
+    port = free_port("udp")
     v = Vehicle()
     f = v.mass * G / 4
     cmd = hover_command(rotor_forces_n=(1.1 * f, 1.2 * f, 1.0 * f, 1.1 * f), next_att_rad=(0.05, -0.03, 0.4),
