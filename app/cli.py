@@ -19,7 +19,6 @@ from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = (EXIT_CODES[s] for s in (  # interrupted: 128 + N
     Status.COMPLETED, Status.FAILED, Status.BAD_INPUT, Status.INTERNAL))  # one table: cooplift.report
 DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
-NOT_BUILT: tuple[str, ...] = ()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -250,9 +249,6 @@ def _parser() -> argparse.ArgumentParser:
                        help="into a folder that holds certificates: remove them and make all new")
     certs.add_argument("--host", action="append", default=[], metavar="NAME",
                        help="an address or name the simhost is reached at, besides 127.0.0.1 (repeatable)")
-
-    for role in NOT_BUILT:
-        sub.add_parser(role, help=f"the {role} role alone (not built yet)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
     bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge", "faults", "soak"])
@@ -728,10 +724,6 @@ def _vehicle(args: argparse.Namespace) -> int:
         return _bad(str(exc))
 
 
-def _not_built(args: argparse.Namespace) -> int:
-    return _bad(f"{args.command}: not built yet (see the issues: the MAVLink bridge and the rerun viewer)")
-
-
 def _bad(message: str) -> int:
     print(f"cooplift: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
@@ -844,7 +836,7 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
     handler = {"demo": _demo, "check": _check, "run": _run, "bench": _bench, "certs": _certs,
-               **ROLES}.get(args.command, _not_built)
+               **ROLES}[args.command]
     try:
         return handler(args)
     except ScenarioError as exc:
