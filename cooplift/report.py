@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import signal
 from enum import StrEnum
 from pathlib import Path
 from typing import NamedTuple
+
+import msgspec
 
 
 class Status(StrEnum):
@@ -61,15 +61,11 @@ def report_exit_code(report: dict) -> int:
     return exit_code(report["status"], report.get("signal"))
 
 
-def finite_json(value):
-    """Replace non-finite floats by None so the report is strict JSON (and a NaN cannot hide in it)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: finite_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite_json(v) for v in value]
-    return value
+def _plain(value):
+    """A numpy scalar in the report as the Python number it holds (msgspec encodes only the builtin types)."""
+    if hasattr(value, "item") and not hasattr(value, "__len__"):
+        return value.item()
+    raise NotImplementedError(f"a report holds {type(value).__name__}, which JSON cannot")
 
 
 def write_report(report: dict, path: Path) -> None:
@@ -78,7 +74,8 @@ def write_report(report: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(finite_json(report), indent=2, allow_nan=False) + "\n")
+        # strict JSON: msgspec writes a non-finite float as null, so a NaN cannot hide in the report
+        tmp.write_bytes(msgspec.json.format(msgspec.json.encode(report, enc_hook=_plain), indent=2) + b"\n")
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

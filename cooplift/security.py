@@ -15,6 +15,8 @@ import ipaddress
 import os
 from pathlib import Path
 
+from cooplift.wire import Keys
+
 CA = "ca"
 FIXED_ROLES = ("sim", "planner", "view", "user")
 
@@ -192,56 +194,52 @@ def _leaf(ca_key, ca_cert, cn: str, hosts):
 
 
 # --- the access rules -------------------------------------------------------------------------------------------
-def _rules_of(cn: str, p: str) -> list[tuple[str, str, list[str]]]:
-    """(flow, messages, keys) that identity cn may use in run prefix p; every client also gets _COMMON."""
+def _rules_of(cn: str, k: Keys) -> list[tuple[str, str, list[str]]]:
+    """(flow, messages, keys) that identity cn may use in run k; every client also gets _common."""
     sub = lambda *keys: [("ingress", "declare_subscriber", list(keys)), ("egress", "put delete", list(keys))]  # noqa: E731
     put = lambda *keys: [("ingress", "put delete", list(keys))]  # noqa: E731
     token = lambda *keys: [("ingress", "liveliness_token", list(keys))]  # noqa: E731
+    asks = lambda key: [("ingress", "query", [key]), ("egress", "reply", [key])]  # noqa: E731
     role, _, i = cn.partition("-")
     if role == "agent":
-        return [*put(f"{p}/drone/{i}/cmd"), *sub(f"{p}/drone/{i}/state", f"{p}/drone/{i}/ref"),
-                ("ingress", "query", [f"{p}/sim/join"]), ("egress", "reply", [f"{p}/sim/join"]),
-                *token(f"{p}/alive/agent/{i}/*")]
+        return [*put(k.cmd(i)), *sub(k.state(i), k.ref(i)), *asks(k.join), *token(k.alive_agent(i, "*"))]
     if role == "bridge":
-        return [*put(f"{p}/drone/{i}/state"), *sub(f"{p}/drone/{i}/cmd", f"{p}/drone/{i}/ref"),
-                *token(f"{p}/alive/vehicle/{i}")]
+        return [*put(k.state(i)), *sub(k.cmd(i), k.ref(i)), *token(k.alive_vehicle(i))]
     if role == "vehicle":
-        return [*put(f"{p}/drone/{i}/actuators"), *sub(f"{p}/drone/{i}/truth"), *token(f"{p}/alive/vehicle/{i}")]
+        return [*put(k.actuators(i)), *sub(k.truth(i)), *token(k.alive_vehicle(i))]
     if role == "planner":
-        return [*sub(f"{p}/sim/world"), *put(f"{p}/drone/*/ref", f"{p}/planner/plan"),
-                ("ingress", "declare_queryable", [f"{p}/planner/goal"]), ("egress", "query", [f"{p}/planner/goal"]),
-                ("ingress", "reply", [f"{p}/planner/goal"]), *token(f"{p}/alive/planner")]
+        return [*sub(k.world), *put(k.ref("*"), k.plan), ("ingress", "declare_queryable", [k.goal]), *asks(k.goal),
+                ("ingress", "reply", [k.goal]), *token(k.alive_planner)]
     if role == "view":
-        return [*sub(f"{p}/sim/world"), *token(f"{p}/alive/view/*")]
+        return [*sub(k.world), *token(k.alive_view("*"))]
     if role == "user":  # the launcher, `cooplift goal`, a watcher: progress, liveliness, goals
-        return [*sub(f"{p}/sim/progress"), ("ingress", "declare_liveliness_subscriber liveliness_query",
-                                            [f"{p}/alive/**"]), ("egress", "liveliness_token", [f"{p}/alive/**"]),
-                ("ingress", "query", [f"{p}/planner/goal"]), ("egress", "reply", [f"{p}/planner/goal"])]
+        return [*sub(k.progress), ("ingress", "declare_liveliness_subscriber liveliness_query", [k.alive_all]),
+                ("egress", "liveliness_token", [k.alive_all]), *asks(k.goal)]
     return []
 
 
-def _common(p: str) -> list[tuple[str, str, list[str]]]:
+def _common(k: Keys) -> list[tuple[str, str, list[str]]]:
     """What every client needs: find and watch the simhost, read the scenario, and learn that its publications
     have subscribers (a publisher that is told of none sends nothing; this reveals that subscriptions exist, never
     data)."""
-    return [("ingress", "declare_liveliness_subscriber liveliness_query", ["cooplift/*/alive/sim"]),
-            ("egress", "liveliness_token", ["cooplift/*/alive/sim"]),
-            ("ingress", "query", [f"{p}/sim/scenario"]), ("egress", "reply", [f"{p}/sim/scenario"]),
-            ("egress", "declare_subscriber declare_queryable", ["cooplift/**"])]
+    any_sim = Keys("*").alive_sim
+    return [("ingress", "declare_liveliness_subscriber liveliness_query", [any_sim]),
+            ("egress", "liveliness_token", [any_sim]), ("ingress", "query", [k.scenario]),
+            ("egress", "reply", [k.scenario]), ("egress", "declare_subscriber declare_queryable", [Keys.ALL])]
 
 
 def access_control(run: str, folder: str | Path) -> dict:
     """The router's access_control config for this run and the identities in folder."""
-    p = f"cooplift/{run}"
+    keys = Keys(run)
     rules, subjects, policies = [], [], []
     for cn in identities(folder):
         if cn == "sim":
             continue  # the router's own session
         ids = []
-        for k, (flow, messages, keys) in enumerate([*_common(p), *_rules_of(cn, p)]):
-            rid = f"{cn}-{k}"
+        for n, (flow, messages, exprs) in enumerate([*_common(keys), *_rules_of(cn, keys)]):
+            rid = f"{cn}-{n}"
             rules.append({"id": rid, "permission": "allow", "flows": [flow], "messages": messages.split(),
-                          "key_exprs": keys})
+                          "key_exprs": exprs})
             ids.append(rid)
         subjects.append({"id": f"s-{cn}", "cert_common_names": [cn]})
         policies.append({"rules": ids, "subjects": [f"s-{cn}"]})

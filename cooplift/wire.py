@@ -270,6 +270,20 @@ class JoinReply(_Msg, frozen=True):
     # commands come late sends them ahead; in lockstep the clock waits for them instead (a lead would let it run
     # ahead of a slow agent)
 
+    def check(self) -> None:
+        """A refusal says why; an acceptance carries all an agent needs to build its controller and fly."""
+        super().check()
+        if not self.ok:
+            if not self.reason:
+                raise ValueError("reason: a refused join must say why")
+            return
+        if not self.id or self.vehicle is None or self.controller is None:
+            raise ValueError("an accepted join must name the drone, its vehicle and its controller")
+        _bounded("t_s", (self.t_s,))
+        for name, value in (("gravity", self.gravity), ("control_dt", self.control_dt)):
+            if not 0.0 < value <= MAX_ABS:  # (NaN fails the comparison too)
+                raise ValueError(f"{name}: {value} is not a positive finite number")
+
 
 class Goal(_Msg, frozen=True):
     """New box waypoints [m; world ENU]: they replace the ones not reached yet."""
@@ -284,6 +298,11 @@ class Goal(_Msg, frozen=True):
 class GoalReply(_Msg, frozen=True):
     ok: bool
     reason: str | None = None
+
+    def check(self) -> None:
+        super().check()
+        if not self.ok and not self.reason:
+            raise ValueError("reason: a refused goal must say why")
 
 
 class Progress(_Msg, frozen=True):
@@ -377,6 +396,8 @@ def check_run(run: str) -> str | None:
 class Keys:
     """The key expressions of one run (run may be '*' to find a run)."""
 
+    ALL = "cooplift/**"  # every run's every key
+
     def __init__(self, run: str) -> None:
         self.run = run
         self.prefix = f"cooplift/{run}"
@@ -429,6 +450,11 @@ class Keys:
         if len(parts) == 4 and parts[1] == "agent":
             return "agent", parts[2], parts[3]
         return "", None, None
+
+    @staticmethod
+    def run_of(key: str) -> str:
+        """The run id of any key of a run (cooplift/<run>/...)."""
+        return key.split("/")[1]
 
     @staticmethod
     def drone_of(key: str) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-from cooplift.wire import MAX_PAYLOAD_BYTES
+from cooplift.wire import MAX_PAYLOAD_BYTES, Keys
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # CONTRACT.md: a run's simhost listens here unless told otherwise
 DEFAULT_RUN = "default"
@@ -125,7 +125,7 @@ def find_sim(session, run: str, timeout_s: float) -> str:
     import queue
 
     seen: queue.SimpleQueue = queue.SimpleQueue()
-    sub = session.liveliness().declare_subscriber(f"cooplift/{run}/alive/sim", lambda s: seen.put(str(s.key_expr)),
+    sub = session.liveliness().declare_subscriber(Keys(run).alive_sim, lambda s: seen.put(str(s.key_expr)),
                                                   history=True)
     try:
         key = seen.get(timeout=timeout_s)
@@ -133,10 +133,10 @@ def find_sim(session, run: str, timeout_s: float) -> str:
         raise ZenohSetupError(f"no simhost of run {run!r} answered within {timeout_s:g} s") from None
     finally:
         sub.undeclare()
-    runs = {key.split("/")[1]}
+    runs = {Keys.run_of(key)}
     if run == "*":
-        runs |= {str(r.ok.key_expr).split("/")[1] for r in session.liveliness().get("cooplift/*/alive/sim",
-                                                                                      timeout=1.0) if r.ok}
+        runs |= {Keys.run_of(str(r.ok.key_expr)) for r in session.liveliness().get(Keys("*").alive_sim, timeout=1.0)
+                 if r.ok}
         if len(runs) > 1:
             raise ZenohSetupError(f"several runs are on this network ({', '.join(sorted(runs))}): pick one with --run")
     return runs.pop()
@@ -150,7 +150,7 @@ def watch_sim(session, run: str, on_gone) -> object:
         if sample.kind == zenoh.SampleKind.DELETE:
             on_gone()
 
-    return session.liveliness().declare_subscriber(f"cooplift/{run}/alive/sim", seen)
+    return session.liveliness().declare_subscriber(Keys(run).alive_sim, seen)
 
 
 def ask(session, key: str, request, reply_type, timeout_s: float, who: str):

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import msgspec
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -115,10 +116,28 @@ def test_the_force_estimate_is_judged_from_two_seconds_after_hooking():
     assert rec.drones["d1"].n_dist == 20
 
 
+def test_a_reply_is_checked_like_every_other_message():
+    """A refusal must say why; an accepted join must carry what the agent builds its controller from."""
+    from cooplift.scenario import ControllerConfig, Vehicle
+    from cooplift.wire import GoalReply, JoinReply
+
+    good = JoinReply(ok=True, id="d1", vehicle=Vehicle(), controller=ControllerConfig())
+    assert wire.decode(JoinReply, wire.encode(good)) == (good, None)
+    for bad, why in ((JoinReply(ok=False), "reason"), (JoinReply(ok=True, id="d1"), "vehicle"),
+                     (msgspec.structs.replace(good, control_dt=0.0), "control_dt"),
+                     (msgspec.structs.replace(good, gravity=math.nan), "gravity"),
+                     (msgspec.structs.replace(good, t_s=math.inf), "t_s"), (GoalReply(ok=False), "reason")):
+        msg, reason = wire.decode(type(bad), wire.encode(bad))
+        assert msg is None and why in reason, (bad, reason)
+    assert wire.decode(GoalReply, wire.encode(GoalReply(ok=False, reason="no route"))) == \
+        (GoalReply(ok=False, reason="no route"), None)
+
+
 def test_the_report_turns_non_finite_numbers_into_null(tmp_path):
     path = tmp_path / "report.json"
-    write_report({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}}, path)
-    assert json.loads(path.read_text()) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+    write_report({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}, "e": np.float64("nan"),
+                  "f": (np.float64(0.5), np.int64(2))}, path)
+    assert json.loads(path.read_text()) == {"a": None, "b": [1.0, None], "c": {"d": None}, "e": None, "f": [0.5, 2]}
     assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()
 
 
