@@ -366,8 +366,7 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
           arm: bool = False, on_stale: str = "none", stamp: str = "vehicle", connect_timeout_s: float = 10.0,
           start_timeout_s: float = 30.0) -> int:
     """Bridge drone `drone_id` of the running mission to the autopilot at `url` until the simhost goes away."""
-    from cooplift.zconfig import find_sim, open_session, watch_sim
-    from planner.process import fetch_scenario
+    from cooplift.zconfig import fetch_scenario, find_sim, open_session, watch_sim
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     log = lambda m: _log(drone_id, m)  # noqa: E731

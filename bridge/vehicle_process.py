@@ -100,8 +100,7 @@ def _open(drone_id: str, url: str, sysid: int, key: bytes | None, inbox: queue.S
 def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, setpoint_wait_s: float,
                   start_timeout_s: float = 30.0) -> int:
     """Fly the simhost's drone `drone_id`: its truth in, its rotor forces out, tick by tick. Exit code."""
-    from cooplift.zconfig import find_sim, open_session, watch_sim
-    from planner.process import fetch_scenario
+    from cooplift.zconfig import fetch_scenario, find_sim, open_session, watch_sim
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     with open_session(opts) as z:

@@ -335,7 +335,8 @@ def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
         dec = _DECODERS[kind] = msgspec.msgpack.Decoder(kind)
     try:
         msg = dec.decode(payload)
-        msg.check()
+        if isinstance(msg, _Msg):  # (a Scenario is validated by its decoder alone)
+            msg.check()
         return msg, None
     except (msgspec.ValidationError, msgspec.DecodeError, ValueError) as exc:
         return None, f"{kind.__name__}: {exc}"[:300]

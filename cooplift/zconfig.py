@@ -142,6 +142,21 @@ def find_sim(session, run: str, timeout_s: float) -> str:
     return runs.pop()
 
 
+def fetch_scenario(session, keys: Keys, timeout_s: float = 10.0):
+    """The scenario the simhost is flying (its sim/scenario queryable), decoded and validated by wire.decode;
+    ZenohSetupError naming what is wrong if it does not come or does not decode."""
+    from cooplift import wire
+    from cooplift.scenario import Scenario
+
+    for reply in session.get(keys.scenario, timeout=timeout_s):
+        if reply.ok is not None:
+            scenario, reason = wire.decode(Scenario, reply.ok.payload.to_bytes())
+            if scenario is None:
+                raise ZenohSetupError(f"the simhost's scenario does not decode: {reason}")
+            return scenario
+    raise ZenohSetupError(f"the simhost did not send its scenario within {timeout_s:g} s")
+
+
 def watch_sim(session, run: str, on_gone) -> object:
     """Call on_gone() when the simhost's liveliness token disappears; keep the returned subscriber."""
     import zenoh

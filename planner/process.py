@@ -6,28 +6,15 @@ from __future__ import annotations
 import queue
 import sys
 
-import msgspec
-
 from cooplift import wire
 from cooplift.scenario import Scenario
 from cooplift.wire import Goal, GoalReply, Keys, Snapshot
-from cooplift.zconfig import ZenohOptions, ZenohSetupError, find_sim, open_session, watch_sim
+from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 from planner.node import PlannerNode
 
 
 def _log(msg: str) -> None:
     print(f"[planner] {msg}", file=sys.stderr, flush=True)
-
-
-def fetch_scenario(z, keys: Keys, timeout_s: float = 10.0) -> Scenario:
-    """The scenario the simhost is flying (its sim/scenario queryable)."""
-    for reply in z.get(keys.scenario, timeout=timeout_s):
-        if reply.ok is not None:
-            try:
-                return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=Scenario)
-            except msgspec.ValidationError as exc:
-                raise ZenohSetupError(f"the simhost's scenario does not decode: {exc}") from None
-    raise ZenohSetupError("the simhost did not send its scenario")
 
 
 def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s: float = 30.0) -> int:

@@ -90,7 +90,7 @@ class SimProcess:
     # --- Zenoh side: callbacks only enqueue -------------------------------------------------------------------
     def _declare(self, z) -> list:
         k, put = self.keys, self.inbox.put
-        scenario_bytes = msgspec.msgpack.encode(self.s)
+        scenario_bytes = wire.encode(self.s)
 
         def on_scenario(query) -> None:
             query.reply(k.scenario, scenario_bytes)

@@ -116,6 +116,18 @@ def test_the_force_estimate_is_judged_from_two_seconds_after_hooking():
     assert rec.drones["d1"].n_dist == 20
 
 
+def test_the_scenario_a_role_fetches_decodes_through_wire():
+    """fetch_scenario (cooplift.zconfig) decodes the simhost's scenario with wire.decode: a bad one is a reason,
+    never an exception (a DecodeError escaped the planner's own decoder before)."""
+    from cooplift.scenario import Scenario
+
+    s = load_scenario(ROOT / "scenarios" / "paper.toml")
+    assert wire.decode(Scenario, wire.encode(s)) == (s, None)
+    for bad in (b"\xc1", wire.encode(msgspec.structs.replace(s, name="")), b"", msgspec.msgpack.encode({"x": 1})):
+        msg, reason = wire.decode(Scenario, bad)
+        assert msg is None and reason.startswith("Scenario: "), reason
+
+
 def test_a_reply_is_checked_like_every_other_message():
     """A refusal must say why; an accepted join must carry what the agent builds its controller from."""
     from cooplift.scenario import ControllerConfig, Vehicle

@@ -11,8 +11,7 @@ from pathlib import Path
 
 from cooplift import wire
 from cooplift.wire import Command, Keys, Plan, Snapshot
-from cooplift.zconfig import ZenohOptions, find_sim, open_session, watch_sim
-from planner.process import fetch_scenario
+from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 from viewer.log import RunLog
 
 
