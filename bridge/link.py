@@ -21,24 +21,27 @@ AUTOPILOT_COMPONENT = 1  # MAV_COMP_ID_AUTOPILOT1
 ONBOARD_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER: what a companion computer calls itself
 NO_TICK_MS = 2**32 - 1  # a setpoint's time_boot_ms when it answers no telemetry (the preflight stream)
 
-# PX4 custom modes: main mode << 16 | sub mode << 24 (REFERENCE.md)
-PX4_MAIN = {"manual": 1, "altctl": 2, "posctl": 3, "auto": 4, "acro": 5, "offboard": 6, "stabilized": 7}
-PX4_AUTO_SUB = {"takeoff": 2, "loiter": 3, "mission": 4, "rtl": 5, "land": 6}
-ARDUPILOT_GUIDED_NOGPS = 20  # ArduCopter custom mode number
-ARDUPILOT_MODES = {0: "stabilize", 2: "althold", 4: "guided", 5: "loiter", 6: "rtl", 9: "land", 20: "guided_nogps"}
+# The flight modes by pymavlink's own tables (what MAVProxy shows), named in lower case: PX4's custom_mode is
+# main << 16 | sub << 24 (REFERENCE.md; "loiter" is AUTO.LOITER, PX4's hold), ArduCopter's is a number.
+PX4_MODES = {name.lower(): (main, sub) for name, (_, main, sub) in mavutil.px4_map.items()}
+ARDUPILOT_GUIDED_NOGPS = next(n for n, name in mavutil.mode_mapping_acm.items() if name == "GUIDED_NOGPS")  # 20
 
 
-def px4_custom_mode(main: str, sub: str | None = None) -> int:
-    return PX4_MAIN[main] << 16 | (PX4_AUTO_SUB[sub] if sub else 0) << 24
+def px4_custom_mode(mode: str) -> int:
+    """The HEARTBEAT custom_mode of a PX4 mode ('offboard', 'loiter', 'land', 'posctl', ...)."""
+    main, sub = PX4_MODES[mode]
+    return main << 16 | sub << 24
 
 
 def px4_mode_name(custom_mode: int) -> str:
-    """'offboard', 'auto.loiter', ... of a PX4 HEARTBEAT custom_mode."""
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    name = next((k for k, v in PX4_MAIN.items() if v == main), f"main{main}")
-    if name == "auto":
-        name += "." + next((k for k, v in PX4_AUTO_SUB.items() if v == sub), f"sub{sub}")
-    return name
+    """'offboard', 'loiter', 'land', ... of a PX4 HEARTBEAT custom_mode ('unknown' for what pymavlink does not
+    know)."""
+    return mavutil.interpret_px4_mode(0, custom_mode).lower()
+
+
+def ardupilot_mode_name(custom_mode: int) -> str:
+    """'guided_nogps', 'alt_hold', ... of an ArduCopter HEARTBEAT custom_mode."""
+    return mavutil.mode_mapping_acm.get(custom_mode, f"mode{custom_mode}").lower()
 
 
 class LinkError(RuntimeError):

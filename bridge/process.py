@@ -27,10 +27,11 @@ from bridge.link import (
     AUTOPILOT_COMPONENT,
     NO_TICK_MS,
     ONBOARD_COMPONENT,
-    PX4_MAIN,
+    PX4_MODES,
     Frame,
     LinkError,
     Reader,
+    ardupilot_mode_name,
     mavlink,
     open_link,
     px4_mode_name,
@@ -194,7 +195,7 @@ class Bridge:
         streaming = self.stream_since is not None and wall_s - self.stream_since > STREAM_BEFORE_MODE_S
         if not self.in_mode and streaming and not self.stale and not self.asked_mode:
             self.asked_mode = True  # once: a pilot who takes over is not overruled
-            main = PX4_MAIN["offboard"] if self.autopilot == "px4" else ARDUPILOT_GUIDED_NOGPS
+            main = PX4_MODES["offboard"][0] if self.autopilot == "px4" else ARDUPILOT_GUIDED_NOGPS
             what = "OFFBOARD" if self.autopilot == "px4" else "GUIDED_NOGPS"
             self._command(Pending(mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, 0, 0,
                                                                0, 0, 0), what), wall_s)
@@ -218,7 +219,7 @@ class Bridge:
                  + (f"; commanding {self.on_stale}" if self.on_stale != "none" else ""))
         if self.on_stale == "hold" and self.autopilot == "px4":
             self._command(Pending(mavlink.MAV_CMD_DO_SET_MODE, (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                                               PX4_MAIN["auto"], 3, 0, 0, 0, 0), "hold"), wall_s)
+                                                               *PX4_MODES["loiter"], 0, 0, 0, 0), "hold"), wall_s)
         elif self.on_stale in ("hold", "land"):
             self._command(Pending(mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
                                   "land"), wall_s)
@@ -252,7 +253,7 @@ class Bridge:
                 self.log(f"vehicle system {self.target} is up (autopilot {msg.autopilot})")
             self.seen_vehicle = True
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            mode = px4_mode_name(msg.custom_mode) if self.autopilot == "px4" else _ardupilot_mode(msg.custom_mode)
+            mode = px4_mode_name(msg.custom_mode) if self.autopilot == "px4" else ardupilot_mode_name(msg.custom_mode)
             if (armed, mode) != (self.armed, self.mode):
                 self.log(f"vehicle {'armed' if armed else 'disarmed'}, mode {mode}")
             self.armed, self.mode = armed, mode
@@ -333,12 +334,6 @@ class Bridge:
 
 def _sane(values) -> bool:
     return all(math.isfinite(v) and abs(v) <= wire.MAX_ABS for v in values)
-
-
-def _ardupilot_mode(custom_mode: int) -> str:
-    from bridge.link import ARDUPILOT_MODES
-
-    return ARDUPILOT_MODES.get(custom_mode, f"mode{custom_mode}")
 
 
 def _log(drone_id: str, msg: str) -> None:

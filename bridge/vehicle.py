@@ -20,7 +20,7 @@ import numpy as np
 
 from agents.model import mixer
 from bridge import frames
-from bridge.link import PX4_AUTO_SUB, PX4_MAIN, mavlink, px4_custom_mode
+from bridge.link import PX4_MODES, mavlink, px4_custom_mode
 from cooplift.scenario import Vehicle
 from cooplift.state import L_ANG, L_RATE, POS, QUAT, VEL, YAW, quat_to_euler, to_linear
 
@@ -128,7 +128,7 @@ class Autopilot:
         self.loop_dt = loop_dt_s or horizon_s
         self._due_s = -math.inf  # when the setpoint in use is due
         self.armed = False
-        self.mode = "auto.loiter"  # PX4 boots in hold (no RC)
+        self.mode = "loiter"  # PX4 boots in hold (AUTO.LOITER; no RC)
         self.failsafe = False  # the mode is the loss-of-offboard failsafe's, not the operator's
         self.setpoint: Setpoint | None = None
         self.setpoint_wall_s = -math.inf  # when the last setpoint arrived
@@ -152,8 +152,7 @@ class Autopilot:
 
     @property
     def custom_mode(self) -> int:
-        main, _, sub = self.mode.partition(".")
-        return px4_custom_mode(main, sub or None)
+        return px4_custom_mode(self.mode)
 
     @property
     def landed(self) -> bool:
@@ -170,15 +169,13 @@ class Autopilot:
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
             if not int(params[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return mavlink.MAV_RESULT_UNSUPPORTED
-            main = next((k for k, v in PX4_MAIN.items() if v == int(params[1])), None)
-            sub = next((k for k, v in PX4_AUTO_SUB.items() if v == int(params[2])), None)
-            if main == "offboard":
-                return self._enter("offboard", wall_s)
-            if main == "auto" and sub in ("loiter", "land"):
-                return self._enter(f"auto.{sub}", wall_s)
-            return mavlink.MAV_RESULT_UNSUPPORTED  # the emulator flies offboard, hold and land only
+            main, sub = int(params[1]), int(params[2])
+            mode = next((m for m, (mm, ms) in PX4_MODES.items() if mm == main and ms == (sub if mm == 4 else 0)), None)
+            if mode in ("offboard", "loiter", "land"):
+                return self._enter(mode, wall_s)
+            return mavlink.MAV_RESULT_UNSUPPORTED  # the emulator flies offboard, hold (loiter) and land only
         if cmd == mavlink.MAV_CMD_NAV_LAND:
-            return self._enter("auto.land", wall_s)
+            return self._enter("land", wall_s)
         if cmd in (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE,
                    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
             return mavlink.MAV_RESULT_ACCEPTED  # telemetry already streams at the tick rate
@@ -205,8 +202,8 @@ class Autopilot:
     def _switch(self, mode: str) -> None:
         self.mode = mode
         pos = self.state[POS].copy() if self.state is not None else np.zeros(3)
-        self._hold = pos if mode == "auto.loiter" else None
-        self._land_from = (pos, self.now_s) if mode == "auto.land" else None
+        self._hold = pos if mode == "loiter" else None
+        self._land_from = (pos, self.now_s) if mode == "land" else None
         if mode == "offboard":
             self.setpoint_used_s = self.now_s  # the loss timer starts with the mode
 
@@ -225,11 +222,11 @@ class Autopilot:
             if setpoint is not None:
                 self.setpoint_used_s = t_s
             elif t_s - self.setpoint_used_s >= OFFBOARD_LOSS_S - 1e-9:
-                self._switch("auto.loiter")  # the loss-of-offboard failsafe: hold, then land
+                self._switch("loiter")  # the loss-of-offboard failsafe: hold, then land
                 self.failsafe, self._failsafe_at_s = True, t_s
-        if self.failsafe and self.mode == "auto.loiter" and t_s - self._failsafe_at_s >= FAILSAFE_HOLD_S:
-            self._switch("auto.land")
-        if self.mode == "auto.land" and self.armed and self.landed and t_s - self._land_from[1] > 1.0:
+        if self.failsafe and self.mode == "loiter" and t_s - self._failsafe_at_s >= FAILSAFE_HOLD_S:
+            self._switch("land")
+        if self.mode == "land" and self.armed and self.landed and t_s - self._land_from[1] > 1.0:
             self.armed = False  # PX4 auto-disarms after touchdown
         if not self.armed:
             return np.zeros(4)
@@ -262,7 +259,7 @@ class Autopilot:
 
     def _position_mode(self) -> np.ndarray:
         yaw = float(to_linear(self.state)[YAW])
-        if self.mode == "auto.land":
+        if self.mode == "land":
             start, t0 = self._land_from
             z = max(start[2] - LAND_SPEED_M_S * (self.now_s - t0), -0.1)  # a little below: it surely touches
             ref, vel = np.array([start[0], start[1], z]), np.array([0.0, 0.0, -LAND_SPEED_M_S if z > -0.1 else 0.0])

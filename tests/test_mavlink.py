@@ -164,7 +164,7 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
     try:
         hb = peer.hello()
         assert hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4 and px4_mode_name(hb.custom_mode) == \
-            "auto.loiter" and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            "loiter" and not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         # proof of life first: offboard (and arming in it) is refused without a setpoint stream
         ack = command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6)
         assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
@@ -196,9 +196,9 @@ def test_the_emulated_vehicle_obeys_offboard_and_fails_safe_when_the_setpoints_s
         last = time.monotonic()  # the setpoints stop here
         hold = peer.wait("HEARTBEAT", 3.0, lambda m: px4_mode_name(m.custom_mode) != "offboard")
         t_hold = time.monotonic() - last
-        assert hold is not None and px4_mode_name(hold.custom_mode) == "auto.loiter"
+        assert hold is not None and px4_mode_name(hold.custom_mode) == "loiter"
         assert 0.9 <= t_hold <= 1.4, f"the loss-of-offboard failsafe after {t_hold:.2f} s"
-        land = peer.wait("HEARTBEAT", 3.0, lambda m: px4_mode_name(m.custom_mode) == "auto.land")
+        land = peer.wait("HEARTBEAT", 3.0, lambda m: px4_mode_name(m.custom_mode) == "land")
         assert land is not None, "the failsafe holds, then lands"
     finally:
         peer.close()
@@ -557,7 +557,7 @@ def test_a_joiners_vehicle_counts_its_loss_of_offboard_timer_from_the_tick_its_d
     ap.actuate(at_rest, 25.0, None)  # its first tick; the answer is late
     assert ap.mode == "offboard" and not ap.failsafe
     ap.actuate(at_rest, 25.0 + OFFBOARD_LOSS_S, None)  # a second with none: now it is lost
-    assert ap.mode == "auto.loiter" and ap.failsafe
+    assert ap.mode == "loiter" and ap.failsafe
 
 
 def test_a_udp_flood_leaves_the_reader_bounded_and_the_link_alive():
