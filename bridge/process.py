@@ -39,7 +39,7 @@ from bridge.link import (
 )
 from cooplift import wire
 from cooplift.scenario import Vehicle
-from cooplift.state import euler_to_quat, quat_to_euler, quat_to_rotation
+from cooplift.state import DRONE_DIM, POS, QUAT, RATE, VEL, euler_to_quat, quat_to_euler, quat_to_rotation
 from cooplift.wire import Command, DroneState, Keys, Reference
 
 STREAM_HZ = 50.0  # setpoint stream rate while a fresh command exists (PX4 needs > 2 Hz; we promise >= 20)
@@ -78,7 +78,9 @@ class Telemetry:
         """(t_ms, state (13,)) once position and attitude of one instant are in."""
         if self.pos is None or self.att is None or self.pos[0] != self.att[0]:
             return None
-        return self.pos[0], np.concatenate([self.pos[1], self.pos[2], self.att[1], self.att[2]])
+        state = np.empty(DRONE_DIM)
+        state[POS], state[VEL], state[QUAT], state[RATE] = self.pos[1], self.pos[2], self.att[1], self.att[2]
+        return self.pos[0], state
 
 
 @dataclass
@@ -327,7 +329,7 @@ class Bridge:
 
     def _publish(self, tick: int, t_s: float, state: np.ndarray) -> None:
         state = state.copy()
-        state[6:10] /= np.linalg.norm(state[6:10])
+        state[QUAT] /= np.linalg.norm(state[QUAT])
         if self.publish is not None:
             self.publish(DroneState(tick=tick, t_s=t_s, id=self.drone_id, state=tuple(state.tolist())))
 

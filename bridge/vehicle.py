@@ -22,7 +22,7 @@ from agents.model import mixer
 from bridge import frames
 from bridge.link import PX4_MODES, mavlink, px4_custom_mode
 from cooplift.scenario import Vehicle
-from cooplift.state import L_ANG, L_RATE, POS, QUAT, VEL, YAW, quat_to_euler, to_linear
+from cooplift.state import L_ANG, L_RATE, POS, QUAT, RATE, VEL, YAW, quat_to_euler, to_linear
 
 OFFBOARD_LOSS_S = 1.0  # PX4 COM_OF_LOSS_T: offboard without a fresh setpoint this long -> failsafe
 FAILSAFE_HOLD_S = 1.0  # the failsafe holds position this long, then lands
@@ -156,7 +156,7 @@ class Autopilot:
 
     @property
     def landed(self) -> bool:
-        return self.state is None or self.state[2] < LANDED_Z_M
+        return self.state is None or self.state[POS][2] < LANDED_Z_M
 
     def command(self, cmd: int, params: tuple[float, ...], wall_s: float) -> int:
         """A COMMAND_LONG -> its MAV_RESULT (the caller acks it). A NaN parameter means "default" (MAVLink's
@@ -290,7 +290,7 @@ def telemetry(conn, state: np.ndarray, t_ms: int) -> None:
     """LOCAL_POSITION_NED, ATTITUDE_QUATERNION and ATTITUDE of a truth state (13,) at time_boot_ms t_ms."""
     pos, vel = frames.enu_to_ned(state[POS]), frames.enu_to_ned(state[VEL])
     q = frames.quat_enu_flu_to_ned_frd(state[QUAT])
-    rates = frames.flu_to_frd(state[10:13])
+    rates = frames.flu_to_frd(state[RATE])
     conn.mav.local_position_ned_send(t_ms, *map(float, pos), *map(float, vel))
     conn.mav.attitude_quaternion_send(t_ms, *map(float, q), *map(float, rates))
     rpy = frames.euler_enu_to_ned(to_linear(state)[L_ANG])

@@ -34,6 +34,7 @@ from typing import Annotated, Literal, TypeVar
 import msgspec
 
 from cooplift.scenario import ControllerConfig, DroneId, Vehicle
+from cooplift.state import QUAT
 
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
@@ -125,7 +126,7 @@ class DroneState(_Msg, frozen=True):
     def check(self) -> None:
         super().check()
         _bounded("state", self.state)
-        if abs(math.fsum(q * q for q in self.state[6:10]) - 1.0) > 1e-6:
+        if abs(math.fsum(q * q for q in self.state[QUAT]) - 1.0) > 1e-6:
             raise ValueError("state: quaternion must have unit norm")
 
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from cooplift.geometry import lift_of, separation_m
 from cooplift.scenario import Scenario
-from cooplift.state import POS, VEL
+from cooplift.state import BOX_POS, BOX_VEL, POS, VEL
 from cooplift.wire import EventKind, Goal, GoalReply, Plan, Reference, Snapshot
 from planner.planner import Observation, Planner
 
@@ -42,9 +42,9 @@ class PlannerNode:
             elif e.kind == EventKind.LEAVE and (e.id in p.ids or e.id in p.approaching):
                 p.leave(e.id)
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
-        box = snap.box
+        box = None if snap.box is None else np.array(snap.box)
         obs = Observation(snap.t_s, {i: np.array(x[POS]) for i, x in team}, {i: np.array(x[VEL]) for i, x in team},
-                          None if box is None else np.array(box[0:3]), None if box is None else np.array(box[3:6]))
+                          None if box is None else box[BOX_POS], None if box is None else box[BOX_VEL])
         step = p.step(obs)
         refs = tuple(Reference(tick=snap.tick, t_s=snap.t_s, id=i, pos_m=tuple(r.tolist()),
                                vel_m_s=tuple(step.vels_m_s[i].tolist())) for i, r in step.refs_m.items())

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cooplift.state import POS
+
 HOLD_S = 1.0  # hold position this long before moving
 CLEAR_M = 1.0  # move out horizontally to at least this far from the box (or the team's centre) ...
 OUTWARD_M = 0.5  # ... and at least this much farther out than it was, clear of the ring it leaves
@@ -51,7 +53,7 @@ class Failsafe:
 
     def rotor_forces_n(self, state: np.ndarray, t_s: float) -> np.ndarray:
         """(4,) rotor forces for this tick; zero once it has landed (disarmed)."""
-        if not self.disarmed and t_s >= self.t_down + self.down_s and state[2] < LANDED_Z_M:
+        if not self.disarmed and t_s >= self.t_down + self.down_s and state[POS][2] < LANDED_Z_M:
             self.disarmed = True
         if self.disarmed:
             return np.zeros(4)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cooplift.scenario import Payload, Scenario, Vehicle
-from cooplift.state import BOX_DIM, DRONE_DIM, drone_at_rest
+from cooplift.state import BOX_DIM, BOX_POS, DRONE_DIM, drone_at_rest
 from simhost.physics import step_system
 
 
@@ -43,7 +43,7 @@ class World:
         self.states = np.zeros((0, DRONE_DIM))
         self.box = np.zeros(BOX_DIM)
         if payload is not None:
-            self.box[0:3] = payload.start
+            self.box[BOX_POS] = payload.start
         self._hooked: dict[str, bool] = {}
         self._pack()
 

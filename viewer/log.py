@@ -30,6 +30,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cooplift.scenario import Scenario
+from cooplift.state import BOX_POS, POS, QUAT
 from cooplift.wire import Command, Plan, Snapshot
 
 TIMELINE = "sim_time"
@@ -121,7 +122,7 @@ class RunLog:
         rec.set_time(TIMELINE, duration=snap.t_s)
         for e in snap.events + (plan.events if plan is not None else ()):
             rec.log("events", rr.TextLog(_describe(e), level="INFO"))
-        box = None if snap.box is None else np.array(snap.box[:3])
+        box = None if snap.box is None else np.array(snap.box[BOX_POS])
         if box is not None:
             self._column("world/box", snap.t_s, centers=box)
             self._scalar("plots/box/height_m", snap.t_s, box[2])
@@ -133,8 +134,8 @@ class RunLog:
                 self.arm[i] = self._arm(i)
                 self._body(i, self.arm[i])
                 self.trails[i] = deque(maxlen=TRAIL_POINTS)
-            pos = x[0:3]
-            self._column(f"world/drones/{i}", snap.t_s, translation=pos, quaternion=(x[7], x[8], x[9], x[6]))
+            pos, (qw, qx, qy, qz) = x[POS], x[QUAT]
+            self._column(f"world/drones/{i}", snap.t_s, translation=pos, quaternion=(qx, qy, qz, qw))  # rerun: xyzw
             trail = self.trails[i]
             if snap.tick % TRAIL_EVERY == 0:
                 trail.append(pos)
