@@ -250,12 +250,10 @@ def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched, short
 
 
 def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tmp_path):
-    """10 s of simulated time on the wall clock; meanwhile a bad goal is refused and a good one accepted."""
-    text = (SCENARIOS / "drones-only.toml").read_text().replace("duration = 150.0", "duration = 10.0")
-    assert "duration = 10.0" in text
-    path = tmp_path / "short.toml"
-    path.write_text(text)
-    run = launched(path, "--clock", "realtime")
+    """On the wall clock, a bad goal is refused and a good one accepted; then Ctrl-C. The mission is far longer than
+    the goals take (each `cooplift goal` is a Python start, seconds on a loaded machine: with a 10 s mission the
+    last one once found the run over), so the run ends by the signal, however slow the machine."""
+    run = launched(SCENARIOS / "drones-only.toml", "--clock", "realtime")
     run.wait_for(lambda p: p.t_s > 0.5)
     bad = cli("goal", "1,1,-1", "--connect", run.endpoint, "--run", run.run)
     assert bad.returncode == 2 and "above the ground" in bad.stderr, bad.stderr
@@ -265,10 +263,13 @@ def test_the_realtime_clock_keeps_to_the_wall_clock_and_takes_goals(launched, tm
     assert wild.returncode == 2 and "malformed goal: " in wild.stderr and "1e+06" in wild.stderr, wild.stderr
     good = cli("goal", "0.5,0.5,1.0", "1,1,1", "--connect", run.endpoint, "--run", run.run)
     assert good.returncode == 0 and "accepted" in good.stdout, good.stderr
-    code, report = run.finish()
-    assert code == 1 and report["failure"].startswith("timeout"), report["failure"]  # 10 s: too short to finish
-    assert report["clock"] == "realtime" and report["sim_time_s"] == pytest.approx(10.0)
-    assert report["wall_time_s"] >= 9.5, report["wall_time_s"]
+    accepted = run.latest().t_s
+    run.wait_for(lambda p: p.t_s > accepted + 3.0)  # seconds more of flight on the wall clock
+    run.proc.send_signal(signal.SIGINT)
+    code, report = run.finish(timeout_s=60.0)
+    assert code == 130 and report["status"] == "interrupted", (code, report["failure"])
+    assert report["clock"] == "realtime" and report["sim_time_s"] > 3.0
+    assert report["wall_time_s"] >= report["sim_time_s"] - 0.5, report  # never ahead of the wall clock
     assert report["waypoints_total"] == 2  # the goal replaced the scenario's five waypoints
     # deadline misses: 0 here unloaded, some beside a CPU hog; how many is the machine's speed, so this test does
     # not judge them (tests/test_faults.py's slow agent does: its misses must be counted)
