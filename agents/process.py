@@ -3,11 +3,11 @@ command, and knows nothing of the box or the other drones. Transport only: the w
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import secrets
 import socket
-import sys
 import time
 
 from agents.node import AgentNode
@@ -20,8 +20,7 @@ class JoinRefused(RuntimeError):
     """The simhost refused this drone; str() is its reason."""
 
 
-def _log(drone_id: str, msg: str) -> None:
-    print(f"[agent {drone_id}] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.agent")
 
 
 def join(z, keys: Keys, req: JoinRequest, timeout_s: float) -> JoinReply:
@@ -50,17 +49,17 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         req = JoinRequest(id=drone_id, start=None if start_m is None else tuple(start_m), pid=os.getpid(),
                           host=socket.gethostname()[:255], token=token)
         reply = join(z, keys, req, start_timeout_s)
-        _log(drone_id, f"joined run {run!r} at t = {reply.t_s:.1f} s")
+        _LOG.info(f"joined run {run!r} at t = {reply.t_s:.1f} s")
         node = AgentNode(reply)
         pub = z.declare_publisher(keys.cmd(drone_id))
-        gate = wire.Gate(lambda m: _log(drone_id, m))
+        gate = wire.Gate(_LOG.warning)
         state: DroneState | None = None
         ref: Reference | None = None
         last, sent = reply.tick - 1, None
         while True:
             kind, payload = inbox.get()
             if kind == "gone":
-                _log(drone_id, "the simhost is gone (its liveliness token vanished): stopping")
+                _LOG.info("the simhost is gone (its liveliness token vanished): stopping")
                 break
             msg = gate.accept(DroneState if kind == "state" else Reference, keys.state(drone_id)
                               if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
@@ -91,7 +90,7 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
             if sent is not None:  # (None: the lead shrank, and the tick it was for has a command on its way)
                 pub.put(sent)
         if node.led_ticks:
-            _log(drone_id, f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
+            _LOG.info(f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
                            f"(at most {node.max_lead} ticks)")
         del keep
     return 0

@@ -79,6 +79,10 @@ def _run_id(text: str) -> str:
 
 
 def _zenoh_flags(p: argparse.ArgumentParser, run_default: str) -> None:
+    """The flags of every role process: its log level and its Zenoh session."""
+    from cooplift.logs import LEVELS
+
+    p.add_argument("--log-level", choices=LEVELS, default="info", help="what its log shows (default info)")
     z = p.add_argument_group("zenoh")
     z.add_argument("--run", type=_run_id, default=run_default,
                    help=f"run id: keys live under cooplift/<run>/ (default {run_default!r}"
@@ -538,10 +542,12 @@ def _run(args: argparse.Namespace) -> int:
 def _sim(args: argparse.Namespace) -> int:
     from agents.controller import Controller
     from app.display import print_summary
+    from cooplift import logs
     from simhost.process import SimOptions, SimProcess
 
     scenario = _load(args.scenario)
     _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
+    logs.set_run(args.run)
     report_path = Path(args.report) if args.report else None
     if report_path is not None:
         from app.display import make_folder, output_problem
@@ -829,6 +835,9 @@ def main(argv: list[str] | None = None) -> int:
         die_with_parent()
         if not isinstance(sys.stderr, _LogStream):
             sys.stdout, sys.stderr = _LogStream(sys.stdout), _LogStream(sys.stderr)
+        from cooplift import logs
+
+        logs.configure(f"{args.command} {args.id}" if getattr(args, "id", None) else args.command, args.log_level)
     # SIGTERM and SIGHUP end a run like Ctrl-C (it still writes its report); Ctrl-C explicitly too: a process started
     # in the background by a script inherits SIGINT ignored, and `kill -INT` (the launcher stopping its children, a
     # test) then did nothing and the run flew on

@@ -13,9 +13,9 @@ the emulated vehicle uses to fly a lockstep run tick for tick; a real autopilot 
 
 from __future__ import annotations
 
+import logging
 import math
 import queue
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -338,8 +338,7 @@ def _sane(values) -> bool:
     return all(math.isfinite(v) and abs(v) <= wire.MAX_ABS for v in values)
 
 
-def _log(drone_id: str, msg: str) -> None:
-    print(f"[bridge {drone_id}] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.bridge")
 
 
 def wait_for_vehicle(bridge: Bridge, inbox: queue.SimpleQueue, timeout_s: float) -> None:
@@ -366,7 +365,7 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
     from cooplift.zconfig import fetch_scenario, find_sim, open_session, watch_sim
 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    log = lambda m: _log(drone_id, m)  # noqa: E731
+    log = _LOG.info
     conn = open_link(url, sysid, ONBOARD_COMPONENT, key)
     reader = Reader(conn, sysid, inbox.put, peer_sysid=sysid, backlog=inbox.qsize).start()
     bridge = Bridge(conn, drone_id, target=sysid, autopilot=autopilot, arm=arm, on_stale=on_stale, stamp=stamp,
@@ -381,7 +380,7 @@ def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", 
         run = find_sim(z, opts.run, start_timeout_s)
         keys = Keys(run)
         s = fetch_scenario(z, keys)
-        gate = wire.Gate(log)
+        gate = wire.Gate(_LOG.warning)
         pub = z.declare_publisher(keys.state(drone_id))
         bridge.fly(s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt,
                    publish=lambda m: pub.put(wire.encode(m)))

@@ -5,8 +5,8 @@ drone/<id>/actuators out, one tick at a time) or, with --standalone, from a worl
 
 from __future__ import annotations
 
+import logging
 import queue
-import sys
 import time
 
 import numpy as np
@@ -20,8 +20,7 @@ from cooplift.wire import Command, DroneState, Keys
 HEARTBEAT_S = 1.0
 
 
-def _log(drone_id: str, msg: str) -> None:
-    print(f"[vehicle {drone_id}] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.vehicle")
 
 
 class VehicleNode:
@@ -42,7 +41,7 @@ class VehicleNode:
         except Exception as exc:  # a hostile frame must not end the vehicle
             self.rejected += 1
             if self.rejected <= 5:
-                _log(self.id, f"refused {frame.kind}: {type(exc).__name__}: {exc}")
+                _LOG.info(self.id, f"refused {frame.kind}: {type(exc).__name__}: {exc}")
 
     def _handle(self, frame: Frame, wall_s: float) -> None:
         msg, kind = frame.msg, frame.kind
@@ -54,14 +53,14 @@ class VehicleNode:
             result = self.ap.command(msg.command, params, wall_s)
             self.conn.mav.command_ack_send(msg.command, result, 0, 0, frame.sysid, frame.compid)
             if result != mavlink.MAV_RESULT_ACCEPTED:
-                _log(self.id, f"command {msg.command} from system {frame.sysid}: result {result}")
+                _LOG.info(self.id, f"command {msg.command} from system {frame.sysid}: result {result}")
             self.beat(wall_s)
         elif kind == "SET_ATTITUDE_TARGET":
             sp = decode_setpoint(msg, self.ap.vehicle, self.gravity)
             if sp is None:
                 self.rejected += 1
                 if self.rejected <= 5:
-                    _log(self.id, f"refused SET_ATTITUDE_TARGET (q {list(msg.q)}, thrust {msg.thrust}, "
+                    _LOG.info(self.id, f"refused SET_ATTITUDE_TARGET (q {list(msg.q)}, thrust {msg.thrust}, "
                                   f"mask {msg.type_mask})")
                 return
             self.ap.take_setpoint(sp, wall_s)
@@ -73,7 +72,7 @@ class VehicleNode:
         if not force and shown == self._shown and wall_s - self._beat_at < HEARTBEAT_S:
             return
         if shown != self._shown and self._shown != (None, None):
-            _log(self.id, f"{'armed' if shown[0] else 'disarmed'}, {shown[1]}"
+            _LOG.info(self.id, f"{'armed' if shown[0] else 'disarmed'}, {shown[1]}"
                           + (" (loss-of-offboard failsafe)" if self.ap.failsafe else ""))
         self._beat_at, self._shown = wall_s, shown
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.ap.armed else 0)
@@ -93,7 +92,7 @@ class VehicleNode:
 def _open(drone_id: str, url: str, sysid: int, key: bytes | None, inbox: queue.SimpleQueue):
     conn = open_link(url, sysid, AUTOPILOT_COMPONENT, key)
     reader = Reader(conn, sysid, inbox.put, backlog=inbox.qsize).start()
-    _log(drone_id, f"MAVLink system {sysid} on {url}{' (signed)' if key else ''}")
+    _LOG.info(f"MAVLink system {sysid} on {url}{' (signed)' if key else ''}")
     return conn, reader
 
 
@@ -110,7 +109,7 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
         ap = Autopilot(s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt)
         conn, reader = _open(drone_id, url, sysid, key, inbox)
         node = VehicleNode(ap, conn, sysid, drone_id, s.sim.gravity)
-        gate = wire.Gate(lambda m: _log(drone_id, m))
+        gate = wire.Gate(_LOG.warning)
         keep = [watch_sim(z, run, lambda: inbox.put(("gone", None))),
                 z.declare_subscriber(keys.truth(drone_id), lambda smp: inbox.put(("truth", smp.payload.to_bytes())))]
         pub = z.declare_publisher(keys.actuators(drone_id))
@@ -128,7 +127,7 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
                     node.handle(item, time.monotonic())
                     if token is None and ap.armed and ap.mode == "offboard":  # ready: the simhost may start
                         token = z.liveliness().declare_token(keys.alive_vehicle(drone_id))
-                        _log(drone_id, "armed in offboard: ready")
+                        _LOG.info("armed in offboard: ready")
                     continue
                 truth = gate.accept(DroneState, keys.truth(drone_id), item, drone_id=drone_id)
                 if truth is None:

@@ -139,7 +139,11 @@ def find_sim(session, run: str, timeout_s: float) -> str:
                  if r.ok}
         if len(runs) > 1:
             raise ZenohSetupError(f"several runs are on this network ({', '.join(sorted(runs))}): pick one with --run")
-    return runs.pop()
+    found = runs.pop()
+    from cooplift import logs
+
+    logs.set_run(found)  # from here on, every log line names it
+    return found
 
 
 def fetch_scenario(session, keys: Keys, timeout_s: float = 10.0):

@@ -3,8 +3,8 @@ takes new box waypoints at run time. Transport only: the work is PlannerNode's."
 
 from __future__ import annotations
 
+import logging
 import queue
-import sys
 
 from cooplift import wire
 from cooplift.scenario import Scenario
@@ -12,9 +12,7 @@ from cooplift.wire import Goal, GoalReply, Keys, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 from planner.node import PlannerNode
 
-
-def _log(msg: str) -> None:
-    print(f"[planner] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.planner")
 
 
 def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s: float = 30.0) -> int:
@@ -25,7 +23,7 @@ def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s:
         keys = Keys(run)
         scenario = scenario or fetch_scenario(z, keys)
         node = PlannerNode(scenario)
-        gate = wire.Gate(_log)
+        gate = wire.Gate(_LOG.warning)
         pub_plan = z.declare_publisher(keys.plan)
         pub_ref: dict[str, object] = {}
         keep = [
@@ -77,7 +75,7 @@ def _goal(query, node: PlannerNode, gate: wire.Gate, keys: Keys) -> None:
         gate.reject(keys.goal, why)
     reply = GoalReply(ok=False, reason=f"malformed goal: {why}") if goal is None else node.goal(goal)
     if reply.ok:
-        _log(f"new goal: {len(goal.waypoints)} waypoints")
+        _LOG.info(f"new goal: {len(goal.waypoints)} waypoints")
     try:
         query.reply(keys.goal, wire.encode(reply))
     finally:

@@ -8,9 +8,9 @@ same as in the local runner and a lockstep run flies the same numbers.
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import queue
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,8 +50,7 @@ class SimOptions:
     # to drone/<id>/truth, its rotor forces come from drone/<id>/actuators, and the clock waits for its vehicle
 
 
-def _log(msg: str) -> None:
-    print(f"[sim] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.sim")
 
 
 class SimProcess:
@@ -61,7 +60,7 @@ class SimProcess:
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
         self.host.clock = opts.clock
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.gate = wire.Gate(_log)
+        self.gate = wire.Gate(_LOG.warning)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
         self.live_tokens: set[tuple[str, str]] = set()  # (drone id, token) of every agent token seen alive
         self.applied_tick = -1  # the last tick whose plan events have been applied
@@ -195,7 +194,7 @@ class SimProcess:
         its loop could take. Past the lease its peers' sessions expire, and a run that then ends must say why."""
         if late_s < STALL_S:
             return
-        _log(f"stalled for {late_s:.1f} s at t = {self.host.t_s:.1f} s (stopped or starved of CPU)")
+        _LOG.info(f"stalled for {late_s:.1f} s at t = {self.host.t_s:.1f} s (stopped or starved of CPU)")
         if self.stall is None or late_s >= self.stall[1]:
             self.stall = (self.host.t_s, late_s, time.perf_counter())
 
@@ -223,7 +222,7 @@ class SimProcess:
         try:
             query.reply(self.keys.join, wire.encode(reply))
         except Exception as exc:  # zenoh.ZError: its asker gave up or the query is gone; nothing to tell
-            _log(f"{reply.id or 'a drone'}: the join reply could not be sent ({_first_line(exc)})")
+            _LOG.info(f"{reply.id or 'a drone'}: the join reply could not be sent ({_first_line(exc)})")
         finally:
             query.drop()
 
@@ -310,7 +309,7 @@ class SimProcess:
         for drone_id in self.leaves:
             if drone_id in h.joined:
                 why = self.autopilot_left.pop(drone_id, "agent lost")
-                _log(f"{drone_id}: {why} at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
+                _LOG.info(f"{drone_id}: {why} at t = {h.t_s:.1f} s; rope released, failsafe holds and lands it")
                 h.leave(drone_id, why)
         self.leaves = []
         for item in list(self.joins):  # each leaves the list before its reply: a signal between two keeps it right
@@ -333,9 +332,9 @@ class SimProcess:
             self.joins.remove(item)
             if reply.ok:
                 self.tokens[req.id] = req.token
-                _log(f"{req.id}: joined at t = {h.t_s:.1f} s (pid {req.pid})")
+                _LOG.info(f"{req.id}: joined at t = {h.t_s:.1f} s (pid {req.pid})")
             else:
-                _log(f"{req.id}: join refused: {reply.reason}")
+                _LOG.info(f"{req.id}: join refused: {reply.reason}")
             self._reply(query, reply)
         h.rejected_messages = min(self.gate.rejected + sum(self.agent_rejected.values()) + self.planner_rejected,
                                   2**31)
@@ -371,7 +370,7 @@ class SimProcess:
             from cooplift.zconfig import config_dict
 
             where = ", ".join(config_dict(opts.zenoh, router=True)["listen"]["endpoints"])
-            _log(f"run {self.keys.run!r} listening on {where}"
+            _LOG.info(f"run {self.keys.run!r} listening on {where}"
                  + (f" (mutual TLS and access rules, {opts.zenoh.secure})" if opts.zenoh.secure else ""))
             t0 = None  # the flight's start (the wall time of a run that never flew is 0)
             try:
@@ -382,7 +381,7 @@ class SimProcess:
             except KeyboardInterrupt as exc:  # in start-up too: the report says so (t = 0), the code is 128 + N
                 h.interrupt(getattr(exc, "signal_name", "SIGINT"))
             except Exception as exc:  # a bug: end the run with what was measured, not with a traceback
-                _log(f"internal error: {type(exc).__name__}: {exc}")
+                _LOG.error(f"internal error: {type(exc).__name__}: {exc}")
                 h.internal_error(f"in the simhost: {type(exc).__name__}: {exc}")
             self.wall_s = 0.0 if t0 is None else time.perf_counter() - t0
             return self._end()
@@ -396,7 +395,7 @@ class SimProcess:
         try:
             self._warm_physics()
         except Exception as exc:  # a bug: the run ends at its start, with its report
-            _log(f"internal error: {type(exc).__name__}: {exc}")
+            _LOG.error(f"internal error: {type(exc).__name__}: {exc}")
             h.internal_error(f"in the simhost's physics: {type(exc).__name__}: {exc}")
             return False
         initial = set(h.initial)

@@ -266,3 +266,27 @@ def test_a_payload_over_the_bound_is_refused_unread():
     msg, reason = wire.decode(wire.Command, big)
     assert msg is None and reason == (f"Command: {len(big)} bytes, over the {wire.MAX_PAYLOAD_BYTES} bytes a message "
                                       f"may have")
+
+
+def test_every_role_logs_one_format_at_its_log_level(capsys):
+    """`[role id run] message` on stderr; --log-level warning keeps the info lines out."""
+    import logging
+
+    from app.cli import ROLES, _parser
+    from cooplift import logs
+
+    for role in ROLES:
+        extra = {"sim": ["s.toml"], "agent": ["--id", "d1"], "bridge": ["--id", "d1", "--mavlink", "udp:h:1"],
+                 "vehicle": ["--id", "d1", "--mavlink", "udp:h:1"], "goal": ["0,0,1"]}.get(role, [])
+        assert _parser().parse_args([role, *extra, "--log-level", "warning"]).log_level == "warning", role
+    root = logging.getLogger("cooplift")
+    try:
+        logs.configure("agent d1", "warning")
+        logs.set_run("r1")
+        logging.getLogger("cooplift.agent").info("not shown")
+        logging.getLogger("cooplift.agent").warning("Command: a bad one")
+        assert capsys.readouterr().err == "[agent d1 r1] Command: a bad one\n"
+    finally:
+        root.handlers.clear()
+        root.setLevel(logging.NOTSET)
+        root.propagate, logs._TAG.role, logs._TAG.run = True, "cooplift", ""

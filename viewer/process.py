@@ -4,9 +4,9 @@ disturbing anyone (the simhost never waits for it). Transport only: the logging 
 
 from __future__ import annotations
 
+import logging
 import queue
 import secrets
-import sys
 from pathlib import Path
 
 from cooplift import wire
@@ -14,9 +14,7 @@ from cooplift.wire import Command, Keys, Plan, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 from viewer.log import RunLog
 
-
-def _log(msg: str) -> None:
-    print(f"[view] {msg}", file=sys.stderr, flush=True)
+_LOG = logging.getLogger("cooplift.view")
 
 
 def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start_timeout_s: float = 30.0) -> int:
@@ -28,7 +26,7 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
         keys = Keys(run)
         scenario = fetch_scenario(z, keys)
         log = RunLog.open(scenario, rrd=rrd, stream=stream, recording_id=run)
-        gate = wire.Gate(_log)
+        gate = wire.Gate(_LOG.warning)
         keep = [  # noqa: F841 (kept for the session's life)
             watch_sim(z, run, lambda: inbox.put(("gone", None, None))),
             z.declare_subscriber(keys.world, lambda s: inbox.put(("world", None, s.payload.to_bytes()))),
@@ -37,7 +35,7 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
                                  lambda s: inbox.put(("cmd", str(s.key_expr), s.payload.to_bytes()))),
             z.liveliness().declare_token(keys.alive_view(secrets.token_hex(4))),
         ]
-        _log(f"recording run {run!r} to {' and '.join(str(w) for w in (rrd, stream) if w)}")
+        _LOG.info(f"recording run {run!r} to {' and '.join(str(w) for w in (rrd, stream) if w)}")
         current: Snapshot | None = None
         plans: dict[int, Plan] = {}
         commands: dict[int, dict[str, Command]] = {}
@@ -69,6 +67,6 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
                 log.tick(current, plans.get(current.tick), commands.get(current.tick, {}))
             problem = log.close()
             if problem:
-                _log(f"warning: {problem}")
-            _log(f"wrote {rrd}" if rrd else "stream closed")
+                _LOG.info(f"warning: {problem}")
+            _LOG.info(f"wrote {rrd}" if rrd else "stream closed")
     return 0
