@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.linalg import expm
+from cooplift.airframe import mixer
 from cooplift.scenario import Vehicle
 from cooplift.state import L_ANG, L_POS, L_RATE, L_VEL, LIN_DIM, N_DIST, N_INPUTS, PITCH, ROLL
 
@@ -29,12 +30,6 @@ class LinearModel:
         """One discrete step (12,) -> (12,)."""
         out = self.A @ x + self.B @ u + self.b
         return out if d is None else out + self.Bd @ d
-
-
-def mixer(vehicle: Vehicle) -> np.ndarray:
-    """(3, 4) body moments [N m] per rotor force [N] (paper eq. 3/5): rows roll, pitch, yaw."""
-    l, k = vehicle.arm, vehicle.kappa
-    return np.array([[l, -l, -l, l], [-l, -l, l, l], [k, -k, k, -k]])
 
 
 def continuous(vehicle: Vehicle, gravity: float) -> LinearModel:

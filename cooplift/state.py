@@ -26,7 +26,7 @@ BOX_POS, BOX_VEL, BOX_DIM = slice(0, 3), slice(3, 6), 6
 L_POS, L_VEL, L_ANG, L_RATE, LIN_DIM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), 12
 ROLL, PITCH, YAW = 6, 7, 8
 ROLL_RATE, PITCH_RATE, YAW_RATE = 9, 10, 11
-N_INPUTS = 4  # rotor forces F1..F4 [N], rotors at body (l,l), (l,-l), (-l,-l), (-l,l)
+N_INPUTS = 4  # rotor forces F1..F4 [N], rotors where cooplift/airframe.py puts them
 N_DIST = 3  # disturbance force [N; world ENU]
 
 

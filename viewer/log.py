@@ -29,6 +29,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from cooplift.airframe import rotor_positions_m
 from cooplift.scenario import Scenario
 from cooplift.state import BOX_POS, POS, QUAT
 from cooplift.wire import Command, Plan, Snapshot
@@ -109,7 +110,7 @@ class RunLog:
 
     def _body(self, drone_id: str, arm_m: float) -> None:
         """A drone's arms and rotors in its own frame (static)."""
-        rotors = [(arm_m, arm_m, 0.0), (arm_m, -arm_m, 0.0), (-arm_m, -arm_m, 0.0), (-arm_m, arm_m, 0.0)]
+        rotors = rotor_positions_m(arm_m).tolist()
         base = f"world/drones/{drone_id}"
         self.rec.log(f"{base}/body", rr.LineStrips3D([[rotors[0], rotors[2]], [rotors[1], rotors[3]]],
                                                      radii=arm_m * 0.08, colors=(40, 120, 230)), static=True)
