@@ -12,9 +12,12 @@ import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import get_args
 
+from bridge.options import Autopilot, OnStale, Stamp
 from cooplift.report import EXIT_CODES, Status, exit_code, report_exit_code
 from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
+from cooplift.wire import Clock
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = (EXIT_CODES[s] for s in (  # interrupted: 128 + N
     Status.COMPLETED, Status.FAILED, Status.BAD_INPUT, Status.INTERNAL))  # one table: cooplift.report
@@ -135,7 +138,7 @@ def _mavlink_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _run_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--clock", choices=get_args(Clock), default="lockstep")
     p.add_argument("--speed", type=_positive, default=None,
                    help="simulated seconds per wall second: realtime paces at it (default 1); lockstep goes no faster "
                         "(default: as fast as every command comes), still waiting for each")
@@ -221,12 +224,12 @@ def _parser() -> argparse.ArgumentParser:
                                            "setpoints, its telemetry -> the drone's state")
     bridge.add_argument("--id", required=True, help="drone id, [a-z0-9_-]{1,32}")
     _mavlink_flags(bridge)
-    bridge.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
+    bridge.add_argument("--autopilot", choices=get_args(Autopilot), default="px4",
                         help="PX4 (OFFBOARD) or ArduPilot (GUIDED_NOGPS; set GUID_OPTIONS bit 3 so thrust is thrust)")
     bridge.add_argument("--arm", action="store_true", help="arm the vehicle once it is in OFFBOARD / GUIDED_NOGPS")
-    bridge.add_argument("--on-stale", choices=["none", "hold", "land"], default="none",
+    bridge.add_argument("--on-stale", choices=get_args(OnStale), default="none",
                         help="what to command when the agent's commands stop for 0.5 s (the stream stops anyway)")
-    bridge.add_argument("--stamp", choices=["vehicle", "ref"], default="ref",
+    bridge.add_argument("--stamp", choices=get_args(Stamp), default="ref",
                         help="tick of each state: from the drone's references, the mission clock (ref, for a real "
                              "autopilot), or from the vehicle's time_boot_ms (vehicle: the emulated vehicle's clock "
                              "is the simulation's)")
@@ -345,7 +348,7 @@ class ViewerChoice:
 
 
 def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
-         clock: str = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
+         clock: Clock = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
          listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
          rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice(),
          via_mavlink: bool = False, external: tuple[str, ...] = (), secure: str | None = None) -> int:
@@ -438,7 +441,7 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
     return report_exit_code(report)
 
 
-def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: str,
+def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: Clock,
             speed: float | None,
             quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
             rrd: Path | None = None, stream: str | None = None,
@@ -683,7 +686,7 @@ def _certs(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _check_external(scenario: Scenario, external: list[str], clock: str, via_mavlink: bool,
+def _check_external(scenario: Scenario, external: list[str], clock: Clock, via_mavlink: bool,
                     speed: float | None) -> None:
     if not external:
         return

@@ -24,7 +24,7 @@ from cooplift import wire
 from cooplift.ports import free_port
 from cooplift.report import EXIT_CODES, Outcome, Status, fallback_path
 from cooplift.scenario import Scenario
-from cooplift.wire import Keys, Progress
+from cooplift.wire import Clock, Keys, Progress
 from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
 
 PARENT_ENV = "COOPLIFT_PARENT_PID"  # set for children: they arrange to die with the launcher
@@ -56,7 +56,7 @@ class Launch:
     scenario_path: Path
     report_path: Path  # the simhost writes the report here
     logs: Path  # one log file per child
-    clock: str = "lockstep"
+    clock: Clock = "lockstep"
     speed: float | None = None  # simulated seconds per wall second (realtime: default 1; lockstep: at most)
     endpoint: str = DEFAULT_ENDPOINT
     run: str = field(default_factory=lambda: new_run_id())

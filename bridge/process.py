@@ -37,6 +37,7 @@ from bridge.link import (
     px4_mode_name,
     refused_frames,
 )
+from bridge.options import Autopilot, OnStale, Stamp
 from cooplift import wire
 from cooplift.scenario import Vehicle
 from cooplift.state import DRONE_DIM, POS, QUAT, RATE, VEL, euler_to_quat, quat_to_euler, quat_to_rotation
@@ -90,10 +91,10 @@ class Bridge:
     conn: object
     drone_id: str
     target: int  # the vehicle's system id
-    autopilot: str = "px4"  # or "ardupilot"
+    autopilot: Autopilot = "px4"
     arm: bool = False
-    on_stale: str = "none"  # or "hold", "land": what to command when the commands stop
-    stamp: str = "vehicle"  # ticks from the vehicle's time ("vehicle") or from the drone's references ("ref")
+    on_stale: OnStale = "none"  # what to command when the commands stop
+    stamp: Stamp = "vehicle"  # ticks from the vehicle's time ("vehicle") or from the drone's references ("ref")
     publish: object = None
     log: object = print
     armed: bool = False
@@ -358,8 +359,8 @@ def wait_for_vehicle(bridge: Bridge, inbox: queue.SimpleQueue, timeout_s: float)
             bridge.on_frame(item, time.monotonic())
 
 
-def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: str = "px4", key: bytes | None = None,
-          arm: bool = False, on_stale: str = "none", stamp: str = "vehicle", connect_timeout_s: float = 10.0,
+def serve(opts, drone_id: str, url: str, sysid: int, *, autopilot: Autopilot = "px4", key: bytes | None = None,
+          arm: bool = False, on_stale: OnStale = "none", stamp: Stamp = "vehicle", connect_timeout_s: float = 10.0,
           start_timeout_s: float = 30.0) -> int:
     """Bridge drone `drone_id` of the running mission to the autopilot at `url` until the simhost goes away."""
     from cooplift.zconfig import fetch_scenario, find_sim, open_session, watch_sim

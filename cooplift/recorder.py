@@ -16,7 +16,7 @@ import numpy as np
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT
-from cooplift.wire import Command, Event, EventKind, Phase, Plan, Snapshot
+from cooplift.wire import Clock, Command, Event, EventKind, Mode, Phase, Plan, Snapshot
 
 AIRBORNE_Z_M = 0.02
 BOX_AIRBORNE_Z_M = 0.05
@@ -178,7 +178,7 @@ class Recorder:
                     self.drones[i].share_sum += float(shares[k])
                     self.drones[i].n_share += 1
 
-    def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: str, clock: str,
+    def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: Mode, clock: Clock,
                pids: dict[str, int] | None = None) -> dict:
         """The report (CONTRACT.md), with the world as it is in `final`."""
         s = self.scenario

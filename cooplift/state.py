@@ -1,14 +1,5 @@
-"""The state layouts, defined once. Nothing else in cooplift indexes a state vector by number.
-
-Drone (simulator truth, 13 floats, float64):
-    pos_m      [0:3]   world ENU
-    vel_m_s    [3:6]   world ENU
-    quat       [6:10]  (w, x, y, z), rotates body FLU into world ENU, unit norm
-    rate_rad_s [10:13] body FLU angular velocity
-Box (6 floats): pos_m [0:3], vel_m_s [3:6], world ENU.
-Linear hover model (paper eq. 6, 12 floats): pos [0:3], vel [3:6], (roll, pitch, yaw) [6:9] Z-Y-X Euler angles,
-    body rates [9:12].
-"""
+"""The state math on the layouts of cooplift/layout.py (re-exported here): rest states, quaternions, Euler angles,
+the linear model's state. Nothing else in cooplift indexes a state vector by number."""
 
 from __future__ import annotations
 
@@ -16,18 +7,33 @@ import math
 
 import numpy as np
 
-# Drone truth state: integer offsets (usable inside numba kernels) and the slices built from them.
-POS0, VEL0, QUAT0, RATE0, DRONE_DIM = 0, 3, 6, 10, 13
-POS, VEL, QUAT, RATE = slice(POS0, VEL0), slice(VEL0, QUAT0), slice(QUAT0, RATE0), slice(RATE0, DRONE_DIM)
-
-BOX_POS, BOX_VEL, BOX_DIM = slice(0, 3), slice(3, 6), 6
-
-# Linear model state (paper eq. 6).
-L_POS, L_VEL, L_ANG, L_RATE, LIN_DIM = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), 12
-ROLL, PITCH, YAW = 6, 7, 8
-ROLL_RATE, PITCH_RATE, YAW_RATE = 9, 10, 11
-N_INPUTS = 4  # rotor forces F1..F4 [N], rotors where cooplift/airframe.py puts them
-N_DIST = 3  # disturbance force [N; world ENU]
+from cooplift.layout import (  # noqa: F401  (the layouts, re-exported beside the math on them)
+    BOX_DIM,
+    BOX_POS,
+    BOX_VEL,
+    DRONE_DIM,
+    L_ANG,
+    L_POS,
+    L_RATE,
+    L_VEL,
+    LIN_DIM,
+    N_DIST,
+    N_INPUTS,
+    PITCH,
+    PITCH_RATE,
+    POS,
+    POS0,
+    QUAT,
+    QUAT0,
+    RATE,
+    RATE0,
+    ROLL,
+    ROLL_RATE,
+    VEL,
+    VEL0,
+    YAW,
+    YAW_RATE,
+)
 
 
 def drone_at_rest(pos_m) -> np.ndarray:

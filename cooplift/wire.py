@@ -33,8 +33,8 @@ from typing import Annotated, Literal, TypeVar
 
 import msgspec
 
+from cooplift.layout import QUAT
 from cooplift.scenario import ControllerConfig, DroneId, Vehicle
-from cooplift.state import QUAT
 
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
@@ -46,6 +46,8 @@ TICK_WINDOW = 1000  # a role accepts ticks at most this far ahead of the last it
                     # would otherwise lock it out of every real one)
 RUN_PATTERN = r"^[a-z0-9_-]{1,32}$"
 
+Clock = Literal["lockstep", "realtime"]  # lockstep: each tick waits for every command; realtime: the wall clock's
+Mode = Literal["local", "distributed"]  # one process, or one per role over Zenoh
 Vec3 = tuple[float, float, float]
 State13 = Annotated[tuple[float, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
 Box6 = Annotated[tuple[float, ...], msgspec.Meta(min_length=6, max_length=6)]
@@ -267,7 +269,7 @@ class JoinReply(_Msg, frozen=True):
     controller: ControllerConfig | None = None
     gravity: float = 9.81
     control_dt: float = 0.1
-    clock: Literal["lockstep", "realtime"] = "lockstep"  # the simhost's: on the realtime clock an agent whose
+    clock: Clock = "lockstep"  # the simhost's: on the realtime clock an agent whose
     # commands come late sends them ahead; in lockstep the clock waits for them instead (a lead would let it run
     # ahead of a slow agent)
 

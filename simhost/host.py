@@ -20,12 +20,14 @@ from cooplift.report import Outcome, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
+    Clock,
     Command,
     DroneState,
     Event,
     EventKind,
     JoinReply,
     JoinRequest,
+    Mode,
     Phase,
     Plan,
     Snapshot,
@@ -365,7 +367,7 @@ class SimHost:
         centre = w.box[:3] if w.payload is not None else np.mean([w.state(i)[POS] for i in self.team], axis=0)
         return float(np.linalg.norm(w.state(drone_id)[POS] - centre))
 
-    def report(self, wall_s: float, *, mode: str, clock: str) -> dict:
+    def report(self, wall_s: float, *, mode: Mode, clock: Clock) -> dict:
         outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")
         self._snap = None  # the counts as they are now
         final = self.snapshot()

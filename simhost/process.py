@@ -21,7 +21,7 @@ import numpy as np
 from cooplift import wire
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
-from cooplift.wire import Command, JoinReply, JoinRequest, Keys, Plan, Progress
+from cooplift.wire import Clock, Command, JoinReply, JoinRequest, Keys, Plan, Progress
 from cooplift.zconfig import LEASE_MS, ZenohOptions, _first_line, open_session
 from simhost.host import SimHost
 
@@ -37,7 +37,7 @@ STALL_BLAME_S = 3 * LEASE_S  # a peer lost this soon after a stall past the leas
 @dataclass(frozen=True)
 class SimOptions:
     zenoh: ZenohOptions
-    clock: str = "lockstep"  # or "realtime"
+    clock: Clock = "lockstep"
     speed: float | None = None  # simulated seconds per wall second: realtime paces at it (None: 1), lockstep goes
     # no faster (None: as fast as the commands come)
     deadline_s: float = 2.0  # lockstep: a tick waits this long for the plan and every command, then steps anyway
