@@ -15,7 +15,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import msgspec
 import numpy as np
 
 from cooplift import wire
@@ -23,6 +22,7 @@ from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.wire import Clock, Command, JoinReply, JoinRequest, Keys, Plan, Progress
 from cooplift.zconfig import LEASE_MS, ZenohOptions, _first_line, open_session
+from simhost.barrier import Barrier, Verdict
 from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
@@ -63,8 +63,7 @@ class SimProcess:
         self.gate = wire.Gate(_LOG.warning)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
         self.live_tokens: set[tuple[str, str]] = set()  # (drone id, token) of every agent token seen alive
-        self.applied_tick = -1  # the last tick whose plan events have been applied
-        self.late_events: list = []  # events of plans that missed their tick, applied with the next one
+        self.barrier = Barrier()  # the lockstep tick's book-keeping (simhost/barrier.py)
         self.planner_rejected = 0
         self.restarting = False  # the tick is starting again (no plan came): no boundary work in between
         self.leaves: list[str] = []
@@ -75,12 +74,10 @@ class SimProcess:
         self.external_states: dict[str, np.ndarray] = {}  # the latest measured state of each external drone
         self.autopilot_left: dict[str, str] = {}  # drones whose vehicle left offboard, and its flight mode
         self.planner_lost = False
-        self.last_plan: Plan | None = None
         self.agent_rejected: dict[str, int] = {}
         self.timing: dict[str, list[float]] = {"tick_ms": [], "physics_ms": [], "slowest_agent_ms": [],
                                                 "messaging_ms": []}
         self.late_commands = 0
-        self.early: dict[str, dict[int, Command]] = {}  # per drone, commands sent ahead of their tick, by tick
         self._progress_at = 0.0
         self.wall_s = 0.0
         self._awake = 0.0  # the wall time the inbox was last left (a gap since then is the simhost's own stall)
@@ -158,10 +155,9 @@ class SimProcess:
             drones=len(h.team), awaiting=awaiting, ended=ended, failure=h.outcome.failure if ended else None)))
 
     # --- the inbox ----------------------------------------------------------------------------------------------
-    def _take(self, timeout: float, tick: int | None = None, cmds: dict | None = None,
-              acts: dict | None = None) -> str | None:
-        """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count only
-        within a tick (tick given)."""
+    def _take(self, timeout: float) -> str | None:
+        """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count for a tick
+        only while the barrier waits for it."""
         start = time.perf_counter()
         self._stalled(start - self._awake if self._awake else 0.0)
         try:
@@ -178,11 +174,11 @@ class SimProcess:
         elif kind == "alive":
             self._liveliness(item[1], item[2])
         elif kind == "cmd":
-            self._command(item[1], item[2], tick, cmds)
+            self._command(item[1], item[2])
         elif kind == "plan":
-            self._plan(item[1], tick)
+            self._plan(item[1])
         elif kind == "act":
-            self._actuators(item[1], item[2], tick, acts)
+            self._actuators(item[1], item[2])
         elif kind == "ext":
             msg = self.gate.accept(wire.DroneState, item[1], item[2], drone_id=Keys.drone_of(item[1]))
             if msg is not None:
@@ -245,61 +241,48 @@ class SimProcess:
             if self.tokens.get(drone_id) == token and drone_id not in self.leaves:
                 self.leaves.append(drone_id)
 
-    def _command(self, key: str, payload: bytes, tick: int | None, cmds: dict | None) -> None:
+    def _command(self, key: str, payload: bytes) -> None:
         drone_id = Keys.drone_of(key)
         cmd = self.gate.accept(Command, key, payload, drone_id=drone_id)
         if cmd is None:
             return
-        if drone_id in self.host.joined:  # a stranger's count is not ours to report
+        h = self.host
+        if drone_id in h.joined:  # a stranger's count is not ours to report
             self.agent_rejected[drone_id] = cmd.rejected
-        now = self.host.world.tick  # the first tick that could fly it
-        if drone_id not in self.host.joined:
-            self.gate.reject(key, f"Command: drone {drone_id!r} is not in the team (tick {cmd.tick}, now {now})")
+        verdict, why = self.barrier.command(drone_id, cmd, h.world.tick, h.joined)
+        if verdict == Verdict.REJECT:
+            self.gate.reject(key, why)
             return
-        if cmd.tick > now + wire.MAX_LEAD_TICKS:
-            self.gate.reject(key, f"Command: tick {cmd.tick} is more than {wire.MAX_LEAD_TICKS} ticks ahead of "
-                                  f"tick {now}")
-            return
-        self.host.heard(drone_id, cmd.tick)
-        if cmd.tick < now:
+        h.heard(drone_id, cmd.tick)
+        if verdict == Verdict.LATE:
             self.late_commands += 1  # missed its tick: never replayed for it, but the newest word of its agent is
-            self.host.hold_late(drone_id, cmd)  # what the drone flies until the next one comes (as an autopilot
-            # flies the last setpoint it got)
-        elif cmd.tick == tick:
-            cmds[drone_id] = cmd
-        else:  # sent ahead (its agent's lead): kept for its tick
-            self.early.setdefault(drone_id, {})[cmd.tick] = cmd
+            h.hold_late(drone_id, cmd)  # what the drone flies until the next one comes (as an autopilot flies the
+            # last setpoint it got)
 
-    def _actuators(self, key: str, payload: bytes, tick: int | None, acts: dict | None) -> None:
+    def _actuators(self, key: str, payload: bytes) -> None:
         """An emulated vehicle's rotor forces for this tick; a vehicle that left offboard flies its own failsafe,
         and its drone leaves the team (the hook opens) as when its agent is lost."""
         drone_id = Keys.drone_of(key)
         act = self.gate.accept(Command, key, payload, drone_id=drone_id)
         if act is None:
             return
-        if drone_id not in self.host.world.ids or tick is None or act.tick != tick:
-            if tick is None or act.tick < tick:
-                self.late_commands += 1
-            else:
-                self.gate.reject(key, f"Command: actuators of {drone_id!r} for tick {act.tick} not expected now")
-            return
-        acts[drone_id] = act
-        if act.status != "offboard" and drone_id in self.host.joined and drone_id not in self.leaves:
+        verdict, why = self.barrier.actuators(drone_id, act, self.host.world.ids)
+        if verdict == Verdict.LATE:
+            self.late_commands += 1
+        elif verdict == Verdict.REJECT:
+            self.gate.reject(key, why)
+        elif act.status != "offboard" and drone_id in self.host.joined and drone_id not in self.leaves:
             self.autopilot_left[drone_id] = f"its autopilot left offboard for {act.status or 'another mode'}"
             self.leaves.append(drone_id)
 
-    def _plan(self, payload: bytes, tick: int | None) -> None:
+    def _plan(self, payload: bytes) -> None:
         plan = self.gate.accept(Plan, self.keys.plan, payload, ids=set(self.host.world.ids))
         if plan is None:
             return
-        if tick is not None and plan.tick == tick:
-            self.last_plan = plan
-            self.planner_rejected = plan.rejected
-        elif plan.tick > (tick if tick is not None else self.host.world.tick):
-            self.gate.reject(self.keys.plan, f"Plan: tick {plan.tick} is not expected now")
-        elif plan.tick > self.applied_tick:  # late: its references are stale, its events (hooks) still count
-            self.late_events.extend(plan.events)
-            self.applied_tick = plan.tick
+        verdict, why = self.barrier.take_plan(plan, self.host.world.tick)
+        if verdict == Verdict.REJECT:
+            self.gate.reject(self.keys.plan, why)
+        elif verdict != Verdict.STALE:
             self.planner_rejected = plan.rejected
 
     # --- between ticks ----------------------------------------------------------------------------------------
@@ -429,50 +412,31 @@ class SimProcess:
                 h.world.set_state(drone_id, x)
                 h.refresh()
         snap = self._publish()
-        k, need, cmds, acts = snap.tick, set(h.team), {}, {}
-        for drone_id, ahead in self.early.items():  # commands sent ahead for this tick
-            cmd = ahead.pop(k, None)
-            if cmd is not None and drone_id in h.joined:
-                cmds[drone_id] = cmd
-            for t in [t for t in ahead if t < k]:
-                del ahead[t]
-        need_acts = set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else set()
-        self.last_plan = None
+        k, b = snap.tick, self.barrier
+        b.open(k, h.team, h.joined, set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else ())
         # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)
         # gets the lockstep deadline and starts the clock, so a slow start is not counted as misses
         paced = realtime and h.last_plan is not None
         if paced and (behind := tick_start - self._due(k + 1)) > STALL_S:
             self.t0 += behind  # the clock itself was stopped (a stall): go on from here, not race to catch up
         deadline = self._due(k + 1) if paced else tick_start + opts.deadline_s
-        while (self.last_plan is None or not need <= cmds.keys() or not need_acts <= acts.keys()) \
-                and not self.planner_lost:
-            left = deadline - time.perf_counter()
-            if left <= 0:
-                break
-            self._take(left, k, cmds, acts)
-            need -= set(self.leaves)  # an agent that vanished is not waited for
-            need_acts &= self.vehicles_ready
+        while not b.complete and not self.planner_lost and (left := deadline - time.perf_counter()) > 0:
+            self._take(left)
+            b.forget(self.leaves, self.vehicles_ready)  # an agent that vanished is not waited for
         if self.planner_lost:
             h.end(Outcome.failed(self._lost("the planner")))
             return
-        plan = self.last_plan
-        if plan is None:  # the planner missed the deadline: hold its last references, no events
-            h.deadline_misses += 1
-            if h.last_plan is None:
-                self.restarting = True  # nothing to hold yet: this tick starts again, unchanged
-                return
-            plan = msgspec.structs.replace(h.last_plan, tick=k, t_s=snap.t_s, events=())
-        else:
-            self.applied_tick = k
-        if self.late_events:  # a late plan's hooks and waypoints are carried out now, not lost
-            plan = msgspec.structs.replace(plan, events=tuple(self.late_events) + plan.events)
-            self.late_events = []
+        cmds, acts = b.cmds, b.acts
+        plan, missed = b.close(h.last_plan, snap.t_s)
+        h.deadline_misses += missed  # the planner missed the deadline: its last references held, no events
+        if plan is None:
+            self.restarting = True  # nothing to hold yet: this tick starts again, unchanged
+            return
         if h.plan(plan):
             return
         t_phys = time.perf_counter()
         if opts.via_mavlink:
-            h.deadline_misses += len(need_acts - acts.keys())
-        if opts.via_mavlink:
+            h.deadline_misses += len(b.need_acts - acts.keys())
             h.step(cmds, acts, chunks=self.telemetry_chunks, on_chunk=self._publish_truth)
         else:
             h.step(cmds)

@@ -1,0 +1,129 @@
+"""The lockstep barrier (simhost/barrier.py) without Zenoh and without a clock: scripted message orders, including
+those that the process tests meet only by chance (a plan after its tick, a command three ticks ahead, a drone that
+leaves mid-wait, a first tick with no plan)."""
+
+from __future__ import annotations
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cooplift.wire import Command, Event, EventKind, Phase, Plan
+from simhost.barrier import Barrier, Verdict
+
+TEAM = ("d1", "d2", "d3")
+
+
+def cmd(drone_id: str, tick: int, force: float = 0.1) -> Command:
+    return Command(tick=tick, id=drone_id, rotor_forces_n=(force,) * 4)
+
+
+def plan(tick: int, *events: Event) -> Plan:
+    return Plan(tick=tick, t_s=tick * 0.1, phase=Phase.CRUISE, waypoint=0, waypoints_total=1, refs=(),
+                events=events)
+
+
+def hooked(drone_id: str, t: float = 0.0) -> Event:
+    return Event(t=t, kind=EventKind.HOOKED, id=drone_id)
+
+
+def test_a_tick_is_complete_with_every_command_and_its_plan_and_flies_exactly_those():
+    b = Barrier()
+    b.open(5, TEAM, TEAM)
+    for i in TEAM:
+        assert b.command(i, cmd(i, 5), 5, TEAM) == (Verdict.NOW, None)
+        assert not b.complete  # no plan yet
+    assert b.take_plan(plan(5), 5) == (Verdict.NOW, None) and b.complete
+    flown, missed = b.close(None, 0.5)
+    assert flown == plan(5) and not missed and b.applied_tick == 5 and set(b.cmds) == set(TEAM)
+
+
+def test_a_command_sent_ahead_counts_for_its_tick_and_older_ones_ahead_are_dropped():
+    b = Barrier()
+    b.open(5, TEAM, TEAM)
+    assert b.command("d1", cmd("d1", 8), 5, TEAM) == (Verdict.EARLY, None)  # MAX_LEAD_TICKS = 3 ahead
+    assert b.command("d1", cmd("d1", 6), 5, TEAM) == (Verdict.EARLY, None)
+    verdict, why = b.command("d1", cmd("d1", 9), 5, TEAM)
+    assert verdict == Verdict.REJECT and "more than 3 ticks ahead of tick 5" in why
+    b.close(plan(4), 0.5)
+    b.open(8, TEAM, TEAM)  # ticks 6 and 7 were missed by the simhost's own restart, say
+    assert b.cmds == {"d1": cmd("d1", 8)} and b.early == {"d1": {}}
+
+
+def test_a_late_command_is_late_and_a_strangers_is_refused():
+    b = Barrier()
+    b.open(5, TEAM, TEAM)
+    assert b.command("d2", cmd("d2", 3), 5, TEAM) == (Verdict.LATE, None) and b.cmds == {}
+    verdict, why = b.command("d9", cmd("d9", 5), 5, TEAM)
+    assert verdict == Verdict.REJECT and "'d9' is not in the team" in why
+
+
+def test_a_missing_plan_holds_the_last_one_without_its_events_or_restarts_the_first_tick():
+    b = Barrier()
+    b.open(0, TEAM, TEAM)
+    assert b.close(None, 0.0) == (None, True)  # nothing to hold: tick 0 starts again
+    b.open(0, TEAM, TEAM)
+    b.take_plan(plan(0, hooked("d1")), 0)
+    b.close(None, 0.0)
+    held = plan(0, hooked("d1"))
+    b.open(1, TEAM, TEAM)
+    flown, missed = b.close(held, 0.1)
+    assert missed and (flown.tick, flown.t_s, flown.events) == (1, 0.1, ()) and b.applied_tick == 0
+
+
+def test_a_plan_after_its_tick_is_late_its_events_go_with_the_next_and_a_copy_of_it_is_stale():
+    b = Barrier()
+    b.open(4, TEAM, TEAM)
+    b.close(plan(3), 0.4)  # the planner missed tick 4
+    b.open(5, TEAM, TEAM)
+    assert b.take_plan(plan(4, hooked("d2")), 5) == (Verdict.LATE, None)
+    assert b.take_plan(plan(4, hooked("d2")), 5) == (Verdict.STALE, None)  # applied once, not twice
+    verdict, why = b.take_plan(plan(6), 5)
+    assert verdict == Verdict.REJECT and "tick 6 is not expected now" in why
+    b.take_plan(plan(5, hooked("d3")), 5)
+    flown, missed = b.close(None, 0.5)
+    assert not missed and [e.id for e in flown.events] == ["d2", "d3"] and b.late_events == []
+
+
+def test_a_drone_that_leaves_mid_wait_is_not_waited_for():
+    b = Barrier()
+    b.open(5, TEAM, TEAM)
+    b.take_plan(plan(5), 5)
+    b.command("d1", cmd("d1", 5), 5, TEAM)
+    b.command("d2", cmd("d2", 5), 5, TEAM)
+    assert not b.complete
+    b.forget(["d3"])
+    assert b.complete
+
+
+def test_actuators_count_only_for_the_tick_waited_for():
+    b = Barrier()
+    assert b.actuators("d1", cmd("d1", 4), TEAM)[0] == Verdict.LATE  # between ticks
+    b.open(5, TEAM, TEAM, need_acts={"d1", "d2"})
+    b.take_plan(plan(5), 5)
+    for i in TEAM:
+        b.command(i, cmd(i, 5), 5, TEAM)
+    assert b.actuators("d1", cmd("d1", 5), TEAM) == (Verdict.NOW, None)
+    assert b.actuators("d2", cmd("d2", 4), TEAM)[0] == Verdict.LATE
+    assert b.actuators("d2", cmd("d2", 6), TEAM)[0] == Verdict.REJECT
+    assert not b.complete
+    b.forget((), ready_vehicles={"d1"})  # d2's vehicle is no longer armed in offboard
+    assert b.complete
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.permutations([("cmd", i, t) for i in TEAM for t in (4, 5, 6)] + [("plan", None, 4), ("plan", None, 5)]))
+def test_the_order_messages_arrive_in_changes_nothing_that_flies(order):
+    """Tick 5 flies the commands made for tick 5 and the plan of tick 5, whatever came first, and keeps those for
+    tick 6; the late plan's events come with it (the local == distributed guarantee, message by message)."""
+    b = Barrier(applied_tick=3)
+    b.open(5, TEAM, TEAM)
+    for kind, drone_id, tick in order:
+        if kind == "cmd":
+            b.command(drone_id, cmd(drone_id, tick, 0.1 * tick), 5, TEAM)
+        else:
+            b.take_plan(plan(tick, hooked(f"d{tick}")), 5)
+    assert b.complete
+    flown, missed = b.close(None, 0.5)
+    assert not missed and flown.tick == 5 and [e.id for e in flown.events] == ["d4", "d5"]
+    assert b.cmds == {i: cmd(i, 5, 0.5) for i in TEAM}
+    assert {i: list(ahead) for i, ahead in b.early.items()} == {i: [6] for i in TEAM}
