@@ -13,10 +13,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from agents.controller import Controller, DroneController
+from cooplift import wire
 from cooplift.state import L_ANG, L_RATE
 from cooplift.wire import MAX_LEAD_TICKS, Command, DroneState, JoinReply, Reference
 
@@ -26,6 +28,15 @@ LAG_WINDOW_S = 30.0  # the lead covers every lag seen over this long, not most o
 # controller predicts over it)
 LOCKSTEP_LAG_WINDOW_S = 5.0  # in lockstep (a slow agent): see _lead
 KEEP_SENT = 16  # commands remembered (more than the largest lead plus a few skipped states)
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What the process does with one message: publish `send` (an encoded Command), count `reject`, or nothing."""
+
+    send: bytes | None = None
+    reject: str | None = None
+    stepped: bool = False  # the controller ran (a fault injection's slow step goes here)
 
 
 def _p90_higher(values) -> int:
@@ -49,6 +60,33 @@ class AgentNode:
         self.late = False  # a command has been seen late
         self.last_tick: int | None = None  # the state tick of the last step
         self.max_lead, self.led_ticks = 0, 0  # for the log: the largest lead, and how many steps had one
+        self._state: DroneState | None = None  # the newest of each, paired by tick in take()
+        self._ref: Reference | None = None
+        self._answered, self._answer = reply.tick - 1, None  # the last tick answered and its encoded command
+
+    def take(self, msg: DroneState | Reference, more_waiting: bool = False) -> Answer:
+        """One decoded state or reference from the simhost. A state and a reference of the same tick make a step;
+        a tick seen again (the simhost started it again) gets the same answer again; a tick out of order or too far
+        ahead is refused; with more_waiting (messages behind this one) the step waits for the newest tick, not a
+        backlog of old ones."""
+        last = self._answered
+        if msg.tick == last and self._state is not None:
+            return Answer(send=self._answer)
+        if msg.tick < last or msg.tick > last + wire.TICK_WINDOW:
+            return Answer(reject=f"{type(msg).__name__}: tick {msg.tick} does not follow {last}")
+        if isinstance(msg, DroneState):
+            self._state = msg
+        else:
+            self._ref = msg
+        state, ref = self._state, self._ref
+        if state is None or ref is None or state.tick != ref.tick or more_waiting:
+            return Answer()
+        try:
+            cmd = self.step(state, ref)
+        except ValueError as exc:  # the controller refused its input: the simhost holds the last command
+            return Answer(reject=f"controller: {exc}")
+        self._answered, self._answer = state.tick, None if cmd is None else wire.encode(cmd)
+        return Answer(send=self._answer, stepped=True)  # (None: the lead shrank, and that tick has its command)
 
     def step(self, state: DroneState, ref: Reference) -> Command | None:
         """The command answering this state, or None when the lead has just shrunk and the tick it would be for

@@ -53,42 +53,23 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         node = AgentNode(reply)
         pub = z.declare_publisher(keys.cmd(drone_id))
         gate = wire.Gate(_LOG.warning)
-        state: DroneState | None = None
-        ref: Reference | None = None
-        last, sent = reply.tick - 1, None
         while True:
             kind, payload = inbox.get()
             if kind == "gone":
                 _LOG.info("the simhost is gone (its liveliness token vanished): stopping")
                 break
-            msg = gate.accept(DroneState if kind == "state" else Reference, keys.state(drone_id)
-                              if kind == "state" else keys.ref(drone_id), payload, drone_id=drone_id)
+            key = keys.state(drone_id) if kind == "state" else keys.ref(drone_id)
+            msg = gate.accept(DroneState if kind == "state" else Reference, key, payload, drone_id=drone_id)
             if msg is None:
                 continue
-            if msg.tick == last and state is not None:  # the simhost started this tick again: same answer
-                if sent is not None:
-                    pub.put(sent)
-                continue
-            if msg.tick < last or msg.tick > last + wire.TICK_WINDOW:
-                gate.reject(kind, f"{type(msg).__name__}: tick {msg.tick} does not follow {last}")
-                continue
-            if kind == "state":
-                state = msg
-            else:
-                ref = msg
-            if state is None or ref is None or state.tick != ref.tick or not inbox.empty():
-                continue  # (a step that fell behind answers the newest tick, not a backlog of old ones)
             node.rejected = gate.rejected
-            try:
-                cmd = node.step(state, ref)
-            except ValueError as exc:  # the controller refused its input: the simhost holds the last command
-                gate.reject(kind, f"controller: {exc}")
-                continue
-            if slow_ms > 0:
+            answer = node.take(msg, more_waiting=not inbox.empty())
+            if answer.reject is not None:
+                gate.reject(kind, answer.reject)
+            if answer.stepped and slow_ms > 0:
                 time.sleep(slow_ms / 1e3)  # the injected fault: a step this much slower
-            last, sent = state.tick, None if cmd is None else wire.encode(cmd)
-            if sent is not None:  # (None: the lead shrank, and the tick it was for has a command on its way)
-                pub.put(sent)
+            if answer.send is not None:
+                pub.put(answer.send)
         if node.led_ticks:
             _LOG.info(f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
                            f"(at most {node.max_lead} ticks)")

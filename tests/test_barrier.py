@@ -127,3 +127,71 @@ def test_the_order_messages_arrive_in_changes_nothing_that_flies(order):
     assert not missed and flown.tick == 5 and [e.id for e in flown.events] == ["d4", "d5"]
     assert b.cmds == {i: cmd(i, 5, 0.5) for i in TEAM}
     assert {i: list(ahead) for i, ahead in b.early.items()} == {i: [6] for i in TEAM}
+
+
+# --- the agent's side: AgentNode.take, the tick logic its process only hands messages to -----------------------
+def _agent():
+    from agents.node import AgentNode
+    from cooplift.scenario import ControllerConfig, Vehicle
+    from cooplift.wire import JoinReply
+
+    return AgentNode(JoinReply(ok=True, id="d1", vehicle=Vehicle(), controller=ControllerConfig(), tick=10))
+
+
+def _state(tick: int):
+    from cooplift.state import drone_at_rest
+    from cooplift.wire import DroneState
+
+    return DroneState(tick=tick, t_s=tick * 0.1, id="d1", state=tuple(drone_at_rest((0.0, 0.0, 1.0)).tolist()))
+
+
+def _ref(tick: int):
+    from cooplift.wire import Reference
+
+    return Reference(tick=tick, t_s=tick * 0.1, id="d1", pos_m=(0.0, 0.0, 1.2))
+
+
+def test_an_agent_steps_on_a_state_and_a_reference_of_one_tick_in_either_order():
+    from cooplift import wire
+
+    node = _agent()
+    assert node.take(_ref(10)).send is None  # half a pair
+    first = node.take(_state(10))
+    assert first.stepped and wire.decode(Command, first.send)[0].tick == 10
+    assert node.take(_state(11)).send is None
+    second = node.take(_ref(11))
+    assert second.stepped and wire.decode(Command, second.send)[0].tick == 11
+
+
+def test_an_agent_answers_a_tick_started_again_with_the_same_bytes_and_refuses_ticks_out_of_order():
+    node = _agent()
+    node.take(_state(10))
+    sent = node.take(_ref(10)).send
+    again = node.take(_state(10))  # the simhost started tick 10 again (no plan came)
+    assert again.send == sent and not again.stepped
+    assert "tick 9 does not follow 10" in node.take(_state(9)).reject
+    assert "does not follow 10" in node.take(_ref(10 + 1001)).reject  # beyond wire.TICK_WINDOW: a forged tick
+
+
+def test_an_agent_behind_its_inbox_answers_the_newest_tick_not_a_backlog():
+    from agents.node import Answer
+
+    node = _agent()
+    node.take(_state(10))
+    assert node.take(_ref(10), more_waiting=True) == Answer()  # waits: there is more behind it
+    node.take(_state(11), more_waiting=True)
+    answer = node.take(_ref(11))
+    assert answer.stepped and node.last_tick == 11  # tick 10 was never stepped: the newest won
+
+
+def test_an_agent_refuses_a_state_its_controller_cannot_take_and_steps_on_the_next():
+    import msgspec
+
+    node = _agent()
+    node.take(_ref(10))
+    assert node.take(_state(10)).stepped
+    node.take(_ref(11))
+    answer = node.take(msgspec.structs.replace(_state(11), t_s=0.5))  # its clock went backwards
+    assert answer.reject is not None and "time went backwards" in answer.reject and answer.send is None
+    node.take(_ref(12))
+    assert node.take(_state(12)).stepped
