@@ -30,6 +30,11 @@ from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, op
 PARENT_ENV = "COOPLIFT_PARENT_PID"  # set for children: they arrange to die with the launcher
 STOP_GRACE_S = 3.0
 
+# A bridge the launcher starts beside its emulated vehicle waits for the vehicle's heartbeat as long as the simhost
+# waits for its team: the vehicle is a Python start, a numba load and a physics warm-up, which beside a CPU hog took
+# longer than the bridge's own 10 s (the bridge gave up and the run failed to start)
+VEHICLE_START_S = 120.0
+
 
 @dataclass
 class Child:
@@ -121,7 +126,7 @@ class Launch:
             self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
                         "--standalone", str(self.scenario_path))
             self._spawn(f"bridge-{drone_id}", "bridge", "--id", drone_id, "--mavlink", f"udpout:127.0.0.1:{port}",
-                        "--arm", "--stamp", "ref", *self._zenoh_args())
+                        "--arm", "--stamp", "ref", "--connect-timeout", repr(VEHICLE_START_S), *self._zenoh_args())
         elif self.via_mavlink:
             port, sysid = free_port("udp"), len([c for c in self.children if c.name.startswith("vehicle-")]) + 1
             wait_ms = 500.0 if self.clock == "lockstep" else \
@@ -129,7 +134,8 @@ class Launch:
             self._spawn(f"vehicle-{drone_id}", "vehicle", "--id", drone_id, "--mavlink", f"udpin:127.0.0.1:{port}",
                         "--sysid", str(sysid), "--setpoint-wait-ms", repr(wait_ms), *self._zenoh_args())
             self._spawn(f"bridge-{drone_id}", "bridge", "--id", drone_id, "--mavlink", f"udpout:127.0.0.1:{port}",
-                        "--sysid", str(sysid), "--arm", "--stamp", "vehicle", *self._zenoh_args())
+                        "--sysid", str(sysid), "--arm", "--stamp", "vehicle", "--connect-timeout",
+                        repr(VEHICLE_START_S), *self._zenoh_args())
         self.start_agent(drone_id, start)
 
     def start_agent(self, drone_id: str, start=None) -> Child:
