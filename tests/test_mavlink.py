@@ -138,9 +138,10 @@ def frames_euler_enu(roll_deg: float, yaw_ned_rad: float) -> np.ndarray:
     return euler_to_quat(frames.euler_ned_to_enu(rpy_ned))
 
 
-def command(peer: Peer, cmd: int, *params: float, stream=None, tries: int = 4):
-    """COMMAND_LONG to system 1 and its COMMAND_ACK (None if none came). Sent again every 0.5 s, up to `tries`
-    times with the confirmation count, as ground stations do (MAVSDK: 4 x 0.5 s): a datagram can be lost."""
+def command(peer: Peer, cmd: int, *params: float, stream=None, tries: int = 20):
+    """COMMAND_LONG to system 1 and its COMMAND_ACK (None if none came). Sent again every 0.5 s with the
+    confirmation count, as ground stations do, but up to 20 times (MAVSDK: 4): beside stress-ng the vehicle's answer
+    once took longer than 2 s. A check that no answer comes passes tries=4."""
     p = list(params) + [0.0] * (7 - len(params))
     for k in range(tries):
         peer.conn.mav.command_long_send(1, 1, cmd, k, *p)
@@ -381,7 +382,7 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
             peer = Peer(f"udpout:127.0.0.1:{port}", 1, 191, peer_key)
             peer.hello(timeout_s=2.0 if peer_key is None else 1.0)  # its frames are refused: no answer expected
             stream_for(peer, 1.2, 0.0)
-            ack = command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6)
+            ack = command(peer, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, tries=4)
             assert ack is None, f"an {name} command was answered"
             peer.close()
         good = Peer(f"udpout:127.0.0.1:{port}", 1, 191, key)
