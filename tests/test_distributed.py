@@ -236,7 +236,9 @@ def test_bad_messages_are_rejected_counted_and_survived(launched, short_drones):
 
 
 def test_an_agent_killed_mid_cruise_leaves_and_the_rest_carry_on(launched, short_three):
-    run = launched(short_three)
+    """Paced (--speed 2) as the signal tests are: unpaced, a loaded machine delivered the 'cruise' progress after the
+    short mission had ended, and d2's agent was gone before the test could kill it."""
+    run = launched(short_three, "--speed", "2")
     run.wait_for(lambda p: p.phase == "cruise")
     victims = _pids_of(run.run, "--id d2")
     assert len(victims) == 1
