@@ -223,7 +223,7 @@ def _garbage(drone_id: str) -> list[tuple[str, bytes]]:
 
 
 def test_bad_messages_are_rejected_counted_and_survived(launched, short_drones):
-    run = launched(short_drones)
+    run = launched(short_drones, "--speed", "2")  # paced: the garbage must land while the run still flies
     run.wait_for(lambda p: p.t_s > 1.0)
     sent = 0
     for key, payload in _garbage("d1"):
