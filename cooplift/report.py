@@ -65,7 +65,7 @@ def _plain(value):
     """A numpy scalar in the report as the Python number it holds (msgspec encodes only the builtin types)."""
     if hasattr(value, "item") and not hasattr(value, "__len__"):
         return value.item()
-    raise NotImplementedError(f"a report holds {type(value).__name__}, which JSON cannot")
+    raise TypeError(f"a report holds {type(value).__name__}, which JSON cannot")  # (as json.dumps did)
 
 
 def write_report(report: dict, path: Path) -> None:
