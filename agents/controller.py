@@ -13,11 +13,11 @@ from typing import Protocol
 
 import numpy as np
 
-from agents.linalg import solve_dare
-from agents.model import hover_input, hover_model
-from agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
-from agents.observer import DisturbanceObserver, thrust_residual_n
-from agents.target import SteadyStateTarget
+from cooplift.agents.linalg import solve_dare
+from cooplift.agents.model import hover_input, hover_model
+from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
+from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
+from cooplift.agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig, Vehicle
 from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear, wrap_rad
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.linalg import expm
+from cooplift.agents.linalg import expm
 from cooplift.airframe import mixer
 from cooplift.scenario import Vehicle
 from cooplift.state import L_ANG, L_POS, L_RATE, L_VEL, LIN_DIM, N_DIST, N_INPUTS, PITCH, ROLL

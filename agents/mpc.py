@@ -28,7 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
-from agents.model import LinearModel
+from cooplift.agents.model import LinearModel
 from cooplift.state import LIN_DIM, N_DIST, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE
 
 N_SLACK = 4  # roll, pitch, roll rate, pitch rate

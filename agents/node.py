@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.controller import Controller, DroneController
 from cooplift import wire
+from cooplift.agents.controller import Controller, DroneController
 from cooplift.state import L_ANG, L_RATE
 from cooplift.wire import MAX_LEAD_TICKS, Command, DroneState, JoinReply, Reference
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.model import LinearModel
+from cooplift.agents.model import LinearModel
 from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL, wrap_rad
 from cooplift.state import quat_to_rotation as _rot
 

@@ -10,8 +10,8 @@ import secrets
 import socket
 import time
 
-from agents.node import AgentNode
 from cooplift import wire
+from cooplift.agents.node import AgentNode
 from cooplift.wire import DroneState, JoinReply, JoinRequest, Keys, Reference
 from cooplift.zconfig import ZenohOptions, ask, find_sim, open_session, watch_sim
 

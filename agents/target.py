@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.model import LinearModel
+from cooplift.agents.model import LinearModel
 from cooplift.state import L_POS, LIN_DIM, N_DIST, N_INPUTS, YAW
 
 N_TARGET_IN = 3 + 1 + N_DIST + 1  # (p_ref, yaw_ref, d, 1)

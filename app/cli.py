@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import os
@@ -11,17 +10,17 @@ import re
 import signal
 import sys
 from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import get_args
 
-from bridge.options import Autopilot, OnStale, Stamp
+from cooplift.bridge.options import Autopilot, OnStale, Stamp
 from cooplift.report import EXIT_CODES, Status, exit_code, report_exit_code
-from cooplift.scenario import Scenario, ScenarioError, load_scenario, summary
+from cooplift.scenario import DEFAULT_SCENARIO, Scenario, ScenarioError, load_scenario, summary
 from cooplift.wire import Clock
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL = (EXIT_CODES[s] for s in (  # interrupted: 128 + N
     Status.COMPLETED, Status.FAILED, Status.BAD_INPUT, Status.INTERNAL))  # one table: cooplift.report
-DEFAULT_SCENARIO = Path(__file__).resolve().parent / "scenarios" / "paper.toml"  # package data
 
 
 class _Parser(argparse.ArgumentParser):
@@ -107,7 +106,7 @@ def _port(text: str) -> int:
 
 
 def _viewer_flags(p: argparse.ArgumentParser) -> None:
-    from viewer.serve import GRPC_PORT, WEB_PORT
+    from cooplift.viewer.serve import GRPC_PORT, WEB_PORT
 
     g = p.add_argument_group("viewer")
     g.add_argument("--viewer", choices=["none", "spawn", "web"], default="none",
@@ -258,7 +257,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="an address or name the simhost is reached at, besides 127.0.0.1 (repeatable)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
-    bench.add_argument("name", choices=["sim", "mpc", "swarm", "bridge", "faults", "soak"])
+    bench.add_argument("name", choices=sorted(benchmarks()))
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
     bench.add_argument("--trials", type=int, help="faults: trials per fault (20; --quick: 1)")
@@ -314,7 +313,7 @@ class _BadInput(Exception):
 
 def _outputs(out: str | None, report_path: str | None, trace: bool) -> tuple[Path | None, Path]:
     """Check and create the run's outputs before anything starts: (run folder or None, report path)."""
-    from app.display import make_folder, new_run_folder, output_problem
+    from cooplift.app.display import make_folder, new_run_folder, output_problem
 
     for flag, path, kind in (("--out", out, "dir"), ("--report", report_path, "file")):
         if path == "":
@@ -354,12 +353,12 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
          via_mavlink: bool = False, external: tuple[str, ...] = (), secure: str | None = None) -> int:
     """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
     the viewer watches it live."""
-    from app.display import output_problem
-    from viewer.serve import ViewerError, viewer_problem, viewing
+    from cooplift.app.display import output_problem
+    from cooplift.viewer.serve import ViewerError, viewer_problem, viewing
 
     endpoint = None
     if not local:
-        from app.launcher import endpoint_problem
+        from cooplift.app.launcher import endpoint_problem
         from cooplift.zconfig import DEFAULT_ENDPOINT
 
         endpoint = listen or DEFAULT_ENDPOINT
@@ -405,8 +404,8 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
 def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, out: str | None,
                       rrd_path: Path | None, stream: str | None, **flight) -> int:
     """The flight, then its report, summary, recording and trace."""
-    from app.display import point_latest, print_summary, save_trace
-    from app.launcher import new_run_id
+    from cooplift.app.display import point_latest, print_summary, save_trace
+    from cooplift.app.launcher import new_run_id
 
     flight["run"] = flight.get("run") or new_run_id()  # (also names the report's one fallback place)
     try:
@@ -449,13 +448,13 @@ def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: 
             secure: str | None = None) -> tuple:
     """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
     trace arrays when asked; where the report was found; the signal that stopped the launcher in teardown)."""
-    from app.display import fly_distributed, fly_local
+    from cooplift.app.display import fly_distributed, fly_local
 
     if endpoint is None:
         report, mission = fly_local(scenario, realtime=clock == "realtime", speed=speed, quiet=quiet, trace=trace,
                                     rrd=rrd, stream=stream)
         return report, mission.host.trace.arrays() if trace else None, None, None
-    from app.launcher import Launch
+    from cooplift.app.launcher import Launch
 
     logs = _logs(folder, path)
     trace_path = folder / "trace.npz" if trace else None
@@ -543,17 +542,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from agents.controller import Controller
-    from app.display import print_summary
     from cooplift import logs
-    from simhost.process import SimOptions, SimProcess
+    from cooplift.agents.controller import Controller
+    from cooplift.app.display import print_summary
+    from cooplift.simhost.process import SimOptions, SimProcess
 
     scenario = _load(args.scenario)
     _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
     logs.set_run(args.run)
     report_path = Path(args.report) if args.report else None
     if report_path is not None:
-        from app.display import make_folder, output_problem
+        from cooplift.app.display import make_folder, output_problem
 
         problem = output_problem(report_path, "file") or make_folder(report_path.parent)
         if problem:
@@ -575,7 +574,7 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _planner(args: argparse.Namespace) -> int:
-    from planner.process import serve
+    from cooplift.planner.process import serve
 
     scenario = _load(args.scenario) if args.scenario else None
     return serve(_zenoh(args), scenario)
@@ -584,7 +583,7 @@ def _planner(args: argparse.Namespace) -> int:
 def _agent(args: argparse.Namespace) -> int:
     import re
 
-    from agents.process import JoinRefused, serve
+    from cooplift.agents.process import JoinRefused, serve
 
     if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):  # the wire's DroneId
         return _bad(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
@@ -597,9 +596,9 @@ def _agent(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     import re
 
-    from app.display import make_folder, output_problem
-    from viewer.process import serve
-    from viewer.serve import ViewerError, viewer_problem, viewing
+    from cooplift.app.display import make_folder, output_problem
+    from cooplift.viewer.process import serve
+    from cooplift.viewer.serve import ViewerError, viewer_problem, viewing
 
     rrd = Path(args.rrd) if args.rrd else None
     if rrd is None and args.viewer == "none" and not args.stream:
@@ -639,7 +638,7 @@ def _link_args(args: argparse.Namespace) -> bytes | None:
     """Check the drone id, the URL and the key before anything starts; the signing key."""
     import re
 
-    from bridge.link import LinkError, load_key, url_problem
+    from cooplift.bridge.link import LinkError, load_key, url_problem
 
     if not re.match(r"^[a-z0-9_-]{1,32}$", args.id):
         raise _BadInput(f"--id: {args.id!r} must match [a-z0-9_-]{{1,32}}")
@@ -704,7 +703,7 @@ def _check_external(scenario: Scenario, external: list[str], clock: Clock, via_m
 
 
 def _bridge(args: argparse.Namespace) -> int:
-    from bridge.process import BridgeError, LinkError, serve
+    from cooplift.bridge.process import BridgeError, LinkError, serve
 
     key = _link_args(args)
     try:
@@ -718,8 +717,8 @@ def _bridge(args: argparse.Namespace) -> int:
 
 
 def _vehicle(args: argparse.Namespace) -> int:
-    from bridge.link import LinkError
-    from bridge.vehicle_process import serve_simhost, serve_standalone
+    from cooplift.bridge.link import LinkError
+    from cooplift.bridge.vehicle_process import serve_simhost, serve_standalone
 
     key = _link_args(args)
     try:
@@ -739,46 +738,20 @@ def _bad(message: str) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from app.display import make_folder, output_problem
+    from cooplift.app.display import make_folder, output_problem
 
     problem = args.json_path and (output_problem(Path(args.json_path), "file")
                                   or make_folder(Path(args.json_path).parent))
     if problem:
         return _bad(f"--json: {problem}")
-    if args.name == "sim":
-        from benchmarks.sim import run
+    problem = benchmarks()[args.name].load()(args)
+    return _bad(problem) if problem else EXIT_OK
 
-        run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
-    elif args.name == "mpc":
-        missing = [m for m in ("cvxpy", "clarabel") if importlib.util.find_spec(m) is None]
-        if missing:
-            return _bad(f"bench mpc: the paper's CVXPY baseline needs {' and '.join(missing)}: "
-                        f"pip install 'cooplift[bench]' (make test installs it too)")
-        from benchmarks.mpc import run
 
-        run(args.json_path, ticks=10 if args.quick else 300)
-    elif args.name == "bridge":
-        from benchmarks.bridge import run
-
-        run(args.json_path, quick=args.quick)
-    elif args.name == "faults":
-        from benchmarks.faults import TARGETS, run
-
-        if args.trials is not None and not 1 <= args.trials <= 1000:
-            return _bad(f"--trials: {args.trials} must be 1-1000")
-        unknown = sorted(set(args.fault or ()) - TARGETS.keys())
-        if unknown:
-            return _bad(f"--fault: unknown {', '.join(unknown)} (one of {', '.join(TARGETS)})")
-        run(args.json_path, quick=args.quick, trials=args.trials, faults=args.fault)
-    elif args.name == "soak":
-        from benchmarks.soak import run
-
-        run(args.json_path, quick=args.quick, minutes=args.minutes)
-    else:
-        from benchmarks.swarm import run
-
-        run(args.json_path, quick=args.quick)
-    return EXIT_OK
+def benchmarks() -> dict[str, EntryPoint]:
+    """The benchmarks, by name: the `cooplift.bench` entry points (pyproject.toml), so that the CLI imports none of
+    them until one is run, and another package can add its own."""
+    return {ep.name: ep for ep in entry_points(group="cooplift.bench")}
 
 
 ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal, "view": _view, "bridge": _bridge,
@@ -833,7 +806,7 @@ class _LogStream:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command in ROLES:
-        from app.launcher import die_with_parent
+        from cooplift.app.launcher import die_with_parent
 
         die_with_parent()
         if not isinstance(sys.stderr, _LogStream):

@@ -66,7 +66,7 @@ def point_latest(folder: Path, root: Path = Path("runs")) -> None:
 
 def save_trace(arrays: dict, report: dict, folder: Path, waypoints) -> None:
     """trace.npz and summary.png of a traced run, into folder."""
-    from app.summary import plot_summary
+    from cooplift.app.summary import plot_summary
 
     np.savez_compressed(folder / "trace.npz", **arrays)
     plot_summary(arrays, report, folder / "summary.png", waypoints)
@@ -93,7 +93,7 @@ def fly_local(scenario: Scenario, realtime: bool = False, speed: float | None = 
               trace: bool = False, rrd: Path | None = None, stream: str | None = None):
     """Fly the scenario in one process with a progress display; returns the report and the LocalMission (whose
     trace is kept when asked)."""
-    from app.local import LocalMission
+    from cooplift.app.local import LocalMission
 
     mission = LocalMission(scenario, trace=trace, rrd=None if rrd is None else str(rrd), stream=stream)
     wall0 = time.perf_counter()
@@ -116,7 +116,7 @@ def fly_local(scenario: Scenario, realtime: bool = False, speed: float | None = 
 
 def fly_distributed(launch, quiet: bool = False) -> tuple[dict | None, str | None]:
     """Fly the scenario as separate processes over Zenoh (app.launcher) with the same progress display."""
-    from app.launcher import fly
+    from cooplift.app.launcher import fly
 
     with progress_display(launch.scenario, quiet) as update:
         def on_progress(p) -> None:

@@ -85,7 +85,7 @@ class Launch:
         log = self.logs / f"{name}.log"
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
         with open(log, "wb") as out:
-            proc = subprocess.Popen([sys.executable, "-m", "app.cli", *args], stdin=subprocess.DEVNULL, stdout=out,
+            proc = subprocess.Popen([sys.executable, "-m", "cooplift", *args], stdin=subprocess.DEVNULL, stdout=out,
                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
         child = Child(name, proc, log)
         self.children.append(child)

@@ -7,13 +7,13 @@ import sys
 import time
 from collections.abc import Callable
 
-from agents.controller import Controller, DroneController
-from agents.node import AgentNode
+from cooplift.agents.controller import Controller, DroneController
+from cooplift.agents.node import AgentNode
 from cooplift.geometry import check_formations
+from cooplift.planner.node import PlannerNode
 from cooplift.scenario import Scenario
+from cooplift.simhost.host import SimHost
 from cooplift.wire import JoinRequest
-from planner.node import PlannerNode
-from simhost.host import SimHost
 
 
 class LocalMission:
@@ -33,7 +33,7 @@ class LocalMission:
         self.agents: dict[str, AgentNode] = {}
         self.log = None
         if rrd is not None or stream:
-            from viewer.log import RunLog
+            from cooplift.viewer.log import RunLog
 
             self.log = RunLog.open(scenario, rrd=rrd, stream=stream)
         for d in scenario.drones:

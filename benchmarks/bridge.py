@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import argparse
 import queue
 import tempfile
 import threading
@@ -16,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import cut_route, emit
-from bridge.link import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Reader, open_link
-from bridge.process import Bridge
-from bridge.vehicle import Autopilot
-from bridge.vehicle_process import VehicleNode
+from cooplift.benchmarks.common import cut_route, emit
+from cooplift.bridge.link import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, Reader, open_link
+from cooplift.bridge.process import Bridge
+from cooplift.bridge.vehicle import Autopilot
+from cooplift.bridge.vehicle_process import VehicleNode
 from cooplift.ports import free_port
 from cooplift.scenario import Vehicle
 from cooplift.state import drone_at_rest
@@ -110,7 +111,7 @@ def throughput(seconds: float) -> dict:
 
 
 def mission(scenario_path: Path) -> dict:
-    from app.launcher import Launch, fly
+    from cooplift.app.launcher import Launch, fly
     from cooplift.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -139,7 +140,7 @@ def _one_drone(path: Path) -> Path:
 
 
 def run(json_path: str | None = None, quick: bool = False) -> dict:
-    from app.cli import DEFAULT_SCENARIO
+    from cooplift.scenario import DEFAULT_SCENARIO
 
     scenarios = DEFAULT_SCENARIO.parent
     with tempfile.TemporaryDirectory() as tmp:  # --quick: one drone, no box, to 1 m and down (a smoke test)
@@ -151,3 +152,9 @@ def run(json_path: str | None = None, quick: bool = False) -> dict:
                  "bridge's send and the vehicle's receive, parse, checks and attitude controller); mission: "
                  "lockstep, one process per role, a bridge and an emulated vehicle per drone",
         "targets": "setpoint stream >= 20 Hz per drone (PX4 needs > 2 Hz)"})
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench bridge` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    run(args.json_path, quick=args.quick)
+    return None

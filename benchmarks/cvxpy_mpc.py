@@ -8,7 +8,7 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 
-from agents.mpc import SLACK_LINEAR, SLACK_QUADRATIC, W_D, W_UINF, W_VREF, W_X0, W_XINF, MPCProblem
+from cooplift.agents.mpc import SLACK_LINEAR, SLACK_QUADRATIC, W_D, W_UINF, W_VREF, W_X0, W_XINF, MPCProblem
 from cooplift.state import L_POS, LIN_DIM, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE, YAW
 
 _LIMITED = (ROLL, PITCH, ROLL_RATE, PITCH_RATE)

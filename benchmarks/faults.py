@@ -21,6 +21,7 @@ alive after it).
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import random
@@ -31,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.launcher import processes_of
-from benchmarks.common import emit
+from cooplift.app.launcher import processes_of
+from cooplift.benchmarks.common import emit
 from cooplift.ports import free_port
 from cooplift.wire import Phase
 
@@ -63,7 +64,7 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = SPEED, windo
           keep: Path | None = None) -> dict:
     """One seeded trial of a signal fault (agent_kill, agent_freeze, sim_kill, planner_kill): its measured outcome
     (keep: write the run's report there too)."""
-    from app.launcher import Launch, fly
+    from cooplift.app.launcher import Launch, fly
     from cooplift.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -110,7 +111,7 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = SPEED, windo
 def slow(seed: int, scenario_path: Path, deadline_ms: float = 20.0, over: float = 1.5, speed: float = SPEED) -> dict:
     """A seeded agent whose every step is slower than the tick's deadline: lockstep on even seeds (deadline_ms, the
     step `over` times it), realtime at `speed` on odd ones (the step 1.3 times the tick)."""
-    from app.launcher import Launch, fly
+    from cooplift.app.launcher import Launch, fly
     from cooplift.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -133,8 +134,8 @@ def slow(seed: int, scenario_path: Path, deadline_ms: float = 20.0, over: float 
 def lossy(seed: int, scenario_path: Path, link: dict | None = None) -> dict:
     """One agent's link through a BadLink (5 % of chunks stall a retransmission, 50 +- 20 ms each way) against the
     same mission clean, both on the realtime clock at 1x: completion and that drone's tracking, bad over clean."""
-    from app.launcher import Launch, fly
-    from benchmarks.proxy import BadLink
+    from cooplift.app.launcher import Launch, fly
+    from cooplift.benchmarks.proxy import BadLink
     from cooplift.scenario import load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -161,8 +162,8 @@ def lossy(seed: int, scenario_path: Path, link: dict | None = None) -> dict:
 
 def fuzz(seed: int, scenario_path: Path) -> dict:
     """10,000 fuzzed messages and 200 bad queries during the cruise of a lockstep run."""
-    from app.launcher import Launch, fly
-    from benchmarks.fuzzing import fuzz_mission
+    from cooplift.app.launcher import Launch, fly
+    from cooplift.benchmarks.fuzzing import fuzz_mission
     from cooplift.scenario import load_scenario
     from cooplift.wire import Keys
     from cooplift.zconfig import ZenohOptions, open_session
@@ -210,7 +211,7 @@ def summarise(kind: str, trials: list[dict]) -> dict:
 def run(json_path: str | None = None, quick: bool = False, trials: int | None = None,
         faults: list[str] | None = None) -> dict:
     """Every fault (20 trials each; lossy_link a fifth, fuzz a tenth of that), or only `faults` (`trials` each)."""
-    from app.cli import DEFAULT_SCENARIO
+    from cooplift.scenario import DEFAULT_SCENARIO
 
     n = trials or (1 if quick else 20)
     three = DEFAULT_SCENARIO.parent / "paper-three.toml"
@@ -233,3 +234,14 @@ def _lease_ms() -> int:
     from cooplift.zconfig import LEASE_MS
 
     return LEASE_MS
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench faults` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    if args.trials is not None and not 1 <= args.trials <= 1000:
+        return f"--trials: {args.trials} must be 1-1000"
+    unknown = sorted(set(args.fault or ()) - TARGETS.keys())
+    if unknown:
+        return f"--fault: unknown {', '.join(unknown)} (one of {', '.join(TARGETS)})"
+    run(args.json_path, quick=args.quick, trials=args.trials, faults=args.fault)
+    return None

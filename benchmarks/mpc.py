@@ -3,6 +3,8 @@ simulator, side by side: our backends and the paper's way (CVXPY rebuilt every t
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import json
 import subprocess
 import sys
@@ -10,11 +12,11 @@ import time
 
 import numpy as np
 
-from agents.controller import Controller
-from agents.mpc import N_SLACK, Solution
-from benchmarks.common import emit
+from cooplift.agents.controller import Controller
+from cooplift.agents.mpc import N_SLACK, Solution
+from cooplift.benchmarks.common import emit
 from cooplift.scenario import ControllerConfig, Vehicle
-from simhost.world import World
+from cooplift.world import World
 
 G = 9.81
 DT = 0.1
@@ -24,7 +26,7 @@ class CvxpyBackend:
     """The Backend interface over benchmarks.cvxpy_mpc (OSQP underneath, as the issue asks)."""
 
     def __init__(self, problem, rebuild: bool) -> None:
-        from benchmarks.cvxpy_mpc import CvxpyMPC
+        from cooplift.benchmarks.cvxpy_mpc import CvxpyMPC
 
         self.problem = problem
         self.mpc = CvxpyMPC(problem, rebuild=rebuild, solver="OSQP", eps_abs=1e-5, eps_rel=1e-5, polishing=True,
@@ -68,7 +70,7 @@ def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
 
 _RSS_PROBE = """
 import resource, sys
-from agents.controller import Controller
+from cooplift.agents.controller import Controller
 from cooplift.scenario import ControllerConfig, Vehicle
 Controller(Vehicle(), 9.81, 0.1, ControllerConfig(horizon=int(sys.argv[1])))
 rss_kb = [int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmRSS:')][0]
@@ -102,3 +104,13 @@ def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=
 
 if __name__ == "__main__":
     print(json.dumps(run(None, ticks=int(sys.argv[1]) if len(sys.argv) > 1 else 300), indent=2))
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench mpc` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    missing = [m for m in ("cvxpy", "clarabel") if importlib.util.find_spec(m) is None]
+    if missing:
+        return (f"bench mpc: the paper's CVXPY baseline needs {' and '.join(missing)}: "
+                f"pip install 'cooplift[bench]' (make test installs it too)")
+    run(args.json_path, ticks=10 if args.quick else 300)
+    return None

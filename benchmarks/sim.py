@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
 
-from benchmarks.common import emit
+from cooplift.benchmarks.common import emit
 from cooplift.scenario import Payload, Vehicle
-from simhost.world import World
+from cooplift.world import World
 
 
 def hanging_world(n: int, physics_dt: float, control_dt: float = 0.1) -> tuple[World, np.ndarray]:
@@ -44,3 +45,9 @@ def run(json_path: str | None = None, sim_seconds: float = 20.0) -> dict:
     rows = [measure(n, 0.001, sim_seconds) for n in (3, 16, 64)]
     return emit("sim", rows, json_path, notes={"integrator": "RK4, ground projection, numba-compiled substep loop",
                                                "targets": "realtime_factor >= 200 (3 drones), >= 50 (64 drones)"})
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench sim` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    run(args.json_path, sim_seconds=2.0 if args.quick else 20.0)
+    return None

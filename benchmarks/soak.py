@@ -7,12 +7,13 @@ circuits: measured first by flying one and two circuits in one process)."""
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import emit
-from benchmarks.proxy import BadLink
+from cooplift.benchmarks.common import emit
+from cooplift.benchmarks.proxy import BadLink
 from cooplift.ports import free_port
 
 FLAP_S = 0.5
@@ -38,8 +39,8 @@ def _rss_mb(pid: int) -> float | None:
 
 
 def run(json_path: str | None = None, quick: bool = False, minutes: float | None = None) -> dict:
-    from app.launcher import Launch, fly
-    from app.local import run_local
+    from cooplift.app.launcher import Launch, fly
+    from cooplift.app.local import run_local
     from cooplift.scenario import parse_scenario
 
     minutes = minutes or (1.0 if quick else 30.0)
@@ -84,3 +85,9 @@ def run(json_path: str | None = None, quick: bool = False, minutes: float | None
                  "every 60 s; RSS (VmRSS) of every process sampled every 60 s from 30 s after the start",
         "target": "RSS growth of every process < 10 %, nothing lost from the report",
         "rss_mb": rss})
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench soak` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    run(args.json_path, quick=args.quick, minutes=args.minutes)
+    return None

@@ -6,12 +6,13 @@ the planner and wake-ups), and each agent process's peak resident memory."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import emit
+from cooplift.benchmarks.common import emit
 from cooplift.geometry import check_formations
 from cooplift.ports import free_port
 from cooplift.scenario import parse_scenario
@@ -32,7 +33,7 @@ def scenario_text(n: int, duration_s: float) -> str:
 
 
 def measure(n: int, duration_s: float, port: int) -> dict:
-    from app.launcher import Launch, fly
+    from cooplift.app.launcher import Launch, fly
 
     text = scenario_text(n, duration_s)
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,3 +68,9 @@ def run(json_path: str | None = None, quick: bool = False) -> dict:
                  "on loopback, every other role a client; realtime_factor over the ticking only",
         "targets": "3 drones >= 20x, 16 >= 4x, 32 >= 2x real time; agent RSS <= 100 MB",
         "peers": "crazyswarm2 simulator 0.05x at 16 drones; gym-pybullet-drones 2.1x at 10 (REFERENCE.md)"})
+
+
+def main(args: argparse.Namespace) -> str | None:
+    """`cooplift bench swarm` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
+    run(args.json_path, quick=args.quick)
+    return None

@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge import frames
-from bridge.link import (
+from cooplift import wire
+from cooplift.bridge import frames
+from cooplift.bridge.link import (
     ARDUPILOT_GUIDED_NOGPS,
     AUTOPILOT_COMPONENT,
     NO_TICK_MS,
@@ -37,8 +38,7 @@ from bridge.link import (
     px4_mode_name,
     refused_frames,
 )
-from bridge.options import Autopilot, OnStale, Stamp
-from cooplift import wire
+from cooplift.bridge.options import Autopilot, OnStale, Stamp
 from cooplift.scenario import Vehicle
 from cooplift.state import DRONE_DIM, POS, QUAT, RATE, VEL, euler_to_quat, quat_to_euler, quat_to_rotation
 from cooplift.wire import Command, DroneState, Keys, Reference

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge import frames
-from bridge.link import PX4_MODES, mavlink, px4_custom_mode
 from cooplift.airframe import mixer
+from cooplift.bridge import frames
+from cooplift.bridge.link import PX4_MODES, mavlink, px4_custom_mode
 from cooplift.scenario import Vehicle
 from cooplift.state import L_ANG, L_RATE, POS, QUAT, RATE, VEL, YAW, quat_to_euler, to_linear
 

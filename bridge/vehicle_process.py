@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from bridge.link import AUTOPILOT_COMPONENT, Frame, Reader, mavlink, open_link, refused_frames
-from bridge.vehicle import Autopilot, Setpoint, decode_setpoint, telemetry
 from cooplift import wire
+from cooplift.bridge.link import AUTOPILOT_COMPONENT, Frame, Reader, mavlink, open_link, refused_frames
+from cooplift.bridge.vehicle import Autopilot, Setpoint, decode_setpoint, telemetry
 from cooplift.scenario import Scenario
 from cooplift.wire import Command, DroneState, Keys
 
@@ -174,7 +174,7 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
                      loop_dt_s: float = 0.01, duration_s: float | None = None) -> int:
     """Fly one drone of the scenario in a world of its own (no box, no others), paced by the wall clock, with
     telemetry every loop_dt_s [s]. Runs until interrupted (or for duration_s)."""
-    from simhost.world import World
+    from cooplift.world import World
 
     s = scenario
     spec = next((d for d in s.drones if d.id == drone_id), None)

@@ -1,7 +1,7 @@
 """The quadcopter's geometry, written once: where its four rotors are and which way each turns (paper eq. 3).
 
 The controller's model, the emulated vehicle's allocation and the viewer's drawing take it from here. The numba
-physics (simhost/physics.py) writes the same moments out term by term for speed; tests/test_physics.py checks its
+physics (cooplift/physics.py) writes the same moments out term by term for speed; tests/test_physics.py checks its
 Jacobian against the model built from this mixer, so the two cannot drift apart."""
 
 from __future__ import annotations

@@ -18,6 +18,8 @@ Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 # Every number has a physical range, so no overflow can reach the math (the bounds are generous: from a Crazyflie
 # to a heavy-lift frame, from elastic cord to steel line, metres to kilometres).
+SCENARIOS = Path(__file__).resolve().parent / "scenarios"  # the shipped scenarios (package data)
+DEFAULT_SCENARIO = SCENARIOS / "paper.toml"  # the demo
 COORD_LIMIT_M = 1e4  # every position of a scenario (and of a run-time goal) is within this of the origin
 Coord = Annotated[float, msgspec.Meta(ge=-COORD_LIMIT_M, le=COORD_LIMIT_M)]  # m, world ENU
 Vec3 = tuple[Coord, Coord, Coord]

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 
 from cooplift.geometry import lift_of, separation_m
+from cooplift.planner.planner import Observation, Planner
 from cooplift.scenario import Scenario
 from cooplift.state import BOX_POS, BOX_VEL, POS, VEL
 from cooplift.wire import EventKind, Goal, GoalReply, Plan, Reference, Snapshot
-from planner.planner import Observation, Planner
 
 
 def box_start(s: Scenario) -> tuple[float, float, float]:

@@ -37,9 +37,9 @@ from cooplift.geometry import (
     slack_offset,
     virtual_payload,
 )
+from cooplift.planner.formation import Shaper, assign, smoothstep
 from cooplift.scenario import COORD_LIMIT_M, Payload, Plan
 from cooplift.wire import Event, EventKind, Phase
-from planner.formation import Shaper, assign, smoothstep
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
 LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long

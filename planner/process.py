@@ -7,10 +7,10 @@ import logging
 import queue
 
 from cooplift import wire
+from cooplift.planner.node import PlannerNode
 from cooplift.scenario import Scenario
 from cooplift.wire import Goal, GoalReply, Keys, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
-from planner.node import PlannerNode
 
 _LOG = logging.getLogger("cooplift.planner")
 

@@ -18,6 +18,7 @@ from cooplift.geometry import team_problem_of
 from cooplift.recorder import Recorder, Trace, tilts_deg
 from cooplift.report import Outcome, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
+from cooplift.simhost.failsafe import Failsafe
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Clock,
@@ -32,8 +33,7 @@ from cooplift.wire import (
     Plan,
     Snapshot,
 )
-from simhost.failsafe import Failsafe
-from simhost.world import World
+from cooplift.world import World
 
 LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission fails
 MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails

@@ -20,10 +20,10 @@ import numpy as np
 from cooplift import wire
 from cooplift.report import Outcome
 from cooplift.scenario import Scenario
+from cooplift.simhost.barrier import Barrier, Verdict
+from cooplift.simhost.host import SimHost
 from cooplift.wire import Clock, Command, JoinReply, JoinRequest, Keys, Plan, Progress
 from cooplift.zconfig import LEASE_MS, ZenohOptions, _first_line, open_session
-from simhost.barrier import Barrier, Verdict
-from simhost.host import SimHost
 
 PROGRESS_EVERY_S = 0.25
 TOKEN_WAIT_S = 2.0  # a join waits this long for its agent's liveliness token to be seen

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import copy
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from benchmarks.common import cut_route
+from cooplift.benchmarks.common import cut_route
 from cooplift.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -24,7 +27,7 @@ def local_report():
     """local_report("paper-three.toml"): the report of one `--local` run of scenarios/NAME (or of a scenario file
     given by its Path), flown once per session (per xdist worker) and shared by every test that reads it; each caller
     gets its own copy."""
-    from app.local import run_local
+    from cooplift.app.local import run_local
 
     flown: dict[str, dict] = {}
 
@@ -35,6 +38,18 @@ def local_report():
         return copy.deepcopy(flown[str(path)])
 
     return report
+
+
+@pytest.fixture(scope="session")
+def installed_site(tmp_path_factory) -> Path:
+    """A plain (non-editable) `pip install --target` of this checkout, as a user gets it: a folder to put on
+    PYTHONPATH. Built from a copy of the sources, so that no stale build/ folder of the checkout leaks into it."""
+    base = tmp_path_factory.mktemp("install")
+    src = shutil.copytree(ROOT, base / "src", symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "runs", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis"))
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(base / "site"), str(src)]
+    subprocess.run(pip, check=True, capture_output=True)
+    return base / "site"
 
 
 @pytest.fixture(scope="session")

@@ -140,7 +140,7 @@ NUDGES = (("start", 1e-12), ("start", -1e-12), ("gravity", 1e-12), ("gravity", -
 
 def spread() -> dict[str, dict]:
     """Fly every golden scenario plain and nudged (NUDGES); the largest deviation of each class, and where."""
-    from app.local import run_local
+    from cooplift.app.local import run_local
     from cooplift.scenario import load_scenario
 
     rows = {}
@@ -158,7 +158,7 @@ def spread() -> dict[str, dict]:
 
 def against_goldens() -> dict[str, dict]:
     """Fly every golden scenario as this process's BLAS does: its largest deviation from the stored golden."""
-    from app.local import run_local
+    from cooplift.app.local import run_local
     from cooplift.scenario import load_scenario
 
     rows = {}

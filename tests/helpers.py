@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.controller import Controller
+from cooplift.agents.controller import Controller
 from cooplift.ports import free_port  # noqa: F401  (the tests take it from here)
 from cooplift.scenario import ControllerConfig, Vehicle
 from cooplift.state import quat_to_euler
-from simhost.world import World
+from cooplift.world import World
 
 G = 9.81
 V = Vehicle()

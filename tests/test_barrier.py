@@ -7,8 +7,8 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cooplift.simhost.barrier import Barrier, Verdict
 from cooplift.wire import Command, Event, EventKind, Phase, Plan
-from simhost.barrier import Barrier, Verdict
 
 TEAM = ("d1", "d2", "d3")
 
@@ -131,7 +131,7 @@ def test_the_order_messages_arrive_in_changes_nothing_that_flies(order):
 
 # --- the agent's side: AgentNode.take, the tick logic its process only hands messages to -----------------------
 def _agent():
-    from agents.node import AgentNode
+    from cooplift.agents.node import AgentNode
     from cooplift.scenario import ControllerConfig, Vehicle
     from cooplift.wire import JoinReply
 
@@ -174,7 +174,7 @@ def test_an_agent_answers_a_tick_started_again_with_the_same_bytes_and_refuses_t
 
 
 def test_an_agent_behind_its_inbox_answers_the_newest_tick_not_a_backlog():
-    from agents.node import Answer
+    from cooplift.agents.node import Answer
 
     node = _agent()
     node.take(_state(10))

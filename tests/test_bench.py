@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.cli import main
+from cooplift.app.cli import main
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 

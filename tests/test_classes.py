@@ -1,4 +1,4 @@
-"""One controller and planner for every size of drone: the shipped vehicle classes (app/scenarios/classes) fly to
+"""One controller and planner for every size of drone: the shipped vehicle classes (scenarios/classes) fly to
 completion with the default [controller], and the scale-free weights give the same closed loop on every vehicle."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import re
 import numpy as np
 import pytest
 
-from agents.controller import Controller
-from app.local import run_local
+from cooplift.agents.controller import Controller
+from cooplift.app.local import run_local
 from cooplift.scenario import ControllerConfig, load_scenario, parse_scenario
-from simhost.world import World
+from cooplift.world import World
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight, golden
 
@@ -116,7 +116,7 @@ def test_a_box_too_heavy_for_the_formation_is_refused_naming_the_mass_and_the_ro
 
 def test_a_heavy_box_narrows_the_ropes_slows_the_load_transfers_and_damps_the_swing():
     from cooplift.geometry import TILT_BUDGET, lift_of, rope_angle_deg
-    from planner.planner import LOAD_RATE, LOAD_S, Planner
+    from cooplift.planner.planner import LOAD_RATE, LOAD_S, Planner
 
     racer, paper = load_scenario(CLASSES / "racer250.toml"), load_scenario(ROOT / "scenarios" / "paper-three.toml")
     lift = lift_of(racer)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.controller import Controller, ControllerInputError
-from agents.model import continuous, discretize, hover_input, hover_model
-from agents.mpc import W_D, W_UINF, W_VREF, W_X0, W_XINF, DaqpBackend, MPCProblem, OsqpBackend, Solution
-from agents.observer import augmented, observer_gain
-from agents.target import SteadyStateTarget
-from benchmarks import cvxpy_mpc
+from cooplift.agents.controller import Controller, ControllerInputError
+from cooplift.agents.model import continuous, discretize, hover_input, hover_model
+from cooplift.agents.mpc import W_D, W_UINF, W_VREF, W_X0, W_XINF, DaqpBackend, MPCProblem, OsqpBackend, Solution
+from cooplift.agents.observer import augmented, observer_gain
+from cooplift.agents.target import SteadyStateTarget
+from cooplift.benchmarks import cvxpy_mpc
+from cooplift.physics import drone_derivative
 from cooplift.scenario import ControllerConfig
 from cooplift.state import (
     LIN_DIM,
@@ -24,8 +25,7 @@ from cooplift.state import (
     drone_at_rest,
     from_linear,
 )
-from simhost.physics import drone_derivative
-from simhost.world import World
+from cooplift.world import World
 from tests.helpers import DT, G, V, fly
 
 
@@ -216,7 +216,7 @@ def test_soft_limits_are_exact_when_the_hard_problem_is_feasible(closed_loop_qps
     and there the softened problem trades a small violation for a bounded cost.)"""
     import cvxpy as cp
 
-    from agents.mpc import SLACK_LINEAR
+    from cooplift.agents.mpc import SLACK_LINEAR
 
     problem, ws = closed_loop_qps
     solver = DaqpBackend(problem)
@@ -319,8 +319,8 @@ def test_the_agents_own_expm_and_riccati_solver_equal_scipys(name):
     control period and at 1 s (a larger norm: more squarings); and on a random matrix."""
     import scipy.linalg as sl
 
-    from agents.controller import weights
-    from agents.linalg import expm, solve_dare
+    from cooplift.agents.controller import weights
+    from cooplift.agents.linalg import expm, solve_dare
     from cooplift.scenario import load_scenario
     from tests.conftest import ROOT
 
@@ -344,7 +344,7 @@ def test_lqr_backend_is_the_infinite_horizon_lqr_law():
     with K the infinite-horizon LQR gain: an independent check of the condensed cost."""
     from scipy.linalg import solve_discrete_are
 
-    from agents.mpc import LqrBackend, pack_w
+    from cooplift.agents.mpc import LqrBackend, pack_w
 
     ctl = Controller(V, G, DT)
     A, B, Q, R = ctl.model.A, ctl.model.B, ctl.problem.Q, ctl.problem.R

@@ -20,8 +20,8 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from app.launcher import processes_of
 from cooplift import wire
+from cooplift.app.launcher import processes_of
 from cooplift.wire import Keys, Progress
 from cooplift.zconfig import ZenohOptions, open_session
 from tests.conftest import ROOT
@@ -33,7 +33,7 @@ pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(240)]
 
 
 def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "cooplift", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -46,7 +46,7 @@ class Launched:
         self.run = f"t{os.getpid()}-{self.port}"
         self.report = tmp_path / "report.json"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "run", str(scenario), "--quiet", "--listen", self.endpoint,
+            [sys.executable, "-m", "cooplift", "run", str(scenario), "--quiet", "--listen", self.endpoint,
              "--run", self.run, "--report", str(self.report), *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         self.progress: queue.SimpleQueue = queue.SimpleQueue()
@@ -102,7 +102,7 @@ def _lone_simhost(tmp_path: Path, prefix: str, stdout=subprocess.PIPE) -> tuple[
     (process, port, run id, its report's path)."""
     port, report = free_port(), tmp_path / "report.json"
     run = f"{prefix}{os.getpid()}-{port}"
-    sim = subprocess.Popen([sys.executable, "-m", "app.cli", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
+    sim = subprocess.Popen([sys.executable, "-m", "cooplift", "sim", str(SCENARIOS / "drones-only.toml"), "--quiet",
                             "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report)],
                            stdout=stdout, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -145,7 +145,7 @@ def test_hot_join_from_another_terminal_and_a_taken_id(launched, short_cruise):
     Lockstep: on the realtime clock at 4x, beside a CPU hog, the late ticks once brought two drones together.)"""
     run = launched(short_cruise, "--speed", "4")
     run.wait_for(lambda p: p.phase == "liftoff")
-    joiner = subprocess.Popen([sys.executable, "-m", "app.cli", "agent", "--id", "d4", "--start", "2,-1,0",
+    joiner = subprocess.Popen([sys.executable, "-m", "cooplift", "agent", "--id", "d4", "--start", "2,-1,0",
                                "--connect", run.endpoint, "--run", run.run], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -177,7 +177,7 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
     rrd = tmp_path / "late.rrd"
     alive: queue.SimpleQueue = queue.SimpleQueue()
     watch = run.session.liveliness().declare_subscriber(run.keys.alive_views, lambda s: alive.put(str(s.key_expr)))
-    view = subprocess.Popen([sys.executable, "-m", "app.cli", "view", "--rrd", str(rrd), "--connect", run.endpoint,
+    view = subprocess.Popen([sys.executable, "-m", "cooplift", "view", "--rrd", str(rrd), "--connect", run.endpoint,
                              "--run", run.run], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     try:
@@ -434,7 +434,7 @@ def test_a_completed_run_on_a_full_disk_keeps_its_report_in_one_fallback_place_a
     spare.mkdir()
     port = free_port()
     run = f"f{os.getpid()}-{port}"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--trace", "--quiet",
+    done = subprocess.run([sys.executable, "-m", "cooplift", "run", str(short_drones), "--trace", "--quiet",
                            "--out", str(full_disk / "run"), "--listen", f"tcp/127.0.0.1:{port}", "--run", run],
                           capture_output=True, text=True, timeout=180, env={**os.environ, "TMPDIR": str(spare)})
     kept = spare / f"cooplift-report-{run}.json"
@@ -468,7 +468,7 @@ def test_a_scheduled_joiner_with_a_negative_start_joins_a_distributed_run(launch
 
 
 def test_an_agent_takes_a_start_with_negative_coordinates():
-    from app.cli import _parser
+    from cooplift.app.cli import _parser
 
     assert _parser().parse_args(["agent", "--id", "d5", "--start", "-1,2,0"]).start == (-1.0, 2.0, 0.0)
     assert _parser().parse_args(["goal", "-1,-2,1", "-.5,0,1"]).waypoints == [(-1.0, -2.0, 1.0), (-0.5, 0.0, 1.0)]
@@ -504,12 +504,12 @@ def test_a_run_that_loses_the_race_for_its_port_exits_2_like_the_port_check(shor
                                                                             capsys):
     """The port was free when checked and taken before the simhost listened (another run won the race): the same
     exit 2 and one line as the check gives (it was exit 1, 'the run did not complete'), pointing at the log."""
-    import app.launcher
-    from app.cli import main
+    from cooplift.app import launcher
+    from cooplift.app.cli import main
 
     port = free_port()
     with open_session(ZenohOptions(run="the-winner", listen=(f"tcp/127.0.0.1:{port}",)), router=True):  # won it
-        monkeypatch.setattr(app.launcher, "endpoint_problem", lambda endpoint: None)  # the check saw it free
+        monkeypatch.setattr(launcher, "endpoint_problem", lambda endpoint: None)  # the check saw it free
         code = main(["run", str(short_drones), "--quiet", "--listen", f"tcp/127.0.0.1:{port}",
                      "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from benchmarks.faults import slow, trial
+from cooplift.benchmarks.faults import slow, trial
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(180)]
 WINDOW_S = (2.0, 10.0)  # the fault comes this long into the cruise (short_four's lasts 15 s)

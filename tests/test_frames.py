@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.frames import (
+from cooplift.bridge.frames import (
     IGNORE_BODY_RATES,
     AttitudeSetpoint,
     attitude_setpoint,

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
 
-from app.cli import _parser
-from benchmarks.fuzzing import VALID, fuzz_mission, fuzzed, mutated, unfit
 from cooplift import wire
+from cooplift.app.cli import _parser
+from cooplift.benchmarks.fuzzing import VALID, fuzz_mission, fuzzed, mutated, unfit
 from cooplift.scenario import ScenarioError, parse_scenario
 from cooplift.state import BOX_DIM, DRONE_DIM, N_INPUTS
 from tests.conftest import ROOT

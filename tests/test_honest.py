@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.local import run_local
+from cooplift.app.local import run_local
 from cooplift.geometry import check_formations
 from cooplift.scenario import ScenarioError, parse_scenario
 

@@ -5,36 +5,43 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
 import pytest
 
-from tests.conftest import ROOT
 from tests.goldens import assert_same_flight
 from tests.helpers import free_port
 from tests.test_viewer import rows_per_entity, verify
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
+SUBPACKAGES = ["app.cli", "agents.process", "simhost.process", "planner.process", "bridge.process",
+               "bridge.vehicle_process", "viewer.process", "benchmarks.swarm"]
+
 
 @pytest.mark.timeout(600)
-def test_a_plain_install_runs_the_demo_from_another_folder_and_flies_the_local_runs_very_numbers(tmp_path,
-                                                                                               local_report):
+@pytest.mark.xdist_group("installed")
+def test_a_plain_install_runs_the_demo_from_another_folder_and_flies_the_local_runs_very_numbers(tmp_path, local_report,
+                                                                                               installed_site):
     """One process per drone over Zenoh (on a free port here), lockstep. Every flown figure and the final state equal
     those of a --local run of the checkout made in this session, to the last bits (EXACT): the transport adds nothing
     and loses nothing. (One test for both: the demo's distributed mission is the suite's costliest run.)"""
-    site = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(ROOT)],
-                   check=True, capture_output=True)
-    assert (site / "app" / "scenarios" / "paper.toml").is_file()
+    site = installed_site
+    added = sorted(p.name for p in site.iterdir())
+    assert added[0] == "bin" and added[1] == "cooplift" and re.fullmatch(r"cooplift-[\w.]+\.dist-info", added[2]), added
+    assert len(added) == 3, added  # one import namespace: nothing but cooplift lands in site-packages
+    assert (site / "cooplift" / "scenarios" / "paper.toml").is_file()
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     env = {**os.environ, "PYTHONPATH": str(site)}
-    where = subprocess.run([sys.executable, "-c", "import app; print(app.__file__)"], cwd=elsewhere, env=env,
-                           capture_output=True, text=True, check=True).stdout
-    assert where.startswith(str(site))  # the installed copy, not the checkout
-    r = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+    code = "import sys\n" + "".join(f"import cooplift.{p}\n" for p in SUBPACKAGES) + \
+        "print(*(m.__file__ for n, m in sys.modules.items() if n.startswith('cooplift')))"
+    where = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, env=env, capture_output=True, text=True,
+                           check=True).stdout.split()
+    assert len(where) > len(SUBPACKAGES) and all(w.startswith(str(site)) for w in where)  # the installed copy only
+    r = subprocess.run([sys.executable, "-m", "cooplift", "demo", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                        cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     latest = elsewhere / "runs" / "latest"

@@ -12,11 +12,11 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from agents.node import AgentNode
+from cooplift.agents.node import AgentNode
+from cooplift.planner.node import PlannerNode
 from cooplift.scenario import load_scenario
+from cooplift.simhost.host import SimHost
 from cooplift.wire import Command, JoinRequest
-from planner.node import PlannerNode
-from simhost.host import SimHost
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.slow

@@ -18,9 +18,9 @@ import time
 import numpy as np
 import pytest
 
-from bridge import frames
-from bridge.link import NO_TICK_MS, Reader, mavlink, open_link, px4_custom_mode, px4_mode_name, refused_frames
-from bridge.process import STREAM_HZ, WATCHDOG_S, Bridge, BridgeError
+from cooplift.bridge import frames
+from cooplift.bridge.link import NO_TICK_MS, Reader, mavlink, open_link, px4_custom_mode, px4_mode_name, refused_frames
+from cooplift.bridge.process import STREAM_HZ, WATCHDOG_S, Bridge, BridgeError
 from cooplift.scenario import Vehicle
 from cooplift.state import quat_to_rotation
 from cooplift.wire import Command
@@ -88,7 +88,7 @@ def start_vehicle(*extra: str, port: int, sysid: int = 1, timeout_s: float = 120
     fresh or loaded machine that takes seconds). Its output is kept in proc.output for stop()."""
     import threading
 
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "vehicle", "--id", "d1", "--mavlink",
+    proc = subprocess.Popen([sys.executable, "-m", "cooplift", "vehicle", "--id", "d1", "--mavlink",
                              f"udpin:127.0.0.1:{port}", "--sysid", str(sysid), "--standalone",
                              str(SCENARIOS / "drones-only.toml"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -436,7 +436,7 @@ def test_a_signed_vehicle_refuses_unsigned_wrongly_signed_and_replayed_frames(tm
 def test_an_unreachable_vehicle_is_a_clear_error_within_the_connect_timeout():
     port = free_port("udp")
     t0 = time.monotonic()
-    done = subprocess.run([sys.executable, "-m", "app.cli", "bridge", "--id", "d1", "--mavlink",
+    done = subprocess.run([sys.executable, "-m", "cooplift", "bridge", "--id", "d1", "--mavlink",
                            f"udpout:127.0.0.1:{port}", "--connect-timeout", "1.5"], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 1 and time.monotonic() - t0 < 60  # 1.5 s, and a Python start on a loaded machine
@@ -448,7 +448,7 @@ def test_the_mission_flies_through_mavlink_hot_join_included(tmp_path, local_rep
     port = free_port()
     run = f"m{os.getpid()}-{port}"
     report = tmp_path / "report.json"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_paper), "--via-mavlink",
+    done = subprocess.run([sys.executable, "-m", "cooplift", "run", str(short_paper), "--via-mavlink",
                            "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run, "--report", str(report),
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=280)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -500,7 +500,7 @@ def test_an_agent_flies_a_vehicle_the_simhost_does_not_own(tmp_path):
     port = free_port()
     run = f"x{os.getpid()}-{port}"
     report = tmp_path / "report.json"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(scenario), "--clock", "realtime",
+    done = subprocess.run([sys.executable, "-m", "cooplift", "run", str(scenario), "--clock", "realtime",
                            "--external", "d1", "--quiet", "--listen", f"tcp/127.0.0.1:{port}", "--run", run,
                            "--report", str(report)], capture_output=True, text=True, timeout=110)
     assert done.returncode == 0, run_story(done, tmp_path / "report-logs")
@@ -546,7 +546,7 @@ def test_a_joiners_vehicle_counts_its_loss_of_offboard_timer_from_the_tick_its_d
     """A joiner's vehicle is armed in offboard (the bridge's neutral stream) long before the simhost's clock reaches
     it; its first tick at t = 25 s without a setpoint is not a second of silence (it failed safe at once, beside a CPU
     hog, when the joiner's first answer was slow: 'its autopilot left offboard ... at t = 25.1 s')."""
-    from bridge.vehicle import OFFBOARD_LOSS_S, Autopilot, Setpoint
+    from cooplift.bridge.vehicle import OFFBOARD_LOSS_S, Autopilot, Setpoint
     from cooplift.state import drone_at_rest
 
     ap = Autopilot(Vehicle(), 9.81, 0.1)
@@ -567,7 +567,7 @@ def test_a_udp_flood_leaves_the_reader_bounded_and_the_link_alive():
     kept +43-120 MB after such floods), and a heartbeat sent after the flood still comes through."""
     from pymavlink.dialects.v20 import common
 
-    from bridge.link import MAX_BACKLOG, MAX_UNPARSED_BYTES
+    from cooplift.bridge.link import MAX_BACKLOG, MAX_UNPARSED_BYTES
 
     port = free_port("udp")
     conn = open_link(f"udpin:127.0.0.1:{port}", 1, 1)

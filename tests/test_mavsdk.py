@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 
-from bridge import frames
+from cooplift.bridge import frames
 from cooplift.scenario import Vehicle, load_scenario
 from tests.conftest import ROOT
 from tests.helpers import free_port
@@ -90,8 +90,8 @@ def test_mavsdk_as_the_autopilot_receives_the_bridges_arm_mode_switch_and_exact_
     from mavsdk.asyncio.plugins.action_server import ActionServerAsync, AllowableFlightModes, FlightMode
     from mavsdk.asyncio.plugins.mavlink_direct_server import MavlinkDirectServerAsync
 
-    from bridge.link import Reader, open_link
-    from bridge.process import Bridge
+    from cooplift.bridge.link import Reader, open_link
+    from cooplift.bridge.process import Bridge
 
     port = free_port("udp")
     v = Vehicle()

@@ -9,8 +9,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from app.cli import main
-from app.local import LocalMission, run_local
+from cooplift.app.cli import main
+from cooplift.app.local import LocalMission, run_local
 from cooplift.scenario import load_scenario
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight, golden
@@ -179,7 +179,7 @@ def test_the_readme_example_scenario_flies(tmp_path):
 @pytest.mark.slow
 def test_a_controller_of_your_own_flies_the_mission():
     """Any DroneController plugs in through controller_factory; here a wrapper that counts its steps."""
-    from agents.controller import Controller
+    from cooplift.agents.controller import Controller
 
     steps = {}
 
@@ -223,7 +223,7 @@ def test_unwritable_outputs_are_refused_before_the_flight(flag, target, tmp_path
 
 @pytest.mark.slow
 def test_run_flies_the_mission_once(tmp_path, monkeypatch):
-    from app import local as mission
+    from cooplift.app import local as mission
 
     calls = []
     real = mission.LocalMission.run
@@ -295,7 +295,7 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
 
 @pytest.mark.slow
 def test_sigterm_in_a_local_run_is_reported_with_its_name():
-    from app.cli import Interrupted
+    from cooplift.app.cli import Interrupted
     from cooplift.report import report_exit_code
 
     def terminate(mission, t):
@@ -310,7 +310,7 @@ def test_sigterm_in_a_local_run_is_reported_with_its_name():
 @pytest.mark.slow
 def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
     """A controller that breaks at t = 3 s: the run ends with that reason, a full report and its own exit code."""
-    from agents.controller import Controller
+    from cooplift.agents.controller import Controller
     from cooplift.report import report_exit_code
 
     class Breaks(Controller):
@@ -352,7 +352,7 @@ def test_a_report_that_cannot_be_written_where_asked_is_kept_and_found(tmp_path,
 
 
 def test_a_run_stopped_before_it_flies_leaves_no_empty_folder(tmp_path, monkeypatch):
-    from app import display
+    from cooplift.app import display
 
     def stopped(*args, **kwargs):
         raise KeyboardInterrupt
@@ -373,7 +373,7 @@ def test_a_run_needs_no_home_folder(tmp_path, short_drones):
 
     env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "MPLCONFIGDIR")}
     env["HOME"] = str(tmp_path / "no-such-home")
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--local", "--quiet", "--trace",
+    done = subprocess.run([sys.executable, "-m", "cooplift", "run", str(short_drones), "--local", "--quiet", "--trace",
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=240)
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads((tmp_path / "out" / "report.json").read_text())["status"] == "completed"

@@ -96,7 +96,7 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
     zenoh = ["--run", run, "--secure", str(certs)]
     report = tmp_path / "report.json"
     try:
-        sim = hosts.start("sim", "-m", "app.cli", "sim", str(short_paper), *zenoh,
+        sim = hosts.start("sim", "-m", "cooplift", "sim", str(short_paper), *zenoh,
                           "--listen", sim_for["planner"], "--listen", sim_for["agents"], "--report", str(report),
                           "--quiet", log=tmp_path / "sim.log")
         # nothing else crosses: the agents' namespace has no route to the planner's
@@ -109,16 +109,16 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
         threading.Thread(target=lambda: [lines.put(ln) for ln in watch.stdout], daemon=True).start()
         first = json.loads(lines.get(timeout=120))  # the router is up (a loaded machine may take seconds): now the
         assert not first.get("ended")  # roles, whose connect gives up after 10 s
-        hosts.start("planner", "-m", "app.cli", "planner", *zenoh, "--connect", sim_for["planner"],
+        hosts.start("planner", "-m", "cooplift", "planner", *zenoh, "--connect", sim_for["planner"],
                     log=tmp_path / "planner.log")
         for d in ("d1", "d2", "d3"):
-            hosts.start("agents", "-m", "app.cli", "agent", "--id", d, *zenoh, "--connect", sim_for["agents"],
+            hosts.start("agents", "-m", "cooplift", "agent", "--id", d, *zenoh, "--connect", sim_for["agents"],
                         log=tmp_path / f"agent-{d}.log")
         joined = False
         while True:
             progress = json.loads(lines.get(timeout=120))
             if "d4" in progress.get("awaiting", ()) and not joined:  # the clock waits for the scheduled joiner
-                hosts.start("agents", "-m", "app.cli", "agent", "--id", "d4", *zenoh, "--connect",
+                hosts.start("agents", "-m", "cooplift", "agent", "--id", "d4", *zenoh, "--connect",
                             sim_for["agents"], log=tmp_path / "agent-d4.log")
                 joined = True
             if progress.get("ended"):

@@ -1,4 +1,4 @@
-"""simhost physics: hover, free fall, sign conventions, quaternion norm, ropes, ground, linear-model mismatch."""
+"""The physics (cooplift/physics.py): hover, free fall, signs, quaternion norm, ropes, ground, linear-model mismatch."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.model import hover_input, hover_model
+from cooplift.agents.model import hover_input, hover_model
+from cooplift.physics import drone_derivative, rope_forces
 from cooplift.scenario import Payload, Vehicle
 from cooplift.state import POS, QUAT, RATE, VEL, drone_at_rest, from_linear, to_linear
-from simhost.physics import drone_derivative, rope_forces
-from simhost.world import World
+from cooplift.world import World
 
 G = 9.81
 V = Vehicle()

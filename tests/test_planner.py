@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cooplift.geometry import formation
+from cooplift.planner.formation import Shaper, assign
+from cooplift.planner.planner import Observation, Planner
 from cooplift.scenario import Payload, Plan
-from planner.formation import Shaper, assign
-from planner.planner import Observation, Planner
 
 G = 9.81
 

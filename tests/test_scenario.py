@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.cli import main
+from cooplift.app.cli import main
 from cooplift.scenario import ScenarioError, load_scenario, parse_scenario
 from tests.conftest import PAPER
 
@@ -156,7 +156,7 @@ def test_check_prints_summary(capsys):
 
 def test_console_script_bad_file_no_traceback(write_toml):
     path = write_toml(BASE.replace("mass = 0.032", "mass = -1.0"))
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "check", str(path)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "cooplift", "check", str(path)], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "vehicle.mass" in proc.stderr
 

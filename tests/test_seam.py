@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -22,17 +25,36 @@ from cooplift.state import drone_at_rest
 from cooplift.wire import Command, DroneState, Phase, Plan, Reference, Snapshot
 from tests.conftest import ROOT
 
+ROLES = ("app", "agents", "simhost", "planner", "bridge", "viewer", "benchmarks")
 KERNEL = ["cooplift", "cooplift.state", "cooplift.scenario", "cooplift.wire", "cooplift.report", "cooplift.recorder",
           "cooplift.geometry", "cooplift.zconfig"]
 
 
-def test_the_kernel_imports_no_role_and_no_transport():
+def test_the_kernel_imports_no_role_and_no_transport_when_imported():
+    """At import time (zconfig opens Zenoh only when asked): a role process pays for what it uses."""
     code = ("import sys\n" + "".join(f"import {m}\n" for m in KERNEL) +
-            "bad = [m for m in sys.modules if m.split('.')[0] in "
-            "('agents', 'simhost', 'planner', 'bridge', 'app', 'zenoh', 'rerun', 'matplotlib', 'numba')]\n"
+            f"bad = [m for m in sys.modules if m.split('.')[0] in ('zenoh', 'rerun', 'matplotlib', 'numba') "
+            f"or m.split('.')[:2] in [['cooplift', r] for r in {ROLES}]]\n"
             "print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == ""
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("installed")
+def test_the_layer_contracts_hold_on_the_installed_package(installed_site, tmp_path):
+    """import-linter's contracts (pyproject.toml) on the package as installed, where the role folders are
+    subpackages of cooplift: the layers, no role importing another, the kernel importing none. The kernel contract
+    names every kernel module, so a new one cannot slip past it."""
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    kernel = {f"cooplift.{p.stem}" for p in (ROOT / "cooplift").glob("*.py") if p.stem not in ("__init__", "__main__")}
+    forbidden = next(c for c in config["contracts"] if c["type"] == "forbidden")
+    assert set(forbidden["source_modules"]) == kernel
+    assert set(forbidden["forbidden_modules"]) == {f"cooplift.{r}" for r in ROLES}
+    lint = [str(Path(sys.executable).with_name("lint-imports")), "--config", str(ROOT / "pyproject.toml"), "--no-cache"]
+    done = subprocess.run(lint, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(installed_site)},
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "0 broken" in done.stdout, done.stdout[-3000:]
 
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
@@ -155,8 +177,8 @@ def test_the_report_turns_non_finite_numbers_into_null(tmp_path):
 
 def test_a_drone_that_tumbles_fails_the_mission(write_toml):
     """Rotors on one side only: the drone rolls past 60 deg within a tick and the run ends as lost control."""
-    from planner.node import PlannerNode
-    from simhost.host import SimHost
+    from cooplift.planner.node import PlannerNode
+    from cooplift.simhost.host import SimHost
 
     s = load_scenario(write_toml('name = "tumble"\n[[drones]]\nid = "a"\nstart = [0.0, 0.0, 1.0]\n'
                                  '[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\n'))
@@ -184,8 +206,8 @@ def test_a_plan_with_a_non_finite_reference_is_refused():
 
 
 def _hovering_host(write_toml, starts):
-    from planner.node import PlannerNode
-    from simhost.host import SimHost
+    from cooplift.planner.node import PlannerNode
+    from cooplift.simhost.host import SimHost
 
     drones = "".join(f'[[drones]]\nid = "{i}"\nstart = [{x}, {y}, {z}]\n' for i, (x, y, z) in starts.items())
     s = load_scenario(write_toml(f'name = "h"\n{drones}[plan]\nwaypoints = [[0.0, 0.0, 1.0]]\n'))
@@ -205,7 +227,7 @@ def test_drones_that_touch_have_collided(write_toml):
 
 
 def test_a_controller_whose_solver_keeps_failing_ends_the_run_and_says_so(write_toml):
-    from simhost.host import MAX_FALLBACKS
+    from cooplift.simhost.host import MAX_FALLBACKS
 
     host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 0.0)})
     for k in range(MAX_FALLBACKS):
@@ -272,8 +294,8 @@ def test_every_role_logs_one_format_at_its_log_level(capsys):
     """`[role id run] message` on stderr; --log-level warning keeps the info lines out."""
     import logging
 
-    from app.cli import ROLES, _parser
     from cooplift import logs
+    from cooplift.app.cli import ROLES, _parser
 
     for role in ROLES:
         extra = {"sim": ["s.toml"], "agent": ["--id", "d1"], "bridge": ["--id", "d1", "--mavlink", "udp:h:1"],

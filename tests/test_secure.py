@@ -23,7 +23,7 @@ pytestmark = pytest.mark.timeout(180)
 
 
 def test_certs_makes_a_ca_and_one_private_key_per_role(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "app.cli", "certs", str(tmp_path / "c"), "--drone", "d1"],
+    done = subprocess.run([sys.executable, "-m", "cooplift", "certs", str(tmp_path / "c"), "--drone", "d1"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     names = {p.name for p in (tmp_path / "c").iterdir()}
@@ -34,7 +34,7 @@ def test_certs_makes_a_ca_and_one_private_key_per_role(tmp_path):
 
 
 def _certs(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", "certs", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "cooplift", "certs", *args], capture_output=True, text=True,
                           timeout=60)
 
 
@@ -77,16 +77,16 @@ def test_a_run_with_a_certificate_of_another_ca_is_refused_at_once_naming_it(tmp
         make_certs(folder, ["d1", "d2", "d3"])
     for ext in ("pem", "key"):
         (ours / f"agent-d2.{ext}").write_bytes((other / f"agent-d2.{ext}").read_bytes())
-    done = subprocess.run([sys.executable, "-m", "app.cli", "run", str(short_drones), "--secure", str(ours),
+    done = subprocess.run([sys.executable, "-m", "cooplift", "run", str(short_drones), "--secure", str(ours),
                            "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert "agent-d2.pem was not signed by its ca.pem" in done.stderr, done.stderr
     assert not (tmp_path / "out").exists()  # nothing half-started
-    agent = subprocess.run([sys.executable, "-m", "app.cli", "agent", "--id", "d2", "--secure", str(ours),
+    agent = subprocess.run([sys.executable, "-m", "cooplift", "agent", "--id", "d2", "--secure", str(ours),
                             "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
     assert agent.returncode == 2 and "agent-d2.pem was not signed" in agent.stderr, agent.stderr
     (ours / "agent-d1.key").write_bytes((other / "agent-d1.key").read_bytes())
-    agent = subprocess.run([sys.executable, "-m", "app.cli", "agent", "--id", "d1", "--secure", str(ours),
+    agent = subprocess.run([sys.executable, "-m", "cooplift", "agent", "--id", "d1", "--secure", str(ours),
                             "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
     assert agent.returncode == 2 and "agent-d1.key is not the key of agent-d1.pem" in agent.stderr, agent.stderr
 
@@ -100,7 +100,7 @@ def test_a_secure_run_refuses_strangers_and_keeps_each_agent_to_its_own_keys(tmp
     port = free_port()
     run, endpoint = f"s{os.getpid()}-{port}", f"tcp/127.0.0.1:{port}"
     report = tmp_path / "report.json"
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(short_drones),
+    proc = subprocess.Popen([sys.executable, "-m", "cooplift", "run", str(short_drones),
                              "--secure", str(certs), "--speed", "2", "--quiet", "--listen", endpoint, "--run", run,
                              "--report", str(report)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from app.cli import main
+from cooplift.app.cli import main
 from tests.conftest import ROOT
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -141,7 +141,7 @@ def test_the_web_viewer_serves_the_live_run_on_loopback_only_to_chromium(tmp_pat
     web, grpc, zport = free_port(), free_port(), free_port()
     report = tmp_path / "report.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "run", str(ROOT / "scenarios" / "paper-three.toml"), "--quiet",
+        [sys.executable, "-m", "cooplift", "run", str(ROOT / "scenarios" / "paper-three.toml"), "--quiet",
          "--viewer", "web", "--web-port", str(web), "--grpc-port", str(grpc), "--listen", f"tcp/127.0.0.1:{zport}",
          "--run", f"web{os.getpid()}", "--report", str(report)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -213,7 +213,7 @@ def test_viewer_spawn_starts_the_native_viewer_on_loopback_and_a_viewer_that_exi
             time.sleep(0.05)
         env = {**os.environ, "DISPLAY": display}
         env.pop("WAYLAND_DISPLAY", None)
-        r = subprocess.run([sys.executable, "-m", "app.cli", "run", str(ROOT / "scenarios" / "paper-three.toml"),
+        r = subprocess.run([sys.executable, "-m", "cooplift", "run", str(ROOT / "scenarios" / "paper-three.toml"),
                             "--local", "--quiet", "--viewer", "spawn", "--grpc-port", str(grpc),
                             "--report", str(tmp_path / "report.json")], capture_output=True, text=True, env=env,
                            timeout=150)

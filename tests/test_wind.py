@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.local import run_local
+from cooplift.app.local import run_local
 from cooplift.scenario import ScenarioError, Wind, load_scenario, parse_scenario
-from simhost.host import Gusts
-from simhost.world import World
+from cooplift.simhost.host import Gusts
+from cooplift.world import World
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight, golden
 
@@ -80,11 +80,11 @@ def test_bad_wind_is_refused_naming_the_field(wind, needle):
 
 
 def test_a_windy_runs_recording_plots_the_wind(tmp_path):
+    from cooplift.viewer.log import RunLog
     from tests.test_viewer import rows_per_entity, verify
-    from viewer.log import RunLog
 
     s = load_scenario(SCENARIOS / "paper-wind.toml")
-    from app.local import LocalMission
+    from cooplift.app.local import LocalMission
 
     mission = LocalMission(s)
     mission.log = RunLog.open(s, rrd=tmp_path / "wind.rrd")
@@ -103,7 +103,7 @@ def test_a_windy_runs_recording_plots_the_wind(tmp_path):
 def test_plan_radii_can_be_set():
     text = (SCENARIOS / "paper.toml").read_text().replace("tolerance = 0.15", "tolerance = 0.15\nsettle_radius = 0.05\n"
                                                           "hook_radius = 0.08")
-    from planner.node import PlannerNode
+    from cooplift.planner.node import PlannerNode
 
     node = PlannerNode(parse_scenario(text, "p.toml"))
     assert node.planner.settle_radius_m == 0.05 and node.planner.hook_radius_m == 0.08

@@ -10,9 +10,9 @@ import secrets
 from pathlib import Path
 
 from cooplift import wire
+from cooplift.viewer.log import RunLog
 from cooplift.wire import Command, Keys, Plan, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
-from viewer.log import RunLog
 
 _LOG = logging.getLogger("cooplift.view")
 

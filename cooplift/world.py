@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cooplift.physics import step_system
 from cooplift.scenario import Payload, Scenario, Vehicle
 from cooplift.state import BOX_DIM, BOX_POS, DRONE_DIM, drone_at_rest
-from simhost.physics import step_system
 
 
 @dataclass(frozen=True)
