@@ -50,28 +50,30 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
                           host=socket.gethostname()[:255], token=token)
         reply = join(z, keys, req, start_timeout_s)
         _LOG.info(f"joined run {run!r} at t = {reply.t_s:.1f} s")
-        node = AgentNode(reply)
         pub = z.declare_publisher(keys.cmd(drone_id))
-        gate = wire.Gate(_LOG.warning)
-        while True:
-            kind, payload = inbox.get()
-            if kind == "gone":
-                _LOG.info("the simhost is gone (its liveliness token vanished): stopping")
-                break
-            key = keys.state(drone_id) if kind == "state" else keys.ref(drone_id)
-            msg = gate.accept(DroneState if kind == "state" else Reference, key, payload, drone_id=drone_id)
-            if msg is None:
-                continue
-            node.rejected = gate.rejected
-            answer = node.take(msg, more_waiting=not inbox.empty())
-            if answer.reject is not None:
-                gate.reject(kind, answer.reject)
-            if answer.stepped and slow_ms > 0:
-                time.sleep(slow_ms / 1e3)  # the injected fault: a step this much slower
-            if answer.send is not None:
-                pub.put(answer.send)
-        if node.led_ticks:
-            _LOG.info(f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
-                           f"(at most {node.max_lead} ticks)")
+        fly(AgentNode(reply), inbox, pub.put, keys, drone_id, slow_ms)
         del keep
     return 0
+
+
+def fly(node: AgentNode, inbox: queue.SimpleQueue, send, keys: Keys, drone_id: str, slow_ms: float = 0.0) -> None:
+    """Hand each message of the inbox to the node and send what it answers, until the simhost is gone."""
+    gate = wire.Gate(_LOG.warning)
+    while (item := inbox.get())[0] != "gone":
+        kind, payload = item
+        key = keys.state(drone_id) if kind == "state" else keys.ref(drone_id)
+        msg = gate.accept(DroneState if kind == "state" else Reference, key, payload, drone_id=drone_id)
+        if msg is None:
+            continue
+        node.rejected = gate.rejected
+        answer = node.take(msg, more_waiting=not inbox.empty())
+        if answer.reject is not None:
+            gate.reject(kind, answer.reject)
+        if answer.stepped and slow_ms > 0:
+            time.sleep(slow_ms / 1e3)  # the injected fault: a step this much slower
+        if answer.send is not None:
+            send(answer.send)
+    _LOG.info("the simhost is gone (its liveliness token vanished): stopping")
+    if node.led_ticks:
+        _LOG.info(f"late link: {node.led_ticks} commands were sent ahead of their state's tick "
+                  f"(at most {node.max_lead} ticks)")

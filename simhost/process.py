@@ -22,6 +22,7 @@ from cooplift.report import Outcome
 from cooplift.scenario import Scenario
 from cooplift.simhost.barrier import Barrier, Verdict
 from cooplift.simhost.host import SimHost
+from cooplift.simhost.pacer import Pacer
 from cooplift.wire import Clock, Command, JoinReply, JoinRequest, Keys, Plan, Progress
 from cooplift.zconfig import LEASE_MS, ZenohOptions, _first_line, open_session
 
@@ -64,6 +65,9 @@ class SimProcess:
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
         self.live_tokens: set[tuple[str, str]] = set()  # (drone id, token) of every agent token seen alive
         self.barrier = Barrier()  # the lockstep tick's book-keeping (simhost/barrier.py)
+        speed = opts.speed or 1.0
+        self.pacer = Pacer(opts.clock == "realtime", scenario.sim.control_dt / speed, opts.deadline_s,
+                           min_tick_s=scenario.sim.control_dt / opts.speed if opts.speed else 0.0, stall_s=STALL_S)
         self.planner_rejected = 0
         self.restarting = False  # the tick is starting again (no plan came): no boundary work in between
         self.leaves: list[str] = []
@@ -358,7 +362,7 @@ class SimProcess:
             t0 = None  # the flight's start (the wall time of a run that never flew is 0)
             try:
                 if self._start():
-                    t0 = self.t0 = time.perf_counter()
+                    t0 = self.pacer.t0 = time.perf_counter()
                     while h.outcome is None:
                         self._tick()
             except KeyboardInterrupt as exc:  # in start-up too: the report says so (t = 0), the code is 128 + N
@@ -393,40 +397,17 @@ class SimProcess:
         return True
 
     def _tick(self) -> None:
-        h, opts = self.host, self.opts
-        realtime = opts.clock == "realtime"
-        if not self.restarting:
-            self._boundary()
-        due = tuple(h.due_joins()) if not (realtime or self.restarting) else ()
-        self.restarting = False
-        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s):
-            h.end(Outcome.failed(f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
-                                 f"{opts.join_timeout_s:g} s"))
-            return
-        if self.planner_lost:
-            h.end(Outcome.failed(self._lost("the planner")))
+        """One tick: publish the snapshot, gather what the barrier waits for (to the pacer's deadline), fly it."""
+        h, b = self.host, self.barrier
+        if not self._before_tick():
             return
         tick_start = time.perf_counter()
-        for drone_id, x in self.external_states.items():  # a real aircraft is where it says it is
-            if drone_id in h.team:
-                h.world.set_state(drone_id, x)
-                h.refresh()
+        self._mirror_external()
         snap = self._publish()
-        k, b = snap.tick, self.barrier
-        b.open(k, h.team, h.joined, set(h.world.ids) & self.vehicles_ready if opts.via_mavlink else ())
-        # realtime: tick k is due by the wall-clock time of tick k+1; the first tick (first solves, first routes)
-        # gets the lockstep deadline and starts the clock, so a slow start is not counted as misses
-        paced = realtime and h.last_plan is not None
-        if paced and (behind := tick_start - self._due(k + 1)) > STALL_S:
-            self.t0 += behind  # the clock itself was stopped (a stall): go on from here, not race to catch up
-        deadline = self._due(k + 1) if paced else tick_start + opts.deadline_s
-        while not b.complete and not self.planner_lost and (left := deadline - time.perf_counter()) > 0:
-            self._take(left)
-            b.forget(self.leaves, self.vehicles_ready)  # an agent that vanished is not waited for
-        if self.planner_lost:
-            h.end(Outcome.failed(self._lost("the planner")))
+        b.open(snap.tick, h.team, h.joined, set(h.world.ids) & self.vehicles_ready if self.opts.via_mavlink else ())
+        self._gather(self.pacer.deadline(snap.tick, tick_start, planned=h.last_plan is not None))
+        if self._planner_gone():
             return
-        cmds, acts = b.cmds, b.acts
         plan, missed = b.close(h.last_plan, snap.t_s)
         h.deadline_misses += missed  # the planner missed the deadline: its last references held, no events
         if plan is None:
@@ -435,32 +416,56 @@ class SimProcess:
         if h.plan(plan):
             return
         t_phys = time.perf_counter()
-        if opts.via_mavlink:
-            h.deadline_misses += len(b.need_acts - acts.keys())
-            h.step(cmds, acts, chunks=self.telemetry_chunks, on_chunk=self._publish_truth)
-        else:
-            h.step(cmds)
-        t_end = time.perf_counter()
-        self._timing(tick_start, t_phys, t_end, cmds)
+        self._fly()
+        self._timing(tick_start, t_phys, time.perf_counter(), b.cmds)
         self._progress()
-        if realtime:  # pace the clock: until the next tick is due, only serve the inbox
-            if not paced:
-                self.t0 = time.perf_counter() - (k + 1) * h.s.sim.control_dt / self.speed
-            self._serve_until(self._due(k + 1))
-        elif opts.speed:  # lockstep, no faster than --speed: each tick lasts at least control_dt / speed
-            self._serve_until(tick_start + h.s.sim.control_dt / opts.speed)
+        self._serve_until(self.pacer.next_start(snap.tick, tick_start, time.perf_counter()))
+
+    def _before_tick(self) -> bool:
+        """The boundary work and the scheduled joins due now (lockstep); False if the run ended."""
+        h, opts = self.host, self.opts
+        if not self.restarting:
+            self._boundary()
+        due = tuple(h.due_joins()) if not (opts.clock == "realtime" or self.restarting) else ()
+        self.restarting = False
+        if due and not self._wait(lambda: not h.due_joins(), opts.join_timeout_s):
+            h.end(Outcome.failed(f"scheduled joiner {', '.join(h.due_joins())} did not ask to join within "
+                                 f"{opts.join_timeout_s:g} s"))
+            return False
+        return not self._planner_gone()
+
+    def _mirror_external(self) -> None:
+        h = self.host
+        for drone_id, x in self.external_states.items():  # a real aircraft is where it says it is
+            if drone_id in h.team:
+                h.world.set_state(drone_id, x)
+                h.refresh()
+
+    def _planner_gone(self) -> bool:
+        if self.planner_lost:
+            self.host.end(Outcome.failed(self._lost("the planner")))
+        return self.planner_lost
+
+    def _gather(self, deadline: float) -> None:
+        """Hand the inbox to the barrier until it is complete or the deadline passes."""
+        b = self.barrier
+        while not b.complete and not self.planner_lost and (left := deadline - time.perf_counter()) > 0:
+            self._take(left)
+            b.forget(self.leaves, self.vehicles_ready)  # an agent that vanished is not waited for
+
+    def _fly(self) -> None:
+        """Step the physics on the commands (and, through MAVLink, the actuators) the barrier gathered."""
+        h, b = self.host, self.barrier
+        if self.opts.via_mavlink:
+            h.deadline_misses += len(b.need_acts - b.acts.keys())
+            h.step(b.cmds, b.acts, chunks=self.telemetry_chunks, on_chunk=self._publish_truth)
+        else:
+            h.step(b.cmds)
 
     def _serve_until(self, wall_s: float) -> None:
+        """Until the next tick may start, only serve the inbox."""
         while self.host.outcome is None and (left := wall_s - time.perf_counter()) > 0:
             self._take(left)
-
-    def _due(self, k: int) -> float:
-        """The wall-clock time tick k starts at (realtime)."""
-        return self.t0 + k * self.s.sim.control_dt / self.speed
-
-    @property
-    def speed(self) -> float:
-        return self.opts.speed or 1.0
 
     def _timing(self, start: float, phys: float, end: float, cmds: dict) -> None:
         slowest = max((c.step_ms for c in cmds.values()), default=0.0)

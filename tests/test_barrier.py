@@ -195,3 +195,57 @@ def test_an_agent_refuses_a_state_its_controller_cannot_take_and_steps_on_the_ne
     assert answer.reject is not None and "time went backwards" in answer.reject and answer.send is None
     node.take(_ref(12))
     assert node.take(_state(12)).stepped
+
+
+def test_the_agents_loop_gates_each_message_hands_it_over_and_stops_when_the_simhost_is_gone():
+    """agents/process.py:fly with a scripted inbox and a list for the publisher: garbage is counted, not fatal; a
+    backlog is answered at its newest tick; "gone" ends the loop."""
+    from cooplift import wire
+    from cooplift.agents.process import fly
+    from cooplift.wire import Keys
+
+    class Inbox:  # each message says whether more is waiting behind it when it is taken
+        def __init__(self, script):
+            self.script, self.behind = list(script), False
+
+        def get(self):
+            item, self.behind = self.script.pop(0)
+            return item
+
+        def empty(self) -> bool:
+            return not self.behind
+
+    def msg(kind, m, behind=False):
+        return (kind, wire.encode(m)), behind
+
+    inbox = Inbox([msg("state", _state(10)), (("ref", b"\xff not msgpack"), False), msg("ref", _ref(10)),
+                   msg("state", _state(11), True), msg("ref", _ref(11), True), msg("state", _state(12), True),
+                   msg("ref", _ref(12)), (("gone", None), True), msg("state", _state(13))])
+    node, sent = _agent(), []
+    fly(node, inbox, sent.append, Keys("r"), "d1")
+    assert [wire.decode(Command, b)[0].tick for b in sent] == [10, 12] and node.rejected == 1
+    assert len(inbox.script) == 1  # what came after "gone" was left alone
+
+
+# --- the simhost's pace: simhost/pacer.py, driven with scripted wall times -------------------------------------
+def test_realtime_ticks_are_due_a_tick_apart_from_the_first_planned_tick():
+    from cooplift.simhost.pacer import Pacer
+
+    p = Pacer(realtime=True, tick_s=0.1, deadline_s=2.0, stall_s=1.0)
+    assert p.deadline(0, now=5.0, planned=False) == 7.0  # the first tick: its solves take what they take
+    assert p.next_start(0, tick_start=5.0, now=5.9) == 5.9  # ... and start the clock when it has flown
+    assert abs(p.deadline(1, now=5.9, planned=True) - 6.0) < 1e-12  # tick 1's messages: due as tick 2 starts
+    assert abs(p.next_start(1, tick_start=5.9, now=5.92) - 6.0) < 1e-12
+    assert abs(p.deadline(2, now=6.15, planned=True) - 6.1) < 1e-12  # late (0.05 s) but running: its own time
+
+
+def test_a_stopped_realtime_clock_goes_on_from_where_it_is_and_lockstep_waits_its_deadline_and_min_tick():
+    from cooplift.simhost.pacer import Pacer
+
+    p = Pacer(realtime=True, tick_s=0.1, deadline_s=2.0, stall_s=1.0, t0=0.0, paced=True)
+    assert abs(p.deadline(10, now=4.0, planned=True) - 4.0) < 1e-12  # 2.9 s behind: the clock had stopped,
+    assert abs(p.next_start(10, tick_start=4.0, now=4.05) - 4.0) < 1e-12  # and goes on from here (tick 11 now)
+    assert abs(p.deadline(11, now=4.05, planned=True) - 4.1) < 1e-12
+    lock = Pacer(realtime=False, tick_s=0.05, deadline_s=2.0, min_tick_s=0.05)
+    assert lock.deadline(3, now=1.0, planned=True) == 3.0 and lock.next_start(3, tick_start=1.0, now=1.01) == 1.05
+    assert Pacer(realtime=False, tick_s=0.1, deadline_s=2.0).next_start(3, tick_start=1.0, now=1.01) == 1.0
