@@ -9,7 +9,7 @@ import os
 import re
 import signal
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import get_args
@@ -346,23 +346,45 @@ class ViewerChoice:
         return cls(args.viewer, args.web_port, args.grpc_port)
 
 
-def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: str | None, *, local: bool,
-         clock: Clock = "lockstep", speed: float | None = None, quiet: bool = False, trace: bool = False,
-         listen: str | None = None, run: str | None = None, deadline_ms: float = 2000.0,
-         rrd: str | None = None, rrd_in_folder: bool = False, viewer: ViewerChoice = ViewerChoice(),
-         via_mavlink: bool = False, external: tuple[str, ...] = (), secure: str | None = None) -> int:
-    """Fly and write the outputs; rrd records the run there (rrd_in_folder: as recording.rrd in the run folder);
-    the viewer watches it live."""
+@dataclass(frozen=True)
+class RunOptions:
+    """How to fly a scenario (`cooplift run`'s and `demo`'s flags): one value from the command line to the flight."""
+
+    local: bool = False  # one process (the same math), not one per role over Zenoh
+    clock: Clock = "lockstep"
+    speed: float | None = None  # simulated seconds per wall second (realtime: default 1; lockstep: at most)
+    quiet: bool = False
+    trace: bool = False  # trace.npz and summary.png in the run folder
+    listen: str | None = None  # distributed: the simhost's endpoint (None: zconfig.DEFAULT_ENDPOINT)
+    run: str | None = None  # the run's id (None: a new one)
+    deadline_ms: float = 2000.0
+    out: str | None = None  # the run folder (None: runs/<timestamp>)
+    report: str | None = None  # the report's path (None: report.json in the run folder)
+    rrd: str | None = None  # record the run here,
+    rrd_in_folder: bool = False  # or as recording.rrd in the run folder
+    viewer: ViewerChoice = ViewerChoice()
+    via_mavlink: bool = False
+    external: tuple[str, ...] = ()
+    secure: str | None = None  # the certificates folder of --secure
+
+    @property
+    def endpoint(self) -> str | None:
+        """Where the simhost listens (None: a local run)."""
+        from cooplift.zconfig import DEFAULT_ENDPOINT
+
+        return None if self.local else self.listen or DEFAULT_ENDPOINT
+
+
+def _fly(scenario: Scenario, scenario_path: Path, opts: RunOptions) -> int:
+    """Check every output and flag, then fly and write the outputs; the viewer watches it live."""
     from cooplift.app.display import output_problem
     from cooplift.viewer.serve import ViewerError, viewer_problem, viewing
 
-    endpoint = None
-    if not local:
+    rrd, viewer, secure = opts.rrd, opts.viewer, opts.secure
+    if opts.endpoint is not None:
         from cooplift.app.launcher import endpoint_problem
-        from cooplift.zconfig import DEFAULT_ENDPOINT
 
-        endpoint = listen or DEFAULT_ENDPOINT
-        problem = endpoint_problem(endpoint)
+        problem = endpoint_problem(opts.endpoint)
         if problem:
             raise _BadInput(f"--listen: {problem}")
     if rrd is not None:
@@ -381,46 +403,43 @@ def _fly(scenario: Scenario, scenario_path: Path, out: str | None, report_path: 
             verify(secure)  # every certificate a role or a joiner of this run may use
         except SecurityError as exc:
             raise _BadInput(str(exc)) from None
-        if local:
+        if opts.local:
             raise _BadInput("--secure secures the network between processes; drop --local")
-        if viewer.kind != "none" or rrd is not None or rrd_in_folder:
+        if viewer.kind != "none" or rrd is not None or opts.rrd_in_folder:
             if "view" not in identities(secure):
                 raise _BadInput(f"--secure {secure}: no certificate for the viewer (view.pem)")
-    folder, path = _outputs(out, report_path, trace or rrd_in_folder)
-    rrd_path = folder / "recording.rrd" if rrd_in_folder else (Path(rrd) if rrd else None)
+    folder, path = _outputs(opts.out, opts.report, opts.trace or opts.rrd_in_folder)
+    rrd_path = folder / "recording.rrd" if opts.rrd_in_folder else (Path(rrd) if rrd else None)
     logs = _logs(folder, path)
     if viewer.kind != "none":
         logs.mkdir(parents=True, exist_ok=True)
     try:
         with viewing(viewer.kind, viewer.web_port, viewer.grpc_port, logs / "viewer.log") as shown:
-            return _fly_with_outputs(scenario, scenario_path, folder, path, out, rrd_path,
-                                     shown.stream_url if shown else None, clock=clock, speed=speed, quiet=quiet,
-                                     trace=trace, endpoint=endpoint, run=run, deadline_ms=deadline_ms,
-                                     via_mavlink=via_mavlink, external=external, secure=secure)
+            return _fly_with_outputs(scenario, scenario_path, opts, folder, path, rrd_path,
+                                     shown.stream_url if shown else None)
     except ViewerError as exc:
         raise _BadInput(str(exc)) from None
 
 
-def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, out: str | None,
-                      rrd_path: Path | None, stream: str | None, **flight) -> int:
+def _fly_with_outputs(scenario: Scenario, scenario_path: Path, opts: RunOptions, folder: Path | None, path: Path,
+                      rrd_path: Path | None, stream: str | None) -> int:
     """The flight, then its report, summary, recording and trace."""
     from cooplift.app.display import point_latest, print_summary, save_trace
     from cooplift.app.launcher import new_run_id
 
-    flight["run"] = flight.get("run") or new_run_id()  # (also names the report's one fallback place)
+    opts = replace(opts, run=opts.run or new_run_id())  # (the run's id also names the report's one fallback place)
     try:
-        report, arrays, found, stopped_by = _flight(scenario, scenario_path, folder, path, rrd=rrd_path,
-                                                    stream=stream, **flight)
+        report, arrays, found, stopped_by = _flight(scenario, scenario_path, opts, folder, path, rrd_path, stream)
     except KeyboardInterrupt:  # stopped before anything flew: leave no empty run folder behind
-        if folder is not None and not out and folder.is_dir() and not any(folder.iterdir()):
+        if folder is not None and not opts.out and folder.is_dir() and not any(folder.iterdir()):
             folder.rmdir()
         raise
     if report is None:
         return EXIT_FAILED
     # first: whatever follows, the measured report is kept (the simhost's, if it went to the fallback place, is
     # completed there, not copied beside it)
-    path = _keep_report(report, path, flight["run"], replace_fallback=found is not None and found != path)
-    if folder is not None and not out:
+    path = _keep_report(report, path, opts.run, replace_fallback=found is not None and found != path)
+    if folder is not None and not opts.out:
         point_latest(folder)
     print_summary(report, path)
     if rrd_path is not None and rrd_path.is_file():
@@ -440,29 +459,24 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, folder: Path | No
     return report_exit_code(report)
 
 
-def _flight(scenario: Scenario, scenario_path: Path, folder: Path | None, path: Path, *, clock: Clock,
-            speed: float | None,
-            quiet: bool, trace: bool, endpoint: str | None, run: str | None, deadline_ms: float,
-            rrd: Path | None = None, stream: str | None = None,
-            via_mavlink: bool = False, external: tuple[str, ...] = (),
-            secure: str | None = None) -> tuple:
-    """Fly in one process (endpoint None) or distributed: (the report, or None if the run did not complete; the
-    trace arrays when asked; where the report was found; the signal that stopped the launcher in teardown)."""
+def _flight(scenario: Scenario, scenario_path: Path, opts: RunOptions, folder: Path | None, path: Path,
+            rrd: Path | None, stream: str | None) -> tuple:
+    """Fly in one process or distributed: (the report, or None if the run did not complete; the trace arrays when
+    asked; where the report was found; the signal that stopped the launcher in teardown)."""
     from cooplift.app.display import fly_distributed, fly_local
 
-    if endpoint is None:
-        report, mission = fly_local(scenario, realtime=clock == "realtime", speed=speed, quiet=quiet, trace=trace,
-                                    rrd=rrd, stream=stream)
-        return report, mission.host.trace.arrays() if trace else None, None, None
+    if opts.local:
+        report, mission = fly_local(scenario, realtime=opts.clock == "realtime", speed=opts.speed, quiet=opts.quiet,
+                                    trace=opts.trace, rrd=rrd, stream=stream)
+        return report, mission.host.trace.arrays() if opts.trace else None, None, None
     from cooplift.app.launcher import Launch
 
-    logs = _logs(folder, path)
-    trace_path = folder / "trace.npz" if trace else None
-    launch = Launch(scenario, scenario_path, path, logs, clock=clock, speed=speed, endpoint=endpoint,
-                    deadline_ms=deadline_ms, trace_path=trace_path, rrd_path=rrd, stream_url=stream,
-                    via_mavlink=via_mavlink, external=external, secure=secure,
-                    run=run)
-    report, why = fly_distributed(launch, quiet=quiet)
+    trace_path = folder / "trace.npz" if opts.trace else None
+    launch = Launch(scenario, scenario_path, path, _logs(folder, path), clock=opts.clock, speed=opts.speed,
+                    endpoint=opts.endpoint, run=opts.run, deadline_ms=opts.deadline_ms, trace_path=trace_path,
+                    rrd_path=rrd, stream_url=stream, via_mavlink=opts.via_mavlink, external=opts.external,
+                    secure=opts.secure)
+    report, why = fly_distributed(launch, quiet=opts.quiet)
     if report is None and launch.refused:  # what the checks before the start would have refused (a port race)
         raise _BadInput(launch.refused.removeprefix("cooplift: error: ") + f" (log: {launch.logs / 'sim.log'})")
     if report is None:
@@ -526,8 +540,8 @@ def _demo(args: argparse.Namespace) -> int:
     print(summary(scenario))
     print("Flying in one process." if args.local else
           "Flying: a simhost, a planner and one agent process per drone over Zenoh on loopback.")
-    return _fly(scenario, DEFAULT_SCENARIO, args.out, None, local=args.local, trace=True, listen=args.listen,
-                rrd_in_folder=True, viewer=ViewerChoice.of(args))
+    return _fly(scenario, DEFAULT_SCENARIO, RunOptions(local=args.local, trace=True, listen=args.listen,
+                                                       out=args.out, rrd_in_folder=True, viewer=ViewerChoice.of(args)))
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -535,10 +549,11 @@ def _run(args: argparse.Namespace) -> int:
     if (args.via_mavlink or args.external) and args.local:
         return _bad("--via-mavlink and --external need the distributed run (one process per role); drop --local")
     _check_external(scenario, args.external, args.clock, args.via_mavlink, args.speed)
-    return _fly(scenario, Path(args.scenario), args.out, args.report, local=args.local, clock=args.clock,
-                via_mavlink=args.via_mavlink, external=tuple(args.external), secure=args.secure,
-                speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen, run=args.run,
-                deadline_ms=args.deadline_ms, rrd=args.rrd, viewer=ViewerChoice.of(args))
+    return _fly(scenario, Path(args.scenario), RunOptions(
+        local=args.local, clock=args.clock, speed=args.speed, quiet=args.quiet, trace=args.trace, listen=args.listen,
+        run=args.run, deadline_ms=args.deadline_ms, out=args.out, report=args.report, rrd=args.rrd,
+        viewer=ViewerChoice.of(args), via_mavlink=args.via_mavlink, external=tuple(args.external),
+        secure=args.secure))
 
 
 def _sim(args: argparse.Namespace) -> int:
