@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re
@@ -15,7 +14,7 @@ from pathlib import Path
 from typing import get_args
 
 from cooplift.bridge.options import Autopilot, OnStale, Stamp
-from cooplift.report import EXIT_CODES, Status, exit_code, report_exit_code
+from cooplift.report import EXIT_CODES, Report, Status, encode_report, exit_code
 from cooplift.scenario import DEFAULT_SCENARIO, Scenario, ScenarioError, load_scenario, summary
 from cooplift.wire import Clock
 
@@ -456,7 +455,7 @@ def _fly_with_outputs(scenario: Scenario, scenario_path: Path, opts: RunOptions,
         print(f"cooplift: interrupted{'' if stopped_by == 'SIGINT' else ' by ' + stopped_by} after the mission "
               f"ended (its report is complete)", file=sys.stderr)
         return exit_code(Status.INTERRUPTED, stopped_by)
-    return report_exit_code(report)
+    return report.exit_code
 
 
 def _flight(scenario: Scenario, scenario_path: Path, opts: RunOptions, folder: Path | None, path: Path,
@@ -519,7 +518,7 @@ def _logs(folder: Path | None, report_path: Path) -> Path:
     return (folder / "logs") if folder is not None else report_path.with_name(report_path.stem + "-logs")
 
 
-def _keep_report(report: dict, path: Path, run: str, replace_fallback: bool = False) -> Path:
+def _keep_report(report: Report, path: Path, run: str, replace_fallback: bool = False) -> Path:
     """Write the report where asked or else at the run's one fallback place (cooplift.report.fallback_path), saying
     where: a measured run is never lost. Returns where it went; neither writable: the report goes to stdout."""
     from cooplift.report import keep_report
@@ -528,7 +527,7 @@ def _keep_report(report: dict, path: Path, run: str, replace_fallback: bool = Fa
         where, problem = keep_report(report, path, run, replace_fallback)
     except OSError as exc:
         print(f"cooplift: error: the report could not be written ({exc}); here it is:", file=sys.stderr)
-        print(json.dumps(report, indent=1, default=str))
+        print(encode_report(report).decode())
         return Path("(not written)")
     if problem:
         print(f"cooplift: warning: {problem}; the report is at {where}", file=sys.stderr)
@@ -585,7 +584,7 @@ def _sim(args: argparse.Namespace) -> int:
         _save_trace(Path(args.trace), proc.host.trace.arrays())
     if not args.quiet:
         print_summary(report, report_path or Path("(not written: no --report)"))
-    return report_exit_code(report)
+    return report.exit_code
 
 
 def _planner(args: argparse.Namespace) -> int:

@@ -9,11 +9,13 @@ from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from cooplift.report import Report
 from cooplift.scenario import Scenario
 
 
@@ -64,7 +66,7 @@ def point_latest(folder: Path, root: Path = Path("runs")) -> None:
         latest.symlink_to(folder.name)
 
 
-def save_trace(arrays: dict, report: dict, folder: Path, waypoints) -> None:
+def save_trace(arrays: dict, report: Report, folder: Path, waypoints) -> None:
     """trace.npz and summary.png of a traced run, into folder."""
     from cooplift.app.summary import plot_summary
 
@@ -110,11 +112,11 @@ def fly_local(scenario: Scenario, realtime: bool = False, speed: float | None = 
                 update(t, m.phase, m.waypoint, m.host.rec.waypoints_total, len(m.host.team))
 
         report = mission.run(on_tick)
-    report["clock"] = "realtime" if realtime else "lockstep"
+    report = msgspec.structs.replace(report, clock="realtime" if realtime else "lockstep")
     return report, mission
 
 
-def fly_distributed(launch, quiet: bool = False) -> tuple[dict | None, str | None]:
+def fly_distributed(launch, quiet: bool = False) -> tuple[Report | None, str | None]:
     """Fly the scenario as separate processes over Zenoh (app.launcher) with the same progress display."""
     from cooplift.app.launcher import fly
 
@@ -130,26 +132,25 @@ def _num(v, fmt: str = ".3f") -> str:
     return "-" if v is None else format(v, fmt)
 
 
-def print_summary(report: dict, report_path: Path) -> None:
+def print_summary(report: Report, report_path: Path) -> None:
     """The key figures of a run as a short table."""
-    console = Console()
-    head = (f"{'ok' if report['ok'] else 'FAILED: ' + str(report['failure'])}  |  sim {report['sim_time_s']:.1f} s in "
-            f"{report['wall_time_s']:.1f} s wall ({_num(report['realtime_factor'], '.0f')}x real time)  |  "
-            f"waypoints {report['waypoints_reached']}/{report['waypoints_total']}  |  min separation "
-            f"{_num(report['min_separation_m'], '.2f')} m  |  solve p50/p99 {_num(report['solve_ms']['p50'])}/"
-            f"{_num(report['solve_ms']['p99'])} ms, fallbacks {report['solver_fallbacks']}")
+    console, r = Console(), report
+    head = (f"{'ok' if r.ok else 'FAILED: ' + str(r.failure)}  |  sim {r.sim_time_s:.1f} s in {r.wall_time_s:.1f} s "
+            f"wall ({_num(r.realtime_factor, '.0f')}x real time)  |  waypoints {r.waypoints_reached}/"
+            f"{r.waypoints_total}  |  min separation {_num(r.min_separation_m, '.2f')} m  |  solve p50/p99 "
+            f"{_num(r.solve_ms.p50)}/{_num(r.solve_ms.p99)} ms, fallbacks {r.solver_fallbacks}")
     console.print(head)
-    table = Table(title=f"{report['scenario']} ({report['mode']})")
+    table = Table(title=f"{r.scenario} ({r.mode})")
     for col in ("drone", "track m", "tilt deg", "share", "F err N", "rope N", "joined s", "hooked s"):
         table.add_column(col, justify="right")
-    for i, d in report["drones"].items():
-        table.add_row(i, _num(d["tracking_rmse_m"]), _num(d["max_tilt_deg"], ".1f"), _num(d["load_share"]),
-                      _num(d["disturbance_rmse_n"], ".4f"), _num(d["mean_rope_tension_n"], ".4f"),
-                      _num(d["joined_at_s"], ".1f"), _num(d["hooked_at_s"], ".1f"))
+    for i, d in r.drones.items():
+        table.add_row(i, _num(d.tracking_rmse_m), _num(d.max_tilt_deg, ".1f"), _num(d.load_share),
+                      _num(d.disturbance_rmse_n, ".4f"), _num(d.mean_rope_tension_n, ".4f"),
+                      _num(d.joined_at_s, ".1f"), _num(d.hooked_at_s, ".1f"))
     console.print(table)
-    box = report["box"]
-    if box.get("max_height_m") is not None:  # (a run whose simhost died has no box figures)
-        errors = ", ".join(f"{e:.3f}" for e in box["waypoint_errors_m"])
-        console.print(f"box: waypoint errors [{errors}] m, max height {box['max_height_m']:.2f} m, final "
-                      f"({', '.join(f'{c:.2f}' for c in box['final_position_m'])}) m, landed {box['landed']}")
+    box = r.box
+    if isinstance(box.max_height_m, float):  # (a run whose simhost died has no box figures)
+        errors = ", ".join(f"{e:.3f}" for e in box.waypoint_errors_m)
+        console.print(f"box: waypoint errors [{errors}] m, max height {box.max_height_m:.2f} m, final "
+                      f"({', '.join(f'{c:.2f}' for c in box.final_position_m)}) m, landed {box.landed}")
     console.print(f"report: {report_path}")

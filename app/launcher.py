@@ -20,9 +20,11 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from msgspec.structs import replace
+
 from cooplift import wire
 from cooplift.ports import free_port
-from cooplift.report import EXIT_CODES, Outcome, Status, fallback_path
+from cooplift.report import EXIT_CODES, BoxReport, Outcome, Percentiles, Report, Status, fallback_path, read_report
 from cooplift.scenario import Scenario
 from cooplift.wire import Clock, Keys, Progress
 from cooplift.zconfig import DEFAULT_ENDPOINT, ZenohOptions, ZenohSetupError, open_session
@@ -206,7 +208,7 @@ def endpoint_problem(endpoint: str) -> str | None:
     return None
 
 
-def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
+def fly(launch: Launch, on_progress=None) -> tuple[Report | None, str | None]:
     """Run the mission; returns (the simhost's report or None, why there is none). on_progress(Progress) is
     called for each progress message. Every child is gone when this returns."""
     progress: queue.SimpleQueue = queue.SimpleQueue()
@@ -288,16 +290,11 @@ def fly(launch: Launch, on_progress=None) -> tuple[dict | None, str | None]:
         report = lost_sim_report(launch, sim, *last)
         if interrupted is not None:  # we stopped it, and the simhost wrote nothing: say both
             stopped = Outcome.interrupted(signal_name, last[0].t_s)
-            report.update(status=stopped.status.value, signal=stopped.signal,
-                          failure=f"{stopped.failure}; {report['failure']}")
+            report = report.ended(stopped._replace(failure=f"{stopped.failure}; {report.failure}"))
         return report, None
-    import json
-
-    report = json.loads(launch.report_found_at.read_text())
-    report["processes"] = launch.processes()
-    if interrupted is not None and report["status"] == Status.INTERRUPTED:  # our stop (SIGINT) ended it: say why
-        outcome = Outcome.interrupted(signal_name, report["sim_time_s"])
-        report.update(failure=outcome.failure, signal=outcome.signal)
+    report = replace(read_report(launch.report_found_at), processes=launch.processes())
+    if interrupted is not None and report.status == Status.INTERRUPTED:  # our stop (SIGINT) ended it: say why
+        report = report.ended(Outcome.interrupted(signal_name, report.sim_time_s))
     elif interrupted is not None:  # in teardown: the mission had ended, its report stands; the command was stopped
         launch.stopped_by = signal_name
     return report, None
@@ -310,43 +307,34 @@ def _start_team(launch: Launch) -> None:
         launch.start_drone(d.id)
 
 
-def _not_started(launch: Launch, sim: Child, last, failure: str) -> dict:
+def _not_started(launch: Launch, sim: Child, last, failure: str) -> Report:
     """The report of a run whose team did not come up: the simhost's (or, without one, the launcher's account),
     failed with the reason."""
-    import json
-
     if launch.report_found_at is not None:
-        report = json.loads(launch.report_found_at.read_text())
+        report = read_report(launch.report_found_at)
     else:
         report = lost_sim_report(launch, sim, *(last or (Progress(tick=0, t_s=0.0, phase="gather", waypoint=0,
                                                                  waypoints_total=0, drones=0), 0.0)))
-    outcome = Outcome.failed(failure)
-    report.update(ok=False, status=outcome.status.value, signal=None, failure=outcome.failure,
-                  processes=launch.processes())
-    return report
+    return replace(report.ended(Outcome.failed(failure)), processes=launch.processes())
 
 
-def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float) -> dict:
+def lost_sim_report(launch: Launch, sim: Child, progress: Progress, wall0: float) -> Report:
     """The report of a run whose simhost died before writing its own: what the launcher saw of it (the last
     progress), the failure, and null for every figure only the simhost measured (nothing is made up)."""
     code = sim.proc.poll()
     how = f"killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exited (code {code})"
     n = progress.waypoints_total
-    return {
-        "scenario": launch.scenario.name, "mode": "distributed", "clock": launch.clock, "ok": False,
-        "status": Status.FAILED.value, "signal": None,
-        "failure": (f"the simhost (pid {sim.proc.pid}) {how} at t = {progress.t_s:.1f} s, in {progress.phase}, "
-                    f"before waypoint {min(progress.waypoint + 1, n)} of {n}: the run ended there; every agent "
-                    f"left with it and no figure was measured after it (log: {sim.log})"),
-        "sim_time_s": progress.t_s, "wall_time_s": time.perf_counter() - wall0, "realtime_factor": None,
-        "waypoints_reached": progress.waypoint, "waypoints_total": n, "drones": {},
-        "box": {"virtual": True, "waypoint_errors_m": []} if launch.scenario.payload is None else
-               {"max_height_m": None, "final_position_m": None, "waypoint_errors_m": [], "landed": None},
-        "min_separation_m": None, "solve_ms": {"p50": None, "p99": None, "max": None}, "solver_fallbacks": None,
-        "deadline_misses": None,
-        "rejected_messages": None, "events": [], "final_state": None, "processes": launch.processes(),
-        "reported_by": "launcher",
-    }
+    failure = (f"the simhost (pid {sim.proc.pid}) {how} at t = {progress.t_s:.1f} s, in {progress.phase}, before "
+               f"waypoint {min(progress.waypoint + 1, n)} of {n}: the run ended there; every agent left with it and "
+               f"no figure was measured after it (log: {sim.log})")
+    box = BoxReport(waypoint_errors_m=[], virtual=True) if launch.scenario.payload is None else \
+        BoxReport(waypoint_errors_m=[], max_height_m=None, final_position_m=None, landed=None)
+    return Report(
+        scenario=launch.scenario.name, mode="distributed", clock=launch.clock, ok=False, failure=failure,
+        status=Status.FAILED, signal=None, sim_time_s=progress.t_s, wall_time_s=time.perf_counter() - wall0,
+        realtime_factor=None, waypoints_reached=progress.waypoint, waypoints_total=n, box=box, drones={},
+        min_separation_m=None, solve_ms=Percentiles(), solver_fallbacks=None, deadline_misses=None,
+        rejected_messages=None, events=[], final_state=None, processes=launch.processes(), reported_by="launcher")
 
 
 def _wait_for(q: queue.SimpleQueue, kind: str, proc: subprocess.Popen, timeout_s: float) -> bool:

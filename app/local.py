@@ -11,6 +11,7 @@ from cooplift.agents.controller import Controller, DroneController
 from cooplift.agents.node import AgentNode
 from cooplift.geometry import check_formations
 from cooplift.planner.node import PlannerNode
+from cooplift.report import Report
 from cooplift.scenario import Scenario
 from cooplift.simhost.host import SimHost
 from cooplift.wire import JoinRequest
@@ -45,7 +46,7 @@ class LocalMission:
             raise ValueError(f"join of {req.id!r} refused: {reply.reason}")
         self.agents[req.id] = AgentNode(reply, self.make_controller)
 
-    def run(self, on_tick: Callable[[LocalMission, float], None] | None = None) -> dict:
+    def run(self, on_tick: Callable[[LocalMission, float], None] | None = None) -> Report:
         """Fly until done, failed, timed out or interrupted; returns the report."""
         host = self.host
         wall0 = time.perf_counter()
@@ -85,5 +86,5 @@ class LocalMission:
 
 
 def run_local(scenario: Scenario, on_tick=None,
-              controller_factory: Callable[..., DroneController] = Controller) -> dict:
+              controller_factory: Callable[..., DroneController] = Controller) -> Report:
     return LocalMission(scenario, controller_factory=controller_factory).run(on_tick)

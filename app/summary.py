@@ -6,12 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cooplift.report import Report
+
 
 def drone_ids(series: dict) -> list[str]:
     return sorted({k.split("/")[0] for k in series if k.endswith("/state") and not k.startswith("box/")})
 
 
-def plot_summary(series: dict, report: dict, path: Path, waypoints=None) -> None:
+def plot_summary(series: dict, report: Report, path: Path, waypoints=None) -> None:
     """Write the run's summary figure. series: the trace arrays by key (Trace.arrays() or a loaded trace.npz);
     waypoints (K, 3) [m] are marked on the top view."""
     import matplotlib
@@ -35,7 +37,6 @@ def plot_summary(series: dict, report: dict, path: Path, waypoints=None) -> None
         b = series["box/state"]
         top.plot(b[:, 0], b[:, 1], "k", lw=2, label="box")
         height.plot(series["box/t_s"], b[:, 2], "k", lw=2, label="box")
-    box = report.get("box") or {}
     if waypoints is not None and len(waypoints):
         w = np.asarray(waypoints, dtype=float)
         top.plot(w[:, 0], w[:, 1], "rx", ms=9, mew=2, label="waypoints")
@@ -46,10 +47,10 @@ def plot_summary(series: dict, report: dict, path: Path, waypoints=None) -> None
     for a in ax.ravel():
         a.grid(alpha=0.3)
         a.legend(fontsize=7, loc="best")
-    status = "ok" if report["ok"] else f"FAILED: {report['failure']}"
-    errors = ", ".join(f"{e:.3f}" for e in box.get("waypoint_errors_m", []))
-    fig.suptitle(f"{report['scenario']} ({report['mode']}): {status}  |  {report['sim_time_s']:.1f} s  |  "
-                 f"waypoints {report['waypoints_reached']}/{report['waypoints_total']} (errors {errors} m)",
+    status = "ok" if report.ok else f"FAILED: {report.failure}"
+    errors = ", ".join(f"{e:.3f}" for e in report.box.waypoint_errors_m)
+    fig.suptitle(f"{report.scenario} ({report.mode}): {status}  |  {report.sim_time_s:.1f} s  |  "
+                 f"waypoints {report.waypoints_reached}/{report.waypoints_total} (errors {errors} m)",
                  fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -122,6 +122,7 @@ def mission(scenario_path: Path) -> dict:
             launch = Launch(scenario, scenario_path, Path(tmp) / "report.json", Path(tmp) / "logs",
                             endpoint=f"tcp/127.0.0.1:{port}", run=f"bench-bridge-{name}-{port}", via_mavlink=via)
             report, why = fly(launch)
+            report = None if report is None else report.to_builtins()  # read as JSON reads it
         if report is None or not report["ok"]:
             raise RuntimeError(f"bench bridge: the {name} run failed: {why or report['failure']}")
         row[f"realtime_factor_{name}"] = report["realtime_factor"]

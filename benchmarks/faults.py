@@ -91,6 +91,7 @@ def trial(kind: str, seed: int, scenario_path: Path, speed: float = SPEED, windo
             hit.update(t_s=p.t_s, wall=time.perf_counter())
 
         report, why = fly(launch, on_progress)
+        report = None if report is None else report.to_builtins()  # read as JSON reads it
         ended = time.perf_counter()
     if keep is not None and report is not None:
         keep.write_text(json.dumps(report, indent=1))
@@ -126,6 +127,7 @@ def slow(seed: int, scenario_path: Path, deadline_ms: float = 20.0, over: float 
                         deadline_ms=deadline_ms, endpoint=f"tcp/127.0.0.1:{port}", run=run,
                         agent_args={agent: ("--slow-ms", repr(over * deadline_ms if lockstep else 1.3 * tick_ms))})
         report, why = fly(launch)
+        report = None if report is None else report.to_builtins()  # read as JSON reads it
     out = _outcome("slow_agent", seed, f"agent-{agent}", report, why, run)
     out["clock"] = "lockstep" if lockstep else "realtime"
     return out
@@ -149,6 +151,7 @@ def lossy(seed: int, scenario_path: Path, link: dict | None = None) -> dict:
                             endpoint=f"tcp/127.0.0.1:{port}", run=run,
                             agent_endpoints={agent: f"tcp/127.0.0.1:{bad.port}"} if name == "bad" else {})
             report, why = fly(launch)
+            report = None if report is None else report.to_builtins()  # read as JSON reads it
         if report is None:
             return _outcome("lossy_link", seed, f"agent-{agent}", None, why, run)
         out[f"tracking_{name}_m"] = report["drones"][agent]["tracking_rmse_m"]
@@ -184,6 +187,7 @@ def fuzz(seed: int, scenario_path: Path) -> dict:
                 sent["n"] = fuzz_mission(z, Keys(run), [d.id for d in scenario.drones], random.Random(seed))
 
         report, why = fly(launch, on_progress)
+        report = None if report is None else report.to_builtins()  # read as JSON reads it
     out = _outcome("fuzz", seed, "every key", report, why, run)
     out["messages"] = sent.get("n", 0)
     if report is not None:

@@ -44,7 +44,7 @@ def run(json_path: str | None = None, quick: bool = False, minutes: float | None
     from cooplift.scenario import parse_scenario
 
     minutes = minutes or (1.0 if quick else 30.0)
-    one, two = (run_local(parse_scenario(scenario_text(k, 600.0), "soak.toml"))["sim_time_s"] for k in (1, 2))
+    one, two = (run_local(parse_scenario(scenario_text(k, 600.0), "soak.toml")).sim_time_s for k in (1, 2))
     circuits = max(1, 1 + round((minutes * 60.0 - one) / (two - one)))  # the first includes the climb
     text = scenario_text(circuits, (one + (circuits - 1) * (two - one)) * 1.5 + 60.0)
     port = free_port()
@@ -69,6 +69,7 @@ def run(json_path: str | None = None, quick: bool = False, minutes: float | None
 
         t0 = time.monotonic()
         report, why = fly(launch, sample)
+        report = None if report is None else report.to_builtins()  # read as JSON reads it
         wall = time.monotonic() - t0
     if report is None:
         raise RuntimeError(f"bench soak: the run failed: {why}")

@@ -45,6 +45,7 @@ def measure(n: int, duration_s: float, port: int) -> dict:
                         endpoint=f"tcp/127.0.0.1:{port}", run=f"bench-swarm-{n}")
         t0 = time.perf_counter()
         report, why = fly(launch)
+        report = None if report is None else report.to_builtins()  # read as JSON reads it
         total = time.perf_counter() - t0
     if report is None:
         raise RuntimeError(f"swarm of {n}: {why}")

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from cooplift.report import Outcome
+from cooplift.report import BoxReport, DroneReport, Outcome, Percentiles, Report, ShareSegment
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT
 from cooplift.wire import Clock, Command, Event, EventKind, Mode, Phase, Plan, Snapshot
@@ -51,11 +51,11 @@ def tilts_deg(quats: np.ndarray) -> np.ndarray:
     return np.rad2deg(np.maximum(np.abs(roll), np.abs(pitch)))
 
 
-def _percentiles(values: list[float]) -> dict:
+def _percentiles(values: list[float]) -> Percentiles:
     if not values:
-        return {"p50": None, "p99": None, "max": None}
+        return Percentiles()
     a = np.array(values)
-    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    return Percentiles(p50=float(np.median(a)), p99=float(np.percentile(a, 99)), max=float(a.max()))
 
 
 def _rms(sq: float, n: int) -> float | None:
@@ -179,58 +179,50 @@ class Recorder:
                     self.drones[i].n_share += 1
 
     def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: Mode, clock: Clock,
-               pids: dict[str, int] | None = None) -> dict:
+               pids: dict[str, int] | None = None) -> Report:
         """The report (CONTRACT.md), with the world as it is in `final`."""
         s = self.scenario
         drones = {}
         for i, log in self.drones.items():
-            entry = {
-                "tracking_rmse_m": _rms(log.sq_track, log.n_track),
-                "max_tilt_deg": log.max_tilt_deg,
-                "load_share": log.share_sum / log.n_share if log.n_share else None,
-                "disturbance_rmse_n": _rms(log.sq_dist, log.n_dist),
-                "mean_rope_tension_n": log.tension_sum_n / log.n_dist if log.n_dist else None,
-                "joined_at_s": log.joined_at_s,
-                "hooked_at_s": log.hooked_at_s,
-            }
+            entry = DroneReport(
+                tracking_rmse_m=_rms(log.sq_track, log.n_track), max_tilt_deg=log.max_tilt_deg,
+                load_share=log.share_sum / log.n_share if log.n_share else None,
+                disturbance_rmse_n=_rms(log.sq_dist, log.n_dist),
+                mean_rope_tension_n=log.tension_sum_n / log.n_dist if log.n_dist else None,
+                joined_at_s=log.joined_at_s, hooked_at_s=log.hooked_at_s)
             if s.wind is not None:  # the observer sees rope and wind as one force: how much of it was wind
-                entry["disturbance_rmse_vs_rope_and_wind_n"] = _rms(log.sq_ext, log.n_dist)
-                entry["mean_wind_force_n"] = log.wind_sum_n / log.n_dist if log.n_dist else None
-                entry["wind_share_of_estimate"] = log.wind_sum_n / log.ext_sum_n if log.ext_sum_n > 0 else None
+                entry.disturbance_rmse_vs_rope_and_wind_n = _rms(log.sq_ext, log.n_dist)
+                entry.mean_wind_force_n = log.wind_sum_n / log.n_dist if log.n_dist else None
+                entry.wind_share_of_estimate = log.wind_sum_n / log.ext_sum_n if log.ext_sum_n > 0 else None
             if log.left_at_s is not None:
-                entry["left_at_s"] = log.left_at_s
+                entry.left_at_s = log.left_at_s
             if pids is not None and i in pids:
-                entry["pid"] = pids[i]
+                entry.pid = pids[i]
             drones[i] = entry
         final_state = {i: list(x) for i, x in zip(final.ids, final.states, strict=True)}
         if s.payload is not None:
             final_state = {"box": list(final.box), **final_state}
-            box = {"max_height_m": self.box_max_z, "min_height_cruise_m": self.box_min_cruise_z,
-                   "final_position_m": list(final.box[:3]),
-                   "waypoint_errors_m": self.waypoint_errors, "landed": bool(final.box[2] <= 0.01)}
+            box = BoxReport(waypoint_errors_m=self.waypoint_errors, max_height_m=self.box_max_z,
+                            min_height_cruise_m=self.box_min_cruise_z, final_position_m=list(final.box[:3]),
+                            landed=bool(final.box[2] <= 0.01))
         else:
-            box = {"virtual": True, "waypoint_errors_m": self.waypoint_errors}
-        return {
-            "scenario": s.name, "mode": mode, "clock": clock,
-            "ok": outcome.ok, "failure": outcome.failure, "status": outcome.status.value, "signal": outcome.signal,
-            "sim_time_s": final.t_s, "wall_time_s": wall_s,
-            "realtime_factor": final.t_s / wall_s if wall_s > 0 else None,
-            "waypoints_reached": len(self.waypoint_errors), "waypoints_total": self.waypoints_total,
-            "box": box,
-            "drones": drones,
-            "min_separation_m": self.min_sep if np.isfinite(self.min_sep) else None,
-            "max_reference_speed_m_s": self.max_ref_speed,
-            "solve_ms": _percentiles(self.solve_ms),
-            "step_ms": _percentiles(self.step_ms),
-            "solver_fallbacks": self.fallbacks, "soft_limit_ticks": self.soft_limit_ticks,
-            "deadline_misses": final.deadline_misses, "rejected_messages": final.rejected_messages,
-            "load_share_segments": [
-                {"team": list(team), "from_s": seg["from_s"], "to_s": seg["to_s"],
-                 "shares": dict(zip(team, (seg["sums"] / seg["n"]).tolist(), strict=True))}
+            box = BoxReport(waypoint_errors_m=self.waypoint_errors, virtual=True)
+        return Report(
+            scenario=s.name, mode=mode, clock=clock,
+            ok=outcome.ok, failure=outcome.failure, status=outcome.status, signal=outcome.signal,
+            sim_time_s=final.t_s, wall_time_s=wall_s, realtime_factor=final.t_s / wall_s if wall_s > 0 else None,
+            waypoints_reached=len(self.waypoint_errors), waypoints_total=self.waypoints_total,
+            box=box, drones=drones,
+            min_separation_m=self.min_sep if np.isfinite(self.min_sep) else None,
+            max_reference_speed_m_s=self.max_ref_speed,
+            solve_ms=_percentiles(self.solve_ms), step_ms=_percentiles(self.step_ms),
+            solver_fallbacks=self.fallbacks, soft_limit_ticks=self.soft_limit_ticks,
+            deadline_misses=final.deadline_misses, rejected_messages=final.rejected_messages,
+            load_share_segments=[
+                ShareSegment(team=list(team), from_s=seg["from_s"], to_s=seg["to_s"],
+                             shares=dict(zip(team, (seg["sums"] / seg["n"]).tolist(), strict=True)))
                 for team, seg in self.segments.items()],
-            "events": self.events,
-            "final_state": final_state,
-        }
+            events=self.events, final_state=final_state)
 
 
 class Trace:

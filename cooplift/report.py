@@ -6,9 +6,12 @@ import os
 import signal
 from enum import StrEnum
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import msgspec
+from msgspec import UNSET, Struct, UnsetType
+
+from cooplift.wire import Clock, Mode
 
 
 class Status(StrEnum):
@@ -57,8 +60,103 @@ def exit_code(status: Status | str, signal_name: str | None = None) -> int:
     return EXIT_CODES[Status(status)]
 
 
-def report_exit_code(report: dict) -> int:
-    return exit_code(report["status"], report.get("signal"))
+# --- the report (CONTRACT.md): typed, built by the recorder, completed by the simhost and the launcher -------------
+# A field that is UNSET is left out of the JSON (figures only some runs have: wind, a drone that left, a pid).
+class Percentiles(Struct):
+    p50: float | None = None
+    p99: float | None = None
+    max: float | None = None
+
+
+class DroneReport(Struct):
+    tracking_rmse_m: float | None
+    max_tilt_deg: float | None
+    load_share: float | None
+    disturbance_rmse_n: float | None
+    mean_rope_tension_n: float | None
+    joined_at_s: float | None
+    hooked_at_s: float | None
+    disturbance_rmse_vs_rope_and_wind_n: float | None | UnsetType = UNSET  # with wind: the observer sees both
+    mean_wind_force_n: float | None | UnsetType = UNSET
+    wind_share_of_estimate: float | None | UnsetType = UNSET
+    left_at_s: float | UnsetType = UNSET
+    pid: int | UnsetType = UNSET  # its agent process (distributed runs)
+
+
+class BoxReport(Struct):
+    waypoint_errors_m: list[float]
+    virtual: bool | UnsetType = UNSET  # no payload: the team's centre stands in for the box
+    max_height_m: float | None | UnsetType = UNSET
+    min_height_cruise_m: float | None | UnsetType = UNSET
+    final_position_m: list[float] | None | UnsetType = UNSET
+    landed: bool | None | UnsetType = UNSET
+
+
+class ShareSegment(Struct):
+    team: list[str]
+    from_s: float
+    to_s: float
+    shares: dict[str, float]
+
+
+class Report(Struct, kw_only=True):
+    scenario: str
+    mode: Mode
+    clock: Clock
+    ok: bool
+    failure: str | None
+    status: Status
+    signal: str | None
+    sim_time_s: float
+    wall_time_s: float
+    realtime_factor: float | None
+    waypoints_reached: int
+    waypoints_total: int
+    box: BoxReport
+    drones: dict[str, DroneReport]
+    min_separation_m: float | None
+    max_reference_speed_m_s: float | None | UnsetType = UNSET
+    solve_ms: Percentiles
+    step_ms: Percentiles | UnsetType = UNSET
+    solver_fallbacks: int | None
+    soft_limit_ticks: int | UnsetType = UNSET
+    deadline_misses: int | None
+    rejected_messages: int | None
+    load_share_segments: list[ShareSegment] | UnsetType = UNSET
+    events: list[dict[str, Any]]
+    final_state: dict[str, list[float]] | None
+    late_commands: int | UnsetType = UNSET  # the simhost's: commands that came after their tick flew
+    external: list[str] | UnsetType = UNSET  # drones flown by their own autopilots, mirrored by the simhost
+    timing: dict[str, float | None] | UnsetType = UNSET  # the simhost's tick, p50 [ms]
+    processes: dict[str, dict[str, Any]] | UnsetType = UNSET  # the launcher's children: pid, peak_rss_mb
+    reported_by: str | UnsetType = UNSET  # "launcher": its simhost died before writing its own
+
+    def ended(self, outcome: Outcome) -> Report:
+        """This report with another ending (status, failure, signal and ok follow from the outcome)."""
+        return msgspec.structs.replace(self, ok=outcome.ok, status=outcome.status, failure=outcome.failure,
+                                       signal=outcome.signal)
+
+    @property
+    def outcome(self) -> Outcome:
+        return Outcome(self.status, self.failure, self.signal)
+
+    @property
+    def exit_code(self) -> int:
+        return exit_code(self.status, self.signal)
+
+    def to_builtins(self) -> dict:
+        """As a dict of lists and numbers, as report.json reads (but a NaN stays a NaN: the JSON writes null)."""
+        return msgspec.to_builtins(self, enc_hook=_plain)
+
+
+def encode_report(report: Report) -> bytes:
+    # strict JSON: msgspec writes a non-finite float as null, so a NaN cannot hide in the report
+    return msgspec.json.format(msgspec.json.encode(report, enc_hook=_plain), indent=2) + b"\n"
+
+
+def read_report(path: Path) -> Report:
+    """A report file as its Struct; msgspec.ValidationError (a ValueError) names a wrong field."""
+    return msgspec.json.decode(path.read_bytes(), type=Report)
 
 
 def _plain(value):
@@ -68,14 +166,13 @@ def _plain(value):
     raise TypeError(f"a report holds {type(value).__name__}, which JSON cannot")  # (as json.dumps did)
 
 
-def write_report(report: dict, path: Path) -> None:
+def write_report(report: Report, path: Path) -> None:
     """Write the report whole or not at all (a temporary file renamed into place; none is left behind when the
     write fails, as on a full disk)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        # strict JSON: msgspec writes a non-finite float as null, so a NaN cannot hide in the report
-        tmp.write_bytes(msgspec.json.format(msgspec.json.encode(report, enc_hook=_plain), indent=2) + b"\n")
+        tmp.write_bytes(encode_report(report))
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -91,7 +188,7 @@ def fallback_path(run: str, n: int = 1) -> Path:
     return Path(tempfile.gettempdir()) / f"cooplift-report-{run}{'' if n == 1 else f'-{n}'}.json"
 
 
-def keep_report(report: dict, path: Path, run: str, replace_fallback: bool = False) -> tuple[Path, str | None]:
+def keep_report(report: Report, path: Path, run: str, replace_fallback: bool = False) -> tuple[Path, str | None]:
     """Write the report where asked or else at fallback_path(run): (where it is, why not where asked). A report
     already at the fallback place is kept (the new one takes the next free name) unless replace_fallback (the
     launcher completing its simhost's report). OSError if neither can be written."""

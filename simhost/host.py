@@ -16,7 +16,7 @@ import numpy as np
 
 from cooplift.geometry import team_problem_of
 from cooplift.recorder import Recorder, Trace, tilts_deg
-from cooplift.report import Outcome, Status
+from cooplift.report import Outcome, Report, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.simhost.failsafe import Failsafe
 from cooplift.state import POS, QUAT, RATE, VEL
@@ -367,7 +367,7 @@ class SimHost:
         centre = w.box[:3] if w.payload is not None else np.mean([w.state(i)[POS] for i in self.team], axis=0)
         return float(np.linalg.norm(w.state(drone_id)[POS] - centre))
 
-    def report(self, wall_s: float, *, mode: Mode, clock: Clock) -> dict:
+    def report(self, wall_s: float, *, mode: Mode, clock: Clock) -> Report:
         outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")
         self._snap = None  # the counts as they are now
         final = self.snapshot()

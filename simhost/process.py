@@ -15,10 +15,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from cooplift import wire
-from cooplift.report import Outcome
+from cooplift.report import Outcome, Report
 from cooplift.scenario import Scenario
 from cooplift.simhost.barrier import Barrier, Verdict
 from cooplift.simhost.host import SimHost
@@ -350,7 +351,7 @@ class SimProcess:
         if scratch.ids:
             scratch.step(np.zeros((len(scratch.ids), 4)))
 
-    def run(self) -> dict:
+    def run(self) -> Report:
         h, opts = self.host, self.opts
         with open_session(opts.zenoh, router=True) as z:
             _declarations = self._declare(z)  # noqa: F841 (kept alive for the session's life)
@@ -475,7 +476,7 @@ class SimProcess:
         t["slowest_agent_ms"].append(slowest)
         t["messaging_ms"].append(max((phys - start) * 1e3 - slowest, 0.0))
 
-    def _end(self) -> dict:
+    def _end(self) -> Report:
         h = self.host
         if self._stall_blamed():  # the sessions it cost expire one by one: their leaves are recorded too (each
             # leave builds its drone's failsafe controller: under load 0.5 s, so the lease alone was too short a wait)
@@ -483,11 +484,10 @@ class SimProcess:
         self._boundary()
         for query, _, _ in self.joins:
             self._reply(query, JoinReply(ok=False, reason="the mission has ended", run=h.run))
-        report = h.report(self.wall_s, mode="distributed", clock=self.opts.clock)
-        report["late_commands"] = self.late_commands
-        if self.opts.external:
-            report["external"] = list(self.opts.external)  # flown by their own autopilots, mirrored here
-        report["timing"] = {k: _p50(v) for k, v in self.timing.items()}
+        report = msgspec.structs.replace(
+            h.report(self.wall_s, mode="distributed", clock=self.opts.clock), late_commands=self.late_commands,
+            external=list(self.opts.external) if self.opts.external else msgspec.UNSET,
+            timing={k: _p50(v) for k, v in self.timing.items()})
         self._progress(force=True)
         return report
 

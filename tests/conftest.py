@@ -34,7 +34,7 @@ def local_report():
     def report(name: str | Path) -> dict:
         path = name if isinstance(name, Path) else ROOT / "scenarios" / name
         if str(path) not in flown:
-            flown[str(path)] = run_local(load_scenario(path))
+            flown[str(path)] = run_local(load_scenario(path)).to_builtins()
         return copy.deepcopy(flown[str(path)])
 
     return report

@@ -146,10 +146,10 @@ def spread() -> dict[str, dict]:
     rows = {}
     for name, file in GOLDEN_SCENARIOS.items():
         base = load_scenario(ROOT / "scenarios" / file)
-        ref = json.loads(json.dumps(run_local(base)))
+        ref = json.loads(json.dumps(run_local(base).to_builtins()))
         worst = {"m": (0.0, ""), "rel": (0.0, ""), "s": (0.0, ""), "exact": (0, "")}
         for kind, eps in NUDGES:
-            one = _classes(json.loads(json.dumps(run_local(perturbed(base, kind, eps)))), ref)
+            one = _classes(json.loads(json.dumps(run_local(perturbed(base, kind, eps)).to_builtins())), ref)
             worst = {k: max(worst[k], one[k]) for k in worst}
         rows[name] = worst
         print(f"{name:20s} " + "  ".join(f"{k} {v:.2e} ({where})" for k, (v, where) in worst.items()), flush=True)
@@ -163,7 +163,8 @@ def against_goldens() -> dict[str, dict]:
 
     rows = {}
     for name, file in GOLDEN_SCENARIOS.items():
-        rows[name] = _classes(json.loads(json.dumps(run_local(load_scenario(ROOT / "scenarios" / file)))),
+        flown = run_local(load_scenario(ROOT / "scenarios" / file))
+        rows[name] = _classes(json.loads(json.dumps(flown.to_builtins())),
                               golden(name))
         print(f"{name:20s} " + "  ".join(f"{k} {v:.2e} ({where})" for k, (v, where) in rows[name].items()),
               flush=True)

@@ -37,7 +37,8 @@ def mean_tracking(report: dict) -> float:
 def flown(request):
     path = CLASSES / f"{request.param}.toml"
     scenario = load_scenario(path)
-    return request.param, scenario, run_local(scenario), run_local(parse_scenario(unloaded(path), str(path)))
+    bare = run_local(parse_scenario(unloaded(path), str(path)))
+    return request.param, scenario, run_local(scenario).to_builtins(), bare.to_builtins()
 
 
 def test_every_class_completes_within_tolerance_with_equal_shares(flown):

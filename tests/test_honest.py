@@ -61,7 +61,7 @@ def test_a_drawn_scenario_is_refused_by_name_or_flies_to_a_named_end(text):
         assert re.match(r"^drawn\.toml: [\w\[\].]+: \S", str(exc)) or "invalid TOML" in str(exc), str(exc)
         return
     t0 = time.perf_counter()
-    report = run_local(s)
+    report = run_local(s).to_builtins()
     wall = time.perf_counter() - t0
     failure = report["failure"]
     assert report["ok"] or failure.startswith(NAMED_FAILURES) or LOST.match(failure), failure

@@ -98,7 +98,7 @@ def fly(down: Link, up: Link, victim: str = "d2") -> tuple[dict, AgentNode, list
         if k in early:
             cmds[victim] = early.pop(k)
         host.step(cmds)
-    return host.report(1.0, mode="local", clock="lockstep"), agents[victim], sent
+    return host.report(1.0, mode="local", clock="lockstep").to_builtins(), agents[victim], sent
 
 
 def fly_late(delays: list[int], victim: str = "d2", seed: int = 0) -> tuple[dict, AgentNode, list[int]]:

@@ -106,7 +106,8 @@ def test_waypoint_out_of_reach_in_time_fails_and_says_so(tmp_path, capsys):
 @pytest.mark.slow
 def test_the_same_scenario_flies_the_same_numbers_twice(paper_report):
     """Determinism: a second run in this session equals the first to EXACT (timings aside)."""
-    assert_same_flight(run_local(load_scenario(SCENARIOS / "paper.toml")), paper_report, exact=True)
+    again = run_local(load_scenario(SCENARIOS / "paper.toml"))
+    assert_same_flight(again.to_builtins(), paper_report, exact=True)
 
 
 @pytest.mark.slow
@@ -171,7 +172,7 @@ def test_the_readme_example_scenario_flies(tmp_path):
     block = re.search(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
     path = tmp_path / "readme.toml"
     path.write_text(block)
-    report = run_local(load_scenario(path))
+    report = run_local(load_scenario(path)).to_builtins()
     assert report["ok"], report["failure"]
     assert report["waypoints_reached"] == 2 and ("hooked", "c") in [(e["kind"], e.get("id")) for e in report["events"]]
 
@@ -193,6 +194,7 @@ def test_a_controller_of_your_own_flies_the_mission():
             return self.inner.step(state, ref_pos_m, t_s, ref_yaw_rad, ref_vel_m_s)
 
     report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Counting)
+    report = report.to_builtins()
     assert report["ok"] and len(steps) == 3
     assert all(c.n == round(report["sim_time_s"] / 0.1) for c in steps.values())
 
@@ -203,7 +205,7 @@ def test_ctrl_c_stops_the_run_and_still_reports():
         if t >= 5.0:
             raise KeyboardInterrupt
 
-    report = run_local(load_scenario(SCENARIOS / "paper-three.toml"), on_tick=interrupt)
+    report = run_local(load_scenario(SCENARIOS / "paper-three.toml"), on_tick=interrupt).to_builtins()
     assert report["ok"] is False and report["failure"] == "interrupted at t = 5.0 s"
     assert (report["status"], report["signal"]) == ("interrupted", "SIGINT")
     assert report["sim_time_s"] == pytest.approx(5.0) and _no_nan(report)
@@ -283,7 +285,7 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
             m.host.leave("d2", "agent lost")
             del m.agents["d2"]
 
-    r = mission.run(lose_d2)
+    r = mission.run(lose_d2).to_builtins()
     assert r["ok"], r["failure"]
     assert r["drones"]["d2"]["left_at_s"] == 40.0 and ("leave", "d2") in [(e["kind"], e.get("id")) for e in r["events"]]
     final = np.array(r["final_state"]["d2"])
@@ -296,22 +298,20 @@ def test_a_drone_whose_agent_is_lost_lands_clear_and_the_rest_carry_on():
 @pytest.mark.slow
 def test_sigterm_in_a_local_run_is_reported_with_its_name():
     from cooplift.app.cli import Interrupted
-    from cooplift.report import report_exit_code
 
     def terminate(mission, t):
         if t >= 5.0:
             raise Interrupted(15)
 
     report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), on_tick=terminate)
-    assert report["failure"] == "interrupted by SIGTERM at t = 5.0 s"
-    assert (report["status"], report["signal"], report_exit_code(report)) == ("interrupted", "SIGTERM", 143)
+    assert report.failure == "interrupted by SIGTERM at t = 5.0 s"
+    assert (report.status, report.signal, report.exit_code) == ("interrupted", "SIGTERM", 143)
 
 
 @pytest.mark.slow
 def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
     """A controller that breaks at t = 3 s: the run ends with that reason, a full report and its own exit code."""
     from cooplift.agents.controller import Controller
-    from cooplift.report import report_exit_code
 
     class Breaks(Controller):
         def step(self, state, ref_pos_m, t_s, ref_yaw_rad=0.0, ref_vel_m_s=None):
@@ -319,10 +319,11 @@ def test_an_internal_error_keeps_the_report_of_what_flew_and_exits_3():
                 raise ZeroDivisionError("a bug")
             return super().step(state, ref_pos_m, t_s, ref_yaw_rad, ref_vel_m_s)
 
-    report = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Breaks)
+    flown = run_local(load_scenario(SCENARIOS / "drones-only.toml"), controller_factory=Breaks)
+    report = flown.to_builtins()
     assert report["failure"] == "internal error (ZeroDivisionError: a bug) at t = 3.0 s"
     assert report["sim_time_s"] == pytest.approx(3.0) and report["status"] == "internal"
-    assert report_exit_code(report) == 3 and _no_nan(report)
+    assert flown.exit_code == 3 and _no_nan(report)
 
 
 @pytest.mark.slow
@@ -389,9 +390,9 @@ def test_a_far_joiner_does_not_hold_the_team_and_a_timeout_names_it(short_three,
     from cooplift.scenario import parse_scenario
 
     text = short_three.read_text().replace("duration = 150.0", f"duration = {duration_s}")
-    alone = run_local(parse_scenario(text, str(short_three)))
+    alone = run_local(parse_scenario(text, str(short_three))).to_builtins()
     far = run_local(parse_scenario(text + '\n[[events]]\nat = 10.0\njoin = { id = "d9", start = [30.0, 0.0, 0.0] '
-                                   '}\n', str(short_three)))
+                                   '}\n', str(short_three))).to_builtins()
     assert (far["ok"], far["waypoints_reached"]) == (alone["ok"], alone["waypoints_reached"]), far["failure"]
     assert far["box"]["waypoint_errors_m"] == alone["box"]["waypoint_errors_m"]
     for i in ("d1", "d2", "d3"):

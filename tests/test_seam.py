@@ -134,7 +134,7 @@ def test_the_force_estimate_is_judged_from_two_seconds_after_hooking():
                                               force_estimate_n=est)}, after)
         before = after
     report = rec.report(before, Outcome(Status.COMPLETED), 1.0, mode="local", clock="lockstep")
-    assert report["drones"]["d1"]["disturbance_rmse_n"] == pytest.approx(0.0, abs=1e-15)
+    assert report.drones["d1"].disturbance_rmse_n == pytest.approx(0.0, abs=1e-15)
     assert rec.drones["d1"].n_dist == 20
 
 
@@ -312,3 +312,21 @@ def test_every_role_logs_one_format_at_its_log_level(capsys):
         root.handlers.clear()
         root.setLevel(logging.NOTSET)
         root.propagate, logs._TAG.role, logs._TAG.run = True, "cooplift", ""
+
+
+@pytest.mark.slow
+def test_the_report_is_typed_and_reads_back_as_the_struct_it_was_written_from(local_report, tmp_path):
+    """report.json decodes into cooplift.report.Report (the launcher reads its simhost's this way): every field
+    round-trips, fields a run does not have stay out of the JSON, and a wrong type is named."""
+    from cooplift.report import Report, read_report
+
+    flown = local_report("paper-three.toml")
+    report = msgspec.convert(flown, Report)
+    path = tmp_path / "report.json"
+    write_report(report, path)
+    assert read_report(path) == report and json.loads(path.read_text()) == flown
+    assert "left_at_s" not in json.loads(path.read_text())["drones"]["d1"] and report.exit_code == 0
+    assert report.box.landed is True and report.status == "completed"
+    path.write_text(path.read_text().replace('"waypoints_reached": 5', '"waypoints_reached": "five"'))
+    with pytest.raises(msgspec.ValidationError, match=r"\$\.waypoints_reached"):
+        read_report(path)

@@ -20,7 +20,7 @@ SCENARIOS = ROOT / "scenarios"
 
 @pytest.fixture(scope="module")
 def windy():
-    return run_local(load_scenario(SCENARIOS / "paper-wind.toml"))
+    return run_local(load_scenario(SCENARIOS / "paper-wind.toml")).to_builtins()
 
 
 def test_the_paper_team_completes_in_2_m_s_wind_with_gusts(windy):
@@ -37,7 +37,7 @@ def test_the_paper_team_completes_in_2_m_s_wind_with_gusts(windy):
 
 
 def test_still_air_reports_no_wind_fields_and_flies_as_before():
-    r = run_local(load_scenario(SCENARIOS / "paper-three.toml"))
+    r = run_local(load_scenario(SCENARIOS / "paper-three.toml")).to_builtins()
     assert all("wind_share_of_estimate" not in d for d in r["drones"].values())
 
 
