@@ -137,10 +137,6 @@ class Report(Struct, kw_only=True):
                                        signal=outcome.signal)
 
     @property
-    def outcome(self) -> Outcome:
-        return Outcome(self.status, self.failure, self.signal)
-
-    @property
     def exit_code(self) -> int:
         return exit_code(self.status, self.signal)
 

@@ -9,15 +9,16 @@ from cooplift.benchmarks.faults import slow, trial
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(180)]
 WINDOW_S = (2.0, 10.0)  # the fault comes this long into the cruise (short_four's lasts 15 s)
-# The frozen agent at 2x (a 50 ms tick), not the bench's 4x: beside a CPU hog and the suite's other worker, the three
-# on-time agents of a 25 ms tick came late often enough that two of them collided while the team re-formed.
-FREEZE_SPEED = 2.0
+# The realtime trials at 2x (a 50 ms tick), not the bench's 4x: beside a CPU hog and the suite's other workers, the
+# on-time agents of a 25 ms tick came late often enough that two of them collided while the team re-formed (the
+# frozen agent), or in the gather before any fault came (the killed planner, d1-d4 at t = 13.9 s, 1 run in 5).
+TRIAL_SPEED = 2.0
 
 
 def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_four):
     """SIGSTOP: nothing closes its link, only Zenoh's lease (1 s, keep-alive every 250 ms) can tell; the target is
     1.25 s. Its rope is released, its drone's failsafe lands it and the rest keep the box up."""
-    got = trial("agent_freeze", seed=3, scenario_path=short_four, window_s=WINDOW_S, speed=FREEZE_SPEED)
+    got = trial("agent_freeze", seed=3, scenario_path=short_four, window_s=WINDOW_S, speed=TRIAL_SPEED)
     assert got["completed"], (got["failure"], got)
     # the bench's target is 1.25 s; a loaded machine wakes Zenoh's lease timer late, so the test only asks that it
     # was the lease (not before it) and soon after it
@@ -27,14 +28,14 @@ def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_f
 
 
 def test_a_killed_simhost_ends_the_run_with_a_clear_failure_and_the_launchers_report(short_four):
-    got = trial("sim_kill", seed=1, scenario_path=short_four, window_s=WINDOW_S)
+    got = trial("sim_kill", seed=1, scenario_path=short_four, window_s=WINDOW_S, speed=TRIAL_SPEED)
     assert got["report"] and not got["completed"], got
     assert got["failure"].startswith("the simhost (pid ") and "killed by SIGKILL at t = " in got["failure"], got
     assert got["orphans"] == 0 and got["detected_s"] < 10.0, got
 
 
 def test_a_killed_planner_ends_the_run_with_a_clear_failure(short_four):
-    got = trial("planner_kill", seed=2, scenario_path=short_four, window_s=WINDOW_S)
+    got = trial("planner_kill", seed=2, scenario_path=short_four, window_s=WINDOW_S, speed=TRIAL_SPEED)
     assert got["report"] and not got["completed"], got
     assert got["failure"].startswith("the planner vanished at t = "), got
     assert got["detected_s"] is not None and got["detected_s"] <= 5.0, got  # bench target 0.5 s; load-tolerant here

@@ -166,10 +166,10 @@ def test_report_is_a_plain_json_struct(paper_report):
 
 
 @pytest.mark.slow
-def test_the_readme_example_scenario_flies(tmp_path):
+def test_the_documented_example_scenario_flies(tmp_path):
     import re
 
-    block = re.search(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), re.S).group(1)
+    block = re.search(r"```toml\n(.*?)```", (ROOT / "docs" / "scenarios.md").read_text(), re.S).group(1)
     path = tmp_path / "readme.toml"
     path.write_text(block)
     report = run_local(load_scenario(path)).to_builtins()
