@@ -9,7 +9,6 @@ import re
 import signal
 import sys
 from dataclasses import dataclass, replace
-from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import get_args
 
@@ -256,7 +255,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="an address or name the simhost is reached at, besides 127.0.0.1 (repeatable)")
 
     bench = sub.add_parser("bench", help="benchmarks, JSON output")
-    bench.add_argument("name", choices=sorted(benchmarks()))
+    bench.add_argument("name", metavar="NAME", choices=_BenchNames(), help="one of: %(choices)s")
     bench.add_argument("--json", dest="json_path", help="write the results here")
     bench.add_argument("--quick", action="store_true", help="shorter runs (smoke test of the benchmark itself)")
     bench.add_argument("--trials", type=int, help="faults: trials per fault (20; --quick: 1)")
@@ -762,10 +761,22 @@ def _bench(args: argparse.Namespace) -> int:
     return _bad(problem) if problem else EXIT_OK
 
 
-def benchmarks() -> dict[str, EntryPoint]:
+def benchmarks() -> dict:
     """The benchmarks, by name: the `cooplift.bench` entry points (pyproject.toml), so that the CLI imports none of
     them until one is run, and another package can add its own."""
-    return {ep.name: ep for ep in entry_points(group="cooplift.bench")}
+    from importlib.metadata import entry_points  # (50 ms of imports: not in every role process's start)
+
+    return {ep.name: ep for ep in sorted(entry_points(group="cooplift.bench"), key=lambda ep: ep.name)}
+
+
+class _BenchNames:
+    """`bench`'s choices, looked up only when a bench command or its help needs them."""
+
+    def __contains__(self, name: object) -> bool:
+        return name in benchmarks()
+
+    def __iter__(self):
+        return iter(benchmarks())
 
 
 ROLES = {"sim": _sim, "planner": _planner, "agent": _agent, "goal": _goal, "view": _view, "bridge": _bridge,
