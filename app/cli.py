@@ -10,7 +10,7 @@ import signal
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import get_args
+from typing import NoReturn, get_args
 
 from cooplift.bridge.options import Autopilot, OnStale, Stamp
 from cooplift.report import EXIT_CODES, Report, Status, encode_report, exit_code
@@ -875,10 +875,17 @@ def main(argv: list[str] | None = None) -> int:
 # viewer (rerun writes the end of its recording as the interpreter shuts down) nor the launcher.
 FAST_EXIT = ("sim", "planner", "agent", "bridge", "vehicle")
 
-if __name__ == "__main__":
+
+
+def entry() -> NoReturn:
+    """The `cooplift` command (the console script and `python -m cooplift`, which the launcher's children run)."""
     code = main()
     if len(sys.argv) > 1 and sys.argv[1] in FAST_EXIT:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code if isinstance(code, int) else 1)
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    entry()

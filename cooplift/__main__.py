@@ -1,5 +1,5 @@
 """`python -m cooplift ...` is the `cooplift` command (the launcher starts its children this way)."""
 
-from cooplift.app.cli import main
+from cooplift.app.cli import entry
 
-raise SystemExit(main())
+entry()
