@@ -10,8 +10,12 @@ for anything else; the explicit flags are applied on top of it.
 from __future__ import annotations
 
 import json
+import queue
+import time
 from dataclasses import dataclass
 
+from cooplift import logs, wire
+from cooplift.scenario import Scenario
 from cooplift.wire import MAX_PAYLOAD_BYTES, Keys
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # CONTRACT.md: a run's simhost listens here unless told otherwise
@@ -122,8 +126,6 @@ def _first_line(exc: Exception) -> str:
 def find_sim(session, run: str, timeout_s: float) -> str:
     """Wait for a simhost's liveliness token (run may be '*': any run) and return its run id. Raises
     ZenohSetupError if none appears within timeout_s, or if run is '*' and several runs answer."""
-    import queue
-
     seen: queue.SimpleQueue = queue.SimpleQueue()
     sub = session.liveliness().declare_subscriber(Keys(run).alive_sim, lambda s: seen.put(str(s.key_expr)),
                                                   history=True)
@@ -140,8 +142,6 @@ def find_sim(session, run: str, timeout_s: float) -> str:
         if len(runs) > 1:
             raise ZenohSetupError(f"several runs are on this network ({', '.join(sorted(runs))}): pick one with --run")
     found = runs.pop()
-    from cooplift import logs
-
     logs.set_run(found)  # from here on, every log line names it
     return found
 
@@ -149,9 +149,6 @@ def find_sim(session, run: str, timeout_s: float) -> str:
 def fetch_scenario(session, keys: Keys, timeout_s: float = 10.0):
     """The scenario the simhost is flying (its sim/scenario queryable), decoded and validated by wire.decode;
     ZenohSetupError naming what is wrong if it does not come or does not decode."""
-    from cooplift import wire
-    from cooplift.scenario import Scenario
-
     for reply in session.get(keys.scenario, timeout=timeout_s):
         if reply.ok is not None:
             scenario, reason = wire.decode(Scenario, reply.ok.payload.to_bytes())
@@ -175,10 +172,6 @@ def watch_sim(session, run: str, on_gone) -> object:
 def ask(session, key: str, request, reply_type, timeout_s: float, who: str):
     """Send a request (a wire message) to a queryable and return its decoded reply; ZenohSetupError if nobody
     answers within timeout_s or the answer does not decode."""
-    import time
-
-    from cooplift import wire
-
     start = time.monotonic()
     for reply in session.get(key, payload=wire.encode(request), timeout=timeout_s):
         if reply.ok is None:
