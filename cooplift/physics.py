@@ -176,12 +176,16 @@ def _rk4_combine(x, h, k1, k2, k3, k4):
 
 @njit(cache=True)
 def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                l0, k, c, g, air, cd_area, dt, substeps, rope_mean_out, rope_end_out, drag_mean_out):
+                l0, k, c, g, air, cd_area, dt, substeps, rope_mean_out, rope_end_out, drag_mean_out,
+                has_lag, lag_decay, lag_mean, rotor_state):
     """Advance every body in place by `substeps` RK4 substeps of dt [s].
 
-    drones (N, 13), box (6,), rotor_n (N, 4) [N], ext_n (N, 3) [N; world ENU], per-drone params (N,) / (N, 3),
-    hooked (N,) bool. rope_mean_out (N, 3) receives the rope force on each drone averaged over the interval,
+    drones (N, 13), box (6,), rotor_n (N, 4) [N] commanded, ext_n (N, 3) [N; world ENU], per-drone params (N,) /
+    (N, 3), hooked (N,) bool. rope_mean_out (N, 3) receives the rope force on each drone averaged over the interval,
     rope_end_out (N, 3) the rope force at its end [N; world ENU].
+    has_lag: the rotors lag their commands (first order, per drone); rotor_state (N, 4) [N] is then each rotor's
+    force, advanced in place exactly (lag_decay = exp(-dt / tau)), and each substep flies its exact mean over the
+    substep (lag_mean = tau / dt (1 - lag_decay)), so no impulse is lost to the discretisation.
     """
     n = drones.shape[0]
     k1 = np.empty((n, DRONE_DIM))
@@ -199,22 +203,29 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
     rope_mean_out[:, :] = 0.0
     drag_mean_out[:, :] = 0.0
     h = dt
+    flown = rotor_n.copy() if has_lag else rotor_n
     for _ in range(substeps):
-        _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+        if has_lag:
+            for i in range(n):
+                for j in range(4):
+                    gap = rotor_state[i, j] - rotor_n[i, j]
+                    flown[i, j] = rotor_n[i, j] + gap * lag_mean[i]
+                    rotor_state[i, j] = rotor_n[i, j] + gap * lag_decay[i]
+        _system_derivative(drones, box, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                            l0, k, c, g, air, cd_area, k1, b1, rope, drag)
         rope_mean_out += rope
         drag_mean_out += drag
         _axpy(drones, 0.5 * h, k1, tmp)
         _axpy(box, 0.5 * h, b1, btmp)
-        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                            l0, k, c, g, air, cd_area, k2, b2, rope, drag)
         _axpy(drones, 0.5 * h, k2, tmp)
         _axpy(box, 0.5 * h, b2, btmp)
-        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                            l0, k, c, g, air, cd_area, k3, b3, rope, drag)
         _axpy(drones, h, k3, tmp)
         _axpy(box, h, b3, btmp)
-        _system_derivative(tmp, btmp, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
+        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                            l0, k, c, g, air, cd_area, k4, b4, rope, drag)
         _rk4_combine(drones, h, k1, k2, k3, k4)
         if has_box:

@@ -85,6 +85,7 @@ class SimConfig(_Config):
 
 
 Inertia = Annotated[float, msgspec.Meta(gt=0, le=1e3)]  # kg m^2
+MotorTimeConstant = Annotated[float, msgspec.Meta(ge=0, le=0.5)]  # s (hobby motors 10-80 ms; beyond 0.5 s, no rotor)
 
 
 class Vehicle(_Config):
@@ -96,6 +97,8 @@ class Vehicle(_Config):
     drag_area: DragArea | None = None  # m^2, Cd * A in the wind; None: (2 arm)^2, a frame of that size edgewise
     hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] = 0.5  # normalised MAVLink thrust that hovers the
     # drone (PX4's MPC_THR_HOVER): thrust = hover_thrust * F / (m g) on the bridge, the inverse on the vehicle
+    # s: each rotor's force follows its command as a first-order lag (motor and propeller spinning up); 0: at once
+    motor_time_constant_s: MotorTimeConstant = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -210,6 +213,7 @@ class DroneSpec(_Config):
     max_rotor_force: Annotated[float, msgspec.Meta(gt=0, le=1e5)] | None = None
     drag_area: DragArea | None = None
     hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
+    motor_time_constant_s: MotorTimeConstant | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

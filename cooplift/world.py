@@ -41,6 +41,7 @@ class World:
         self.ids: list[str] = []
         self.vehicles: dict[str, Vehicle] = {}
         self.states = np.zeros((0, DRONE_DIM))
+        self.rotor_forces_n = np.zeros((0, 4))  # (N, 4) [N]: what each rotor gives now (it lags its command)
         self.box = np.zeros(BOX_DIM)
         if payload is not None:
             self.box[BOX_POS] = payload.start
@@ -59,7 +60,8 @@ class World:
     # --- team changes (between ticks) -------------------------------------------------------------------------
     def add_drone(self, drone_id: str, vehicle: Vehicle, start_m, hooked: bool = False,
                   state: np.ndarray | None = None) -> None:
-        """Add a drone at rest at start_m [m; world ENU] (or with a full (13,) state)."""
+        """Add a drone at rest at start_m [m; world ENU], its rotors still (or with a full (13,) state, its rotors
+        holding its weight)."""
         if drone_id in self.vehicles:
             raise ValueError(f"drone {drone_id!r} is already in the world")
         x = drone_at_rest(start_m) if state is None else np.asarray(state, dtype=float).copy()
@@ -69,6 +71,8 @@ class World:
         self.vehicles[drone_id] = vehicle
         self._hooked[drone_id] = bool(hooked) and self.payload is not None
         self.states = np.vstack([self.states, x[None, :]])
+        spin = 0.0 if state is None else vehicle.mass * self.gravity / 4.0
+        self.rotor_forces_n = np.vstack([self.rotor_forces_n, np.full((1, 4), spin)])
         self._pack()
 
     def remove_drone(self, drone_id: str) -> np.ndarray:
@@ -79,6 +83,7 @@ class World:
         del self.vehicles[drone_id]
         del self._hooked[drone_id]
         self.states = np.delete(self.states, i, axis=0)
+        self.rotor_forces_n = np.delete(self.rotor_forces_n, i, axis=0)
         self._pack()
         return x
 
@@ -115,6 +120,13 @@ class World:
         self._cd_area = np.array([v.cd_area_m2 for v in vs], dtype=float)
         self._hook_mask = np.array([self._hooked[i] for i in self.ids], dtype=np.bool_)
         self.states = np.ascontiguousarray(self.states, dtype=float).reshape(-1, DRONE_DIM)
+        self.rotor_forces_n = np.ascontiguousarray(self.rotor_forces_n, dtype=float).reshape(-1, 4)
+        tau = np.array([v.motor_time_constant_s for v in vs], dtype=float)
+        lagged = tau > 0.0
+        self._has_lag = bool(lagged.any())  # (none: the commanded force at once, the same arithmetic as before)
+        tau = np.where(lagged, tau, 1.0)  # (a placeholder where there is no lag: its factors are 0)
+        self._lag_decay = np.where(lagged, np.exp(-self.physics_dt / tau), 0.0)
+        self._lag_mean = np.where(lagged, tau / self.physics_dt * (1.0 - self._lag_decay), 0.0)
 
     # --- stepping -------------------------------------------------------------------------------------------
     def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None,
@@ -147,12 +159,15 @@ class World:
                         p is not None, p.mass if p else 1.0, self._hook_mask, p.rope_length if p else 1.0,
                         p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0, self.gravity, air,
                         self._cd_area, self.physics_dt, part, part_rope if chunks > 1 else rope_mean, rope_end,
-                        part_drag if chunks > 1 else drag)
+                        part_drag if chunks > 1 else drag, self._has_lag, self._lag_decay, self._lag_mean,
+                        self.rotor_forces_n)
             if chunks > 1:
                 rope_mean += part_rope / chunks
                 drag += part_drag / chunks
                 if c < chunks - 1 and on_chunk is not None:
                     on_chunk(self.t_s + (c + 1) * part * self.physics_dt)
+        if not self._has_lag:
+            self.rotor_forces_n[:] = u
         self.tick += 1
         self.t_s = self.tick * self.control_dt
         return TickResult(self.t_s, rope_mean, rope_end, drag)

@@ -400,3 +400,18 @@ def test_a_far_joiner_does_not_hold_the_team_and_a_timeout_names_it(short_three,
     assert far["drones"]["d9"]["joined_at_s"] == 10.0 and far["drones"]["d9"]["hooked_at_s"] is None
     if not alone["ok"]:
         assert far["failure"].startswith(alone["failure"] + "; d9 joined at t = 10.0 s and is not hooked yet, ")
+
+
+@pytest.mark.slow
+def test_the_team_carries_the_box_on_rotors_that_lag_their_commands(local_report):
+    """[vehicle] motor_time_constant_s = 40 ms (a hobby motor): the controller does not model it, the mission still
+    completes within tolerance, and the lag is really flown (the drones tilt further than on ideal rotors)."""
+    import msgspec
+
+    s = load_scenario(SCENARIOS / "paper-three.toml")
+    lagged = msgspec.structs.replace(s, vehicle=msgspec.structs.replace(s.vehicle, motor_time_constant_s=0.04))
+    report, ideal = run_local(lagged).to_builtins(), local_report("paper-three.toml")
+    assert report["ok"], report["failure"]
+    assert max(report["box"]["waypoint_errors_m"]) < s.plan.tolerance
+    tilt = {r: max(d["max_tilt_deg"] for d in x["drones"].values()) for r, x in (("lag", report), ("ideal", ideal))}
+    assert tilt["lag"] > tilt["ideal"] + 0.2, tilt

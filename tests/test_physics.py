@@ -223,3 +223,39 @@ def test_linear_model_tracks_nonlinear_while_angles_are_small():
     assert err_ang < np.deg2rad(0.5)
     euler_pos, _, _ = _open_loop_mismatch("euler")
     assert err_pos < 0.5 * euler_pos
+
+
+def test_a_lagging_rotor_follows_its_command_as_a_first_order_lag_and_loses_no_impulse():
+    """[vehicle] motor_time_constant_s: from still rotors, a step command gives F (1 - exp(-t / tau)) exactly, and a
+    level drone in the air gains the velocity of that force's integral (the substeps fly its exact mean)."""
+    import math
+
+    from cooplift.scenario import Vehicle
+    from cooplift.state import VEL0
+
+    tau, u, t = 0.04, 0.12, 0.3
+    w, v = World(0.1, 0.001), Vehicle(motor_time_constant_s=tau)
+    x = np.zeros(13)
+    x[2], x[6] = 5.0, 1.0
+    w.add_drone("a", v, (0.0, 0.0, 5.0), state=x)
+    assert w.rotor_forces_n[0] == pytest.approx([v.mass * 9.81 / 4] * 4)  # a drone added in the air: holding up
+    w.rotor_forces_n[:] = 0.0
+    for _ in range(3):
+        w.step(np.full((1, 4), u))
+    assert w.rotor_forces_n[0] == pytest.approx([u * (1 - math.exp(-t / tau))] * 4, rel=1e-12)
+    impulse_n_s = 4 * u * (t - tau * (1 - math.exp(-t / tau)))
+    assert w.states[0, VEL0 + 2] == pytest.approx(impulse_n_s / v.mass - 9.81 * t, rel=1e-12)
+
+
+def test_without_a_motor_lag_the_rotors_give_their_command_at_once_and_a_mixed_team_lags_only_where_asked():
+    from cooplift.scenario import Vehicle
+
+    w = World(0.1, 0.001)
+    w.add_drone("fast", Vehicle(), (0.0, 0.0, 0.0))
+    w.add_drone("slow", Vehicle(motor_time_constant_s=0.05), (1.0, 0.0, 0.0))
+    w.step(np.full((2, 4), 0.1))
+    assert list(w.rotor_forces_n[0]) == [0.1] * 4 and 0.0 < w.rotor_forces_n[1, 0] < 0.1
+    alone = World(0.1, 0.001)
+    alone.add_drone("fast", Vehicle(), (0.0, 0.0, 0.0))
+    alone.step(np.full((1, 4), 0.1))
+    assert np.array_equal(alone.states[0], w.states[0])  # the lagging neighbour changes nothing of the other's
