@@ -47,8 +47,8 @@ def measure(n: int, duration_s: float, port: int) -> dict:
         report, why = fly(launch)
         report = None if report is None else report.to_builtins()  # read as JSON reads it
         total = time.perf_counter() - t0
-    if report is None:
-        raise RuntimeError(f"swarm of {n}: {why}")
+    if report is None or "timing" not in report:  # (no timing: the launcher's report, its simhost measured nothing)
+        raise RuntimeError(f"swarm of {n}: {why or report['failure']}")
     timing = report["timing"]
     agents = [p["peak_rss_mb"] for k, p in report["processes"].items() if k.startswith("agent-")]
     return {"drones": n, "realtime_factor": report["realtime_factor"], "tick_ms_p50": timing["tick_ms"],
