@@ -13,13 +13,14 @@ from typing import Protocol
 
 import numpy as np
 
+from cooplift.agents.kalman import KalmanEstimator
 from cooplift.agents.linalg import solve_dare
 from cooplift.agents.model import hover_input, hover_model
 from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
 from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
-from cooplift.scenario import ControllerConfig, Vehicle
-from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear, wrap_rad
+from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
+from cooplift.state import DRONE_DIM, L_ANG, LIN_DIM, N_INPUTS, QUAT, YAW, euler_to_quat, to_linear, wrap_rad
 
 
 class ControllerInputError(ValueError):
@@ -41,6 +42,7 @@ class ControlOutput:
     soft_violation: float  # largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
     planned_u_n: np.ndarray | None = None  # (N, 4) the plan's rotor forces u_0..u_{N-1} [N] (u_0 = rotor_forces_n):
     # the simhost flies the rest of it while no newer command comes
+    estimate: np.ndarray | None = None  # (12,) the state it planned from (the measurement, or the Kalman estimate)
 
 
 class DroneController(Protocol):
@@ -91,8 +93,10 @@ MAX_REF_ACC_M_S2 = 0.5  # a reference accelerating faster than this jumped (the 
 
 
 class Controller:
-    def __init__(self, vehicle: Vehicle, gravity: float, dt: float, cfg: ControllerConfig | None = None) -> None:
+    def __init__(self, vehicle: Vehicle, gravity: float, dt: float, cfg: ControllerConfig | None = None,
+                 sensors: SensorSpec | None = None) -> None:
         cfg = cfg or ControllerConfig()
+        sensors = sensors or SensorSpec()
         self.cfg, self.vehicle, self.gravity, self.dt = cfg, vehicle, gravity, dt
         self.model = hover_model(vehicle, gravity, dt, cfg.discretization)
         Q, R = weights(cfg, vehicle, gravity)
@@ -101,6 +105,10 @@ class Controller:
                                   np.deg2rad(cfg.max_tilt_deg), np.deg2rad(cfg.max_rate_deg_s))
         self.backend = make_backend(cfg.backend, self.problem)
         self.observer = DisturbanceObserver(self.model, cfg.poles(dt))
+        self.estimator = cfg.estimator_for(sensors)
+        self.kalman = KalmanEstimator(vehicle, gravity, dt, cfg, sensors) if self.estimator == "kalman" else None
+        self._z: np.ndarray | None = None  # the Kalman estimate now
+        self._rotors: np.ndarray | None = None  # with a motor lag: the rotor forces now, as the lag has them [N]
         self.target = SteadyStateTarget(self.model, R)
         self._gamma, self._free = free_response_map(self.problem)
         self._hover = hover_input(vehicle, gravity)
@@ -115,7 +123,7 @@ class Controller:
         self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
 
     def step(self, state: np.ndarray, ref_pos_m, t_s: float, ref_yaw_rad: float = 0.0,
-             ref_vel_m_s=None, *, flown_u_n=None, pending_u_n=None) -> ControlOutput:
+             ref_vel_m_s=None, *, flown_u_n=None, pending_u_n=None, measured_t_s=None) -> ControlOutput:
         """Measured drone state (13,) (layout cooplift.state), reference position [m; world ENU], time [s],
         optionally the reference's velocity [m/s; world ENU] (a moving reference is then tracked without lag) ->
         rotor forces and diagnostics. Non-finite or wrongly shaped input raises ControllerInputError.
@@ -124,7 +132,10 @@ class Controller:
         of the g ticks since the last step (default: this controller's last output, once), for the observer;
         pending_u_n (d, 4) [N] those it will fly over the next d ticks before this command takes effect: the plan
         then starts from the state and force the observer's model predicts d ticks ahead, against the reference
-        extrapolated d ticks ahead (with its velocity and the acceleration between the last two)."""
+        extrapolated d ticks ahead (with its velocity and the acceleration between the last two).
+
+        measured_t_s: when the state was measured (its latency; default t_s); the Kalman estimator uses it, the
+        observer takes the state as it comes."""
         t0 = time.perf_counter()
         x13 = _vector("state", state, DRONE_DIM)
         ref = _vector("ref_pos_m", ref_pos_m, 3)
@@ -141,21 +152,30 @@ class Controller:
         x = to_linear(x13)
         x[YAW] = ref_yaw + wrap_rad(float(x[YAW] - ref_yaw))  # yaw measured next to its reference
         m, g = self.vehicle.mass, self.gravity
-        if self._last is None:
+        if self._last is not None:
+            flown = [self._last[2]] if flown is None or not len(flown) else flown
+        felt = self._through_motors(flown)  # what the rotors gave (their lag known from the vehicle)
+        if self.kalman is not None:
+            x, quat, force = self._kalman(x, t_s, t_s if measured_t_s is None else float(measured_t_s), felt)
+        elif self._last is None:
             self.observer.reset(x)
         else:
-            x_prev, q_prev, u_prev = self._last
-            flown = [u_prev] if flown is None or not len(flown) else flown
-            self.observer.update(x_prev, flown[0], thrust_residual_n(x_prev, q_prev, flown[0].sum(), m, g))
-            for u_gap in flown[1:]:  # ticks whose state never reached us: predicted, not corrected
+            x_prev, q_prev, _ = self._last
+            self.observer.update(x_prev, felt[0], thrust_residual_n(x_prev, q_prev, felt[0].sum(), m, g))
+            for u_gap in felt[1:]:  # ticks whose state never reached us: predicted, not corrected
                 self.observer.coast(u_gap, thrust_residual_n(x_prev, q_prev, u_gap.sum(), m, g))
-        force = self.observer.force_n
+        if self.kalman is None:
+            force = self.observer.force_n
         u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
         d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
         x0 = x
         if len(pending):  # what flies before this command does: plan from the state and force predicted after it
-            x0, force_ahead = self.observer.predict(x, pending, [thrust_residual_n(x, quat, u.sum(), m, g)
-                                                                 for u in pending])
+            residuals = [thrust_residual_n(x, quat, u.sum(), m, g) for u in pending]
+            if self.kalman is not None:
+                z = self.kalman.predict(self._z, pending, residuals)
+                x0, force_ahead = self.kalman.state(z), self.kalman.force_n(z)
+            else:
+                x0, force_ahead = self.observer.predict(x, pending, residuals)
             d_model = force_ahead + thrust_residual_n(x, quat, u_last.sum(), m, g)
         lead_s, ref_acc = self.dt * len(pending), self._ref_acc(ref_vel, t_s)  # the reference when it flies
         ref_ahead = ref + ref_vel * lead_s + 0.5 * ref_acc * lead_s**2  # (with its velocity alone it lags a
@@ -175,7 +195,38 @@ class Controller:
         violation = float(np.max(sol.slack, initial=0.0)) if sol.ok else 0.0
         self.soft_active_ticks += violation > 1e-6
         return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
-                             sol.iterations, sol.status, fallback, violation, plan)
+                             sol.iterations, sol.status, fallback, violation, plan, x)
+
+    def _through_motors(self, flown):
+        """The mean rotor forces (4,) [N] over each tick flown, the commands seen through the vehicle's first-order
+        motor lag (exact, as the simulator integrates it); the commands themselves when its rotors have none."""
+        tau = self.vehicle.motor_time_constant_s
+        if flown is None or tau <= 0.0:
+            return flown
+        decay = math.exp(-self.dt / tau)
+        mean_gain = 1.0 - tau / self.dt * (1.0 - decay)  # of the step towards the command, over the tick
+        if self._rotors is None:
+            self._rotors = np.asarray(flown[0], dtype=float).copy()
+        out = []
+        for u in flown:
+            out.append(self._rotors + mean_gain * (u - self._rotors))
+            self._rotors = u + decay * (self._rotors - u)
+        return out
+
+    def _kalman(self, y: np.ndarray, t_s: float, t_m_s: float, flown) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(state (12,), attitude quaternion, force (3,)) estimated now from the measurement y (12,) of t_m_s, the
+        ticks flown since the last step told to the filter first."""
+        kf, m, g = self.kalman, self.vehicle.mass, self.gravity
+        if self._last is not None:
+            x_prev, q_prev, _ = self._last
+            t_prev = self._t_s
+            for k, u in enumerate(flown):
+                kf.fly(t_prev + k * self.dt, u, thrust_residual_n(x_prev, q_prev, u.sum(), m, g))
+        kf.measure(y, t_m_s)
+        self._z = kf.now(t_s)
+        x = kf.state(self._z)
+        x[YAW] = y[YAW] + wrap_rad(float(x[YAW] - y[YAW]))
+        return x, euler_to_quat(x[L_ANG]), kf.force_n(self._z)
 
     def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
         """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step; none when

@@ -19,7 +19,7 @@ import numpy as np
 
 from cooplift import wire
 from cooplift.agents.controller import Controller, DroneController
-from cooplift.state import L_ANG, L_RATE
+from cooplift.state import L_ANG, L_POS, L_RATE
 from cooplift.wire import MAX_LEAD_TICKS, Command, DroneState, JoinReply, Reference
 
 LAG_WINDOW_S = 30.0  # the lead covers every lag seen over this long, not most of them: a command that misses its
@@ -48,7 +48,9 @@ def _p90_higher(values) -> int:
 class AgentNode:
     def __init__(self, reply: JoinReply, controller_factory: Callable[..., DroneController] = Controller) -> None:
         self.id = reply.id
-        self.controller = controller_factory(reply.vehicle, reply.gravity, reply.control_dt, reply.controller)
+        own_sensors = {} if reply.sensors is None else {"sensors": reply.sensors}  # (a user's factory without
+        self.controller = controller_factory(reply.vehicle, reply.gravity, reply.control_dt, reply.controller,
+                                             **own_sensors)  # the keyword flies ideal sensors unchanged)
         self.rejected = 0  # messages the process around it has rejected (reported in every Command)
         self.sent: dict[int, tuple[int, np.ndarray]] = {}  # tick a command is for -> (the state tick it answered,
         # its plan's rotor forces (n, 4) [N] from that tick on)
@@ -96,7 +98,8 @@ class AgentNode:
         self.max_lead = max(self.max_lead, self.lead)
         self.led_ticks += self.lead > 0
         out = self.controller.step(state.state, ref.pos_m, state.t_s, ref_yaw_rad=ref.yaw_rad,
-                                   ref_vel_m_s=ref.vel_m_s, **self._latency(state))
+                                   ref_vel_m_s=ref.vel_m_s, **self._latency(state),
+                                   **({} if state.measured_t_s is None else {"measured_t_s": state.measured_t_s}))
         u_plan = getattr(out, "planned_u_n", None)  # (a controller of a user's may have no plan to give)
         u_plan = np.asarray(out.rotor_forces_n, dtype=float)[None, :] if u_plan is None else np.asarray(u_plan)
         self.last_tick = k
@@ -106,6 +109,7 @@ class AgentNode:
         for old in sorted(self.sent)[:-KEEP_SENT]:
             del self.sent[old]
         plan = getattr(out, "predicted_states", None)
+        est = getattr(out, "estimate", None)
         return Command(tick=k + self.lead, id=self.id, rotor_forces_n=tuple(out.rotor_forces_n.tolist()),
                        plan_u_n=tuple(map(tuple, u_plan[1:].tolist())),
                        force_estimate_n=tuple(out.force_estimate_n.tolist()), solve_ms=out.solve_ms,
@@ -114,7 +118,9 @@ class AgentNode:
                        plan_pos_m=() if plan is None else tuple(map(tuple, plan[:, 0:3].tolist())),
                        next_att_rad=None if plan is None else tuple(plan[1, L_ANG].tolist()),
                        next_rate_rad_s=None if plan is None else tuple(plan[1, L_RATE].tolist()),
-                       rejected=self.rejected)
+                       rejected=self.rejected,
+                       estimate_pos_m=None if est is None else tuple(est[L_POS].tolist()),
+                       estimate_att_rad=None if est is None else tuple(est[L_ANG].tolist()))
 
     def _lead(self, state: DroneState) -> int:
         """Ticks ahead to send this command: the longest lag seen lately between a state and the first tick that

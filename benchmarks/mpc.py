@@ -15,7 +15,7 @@ import numpy as np
 from cooplift.agents.controller import Controller
 from cooplift.agents.mpc import N_SLACK, Solution
 from cooplift.benchmarks.common import emit
-from cooplift.scenario import ControllerConfig, Vehicle
+from cooplift.scenario import ControllerConfig, Sensors, Vehicle
 from cooplift.world import World
 
 G = 9.81
@@ -47,7 +47,9 @@ def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
     """Fly one drone from the ground to (1, 1, 1.5), then at half time to (-1, 0, 1), timing every step."""
     vehicle = Vehicle()
     backend = {"cooplift": "daqp", "cooplift_osqp": "osqp", "cooplift_lqr": "lqr"}.get(variant, "daqp")
-    ctl = Controller(vehicle, G, DT, ControllerConfig(horizon=horizon, backend=backend))
+    kalman = variant == "cooplift_kalman"  # the same step with the Kalman estimator on mocap (its extra states)
+    ctl = Controller(vehicle, G, DT, ControllerConfig(horizon=horizon, backend=backend),
+                     Sensors(preset="mocap").resolved() if kalman else None)
     if variant.startswith("cvxpy"):
         ctl.backend = CvxpyBackend(ctl.problem, rebuild=variant == "cvxpy_rebuild")
     world = World(DT, 0.001, G)
@@ -57,7 +59,7 @@ def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
         target = (1.0, 1.0, 1.5) if k < ticks // 2 else (-1.0, 0.0, 1.0)
         state = world.state("a")
         t0 = time.perf_counter()
-        out = ctl.step(state, target, k * DT)
+        out = ctl.step(state, target, k * DT, measured_t_s=k * DT) if kalman else ctl.step(state, target, k * DT)
         step_ms.append((time.perf_counter() - t0) * 1e3)
         solve_ms.append(out.solve_ms)
         world.step(out.rotor_forces_n[None, :])
@@ -85,7 +87,8 @@ def controller_rss_mb(horizon: int) -> float:
 
 
 def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=(10, 20)) -> dict:
-    variants = variants or ("cooplift", "cooplift_osqp", "cooplift_lqr", "cvxpy_param", "cvxpy_rebuild")
+    variants = variants or ("cooplift", "cooplift_kalman", "cooplift_osqp", "cooplift_lqr", "cvxpy_param",
+                            "cvxpy_rebuild")
     rows = []
     for horizon in horizons:
         group = [closed_loop(v, horizon, ticks) for v in variants]
@@ -94,10 +97,12 @@ def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=
             for ref in ("cvxpy_rebuild", "cvxpy_param"):
                 if ref in base and r["variant"] != ref:
                     r[f"speedup_p50_vs_{ref}"] = base[ref]["p50_ms"] / r["p50_ms"]
+        if "cooplift_kalman" in base and "cooplift" in base:  # the estimator's cost, in the same run
+            base["cooplift_kalman"]["p50_vs_observer"] = base["cooplift_kalman"]["p50_ms"] / base["cooplift"]["p50_ms"]
         rows += group
     rows.append({"variant": "memory", "horizon": max(horizons), "rss_mb": controller_rss_mb(max(horizons))})
     notes = {"targets": "horizon 20, cooplift: p50 <= 0.5 ms, p99 <= 1.5 ms, >= 200x faster than cvxpy_rebuild "
-                        "at p50; rss <= 150 MB",
+                        "at p50; rss <= 150 MB; cooplift_kalman p50_vs_observer <= 1.2",
              "loop": "one drone, ground -> (1, 1, 1.5), then (-1, 0, 1); whole Controller.step timed"}
     return emit("mpc", rows, json_path, notes)
 

@@ -15,6 +15,7 @@ from cooplift import wire
 from cooplift.bridge.link import AUTOPILOT_COMPONENT, Frame, Reader, mavlink, open_link, refused_frames
 from cooplift.bridge.vehicle import Autopilot, Setpoint, decode_setpoint, telemetry
 from cooplift.scenario import Scenario
+from cooplift.sensors import SensorModel
 from cooplift.wire import Command, DroneState, Keys
 
 HEARTBEAT_S = 1.0
@@ -96,6 +97,21 @@ def _open(drone_id: str, url: str, sysid: int, key: bytes | None, inbox: queue.S
     return conn, reader
 
 
+def _estimator(s: Scenario, drone_id: str):
+    """(t_s, truth (13,)) -> what the autopilot's estimator gives: the truth on ideal sensors, else the drone's
+    sensor model (its [sensors], from sim.seed) applied to it: what it flies on and reports."""
+    spec = s.sensors_of(drone_id)
+    if spec.ideal:
+        return lambda t_s, x: x
+    model = SensorModel(spec, drone_id, s.sim.seed)
+
+    def estimate(t_s: float, x: np.ndarray) -> np.ndarray:
+        model.advance(t_s, x)
+        return model.last[1].copy()
+
+    return estimate
+
+
 def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, setpoint_wait_s: float,
                   start_timeout_s: float = 30.0) -> int:
     """Fly the simhost's drone `drone_id`: its truth in, its rotor forces out, tick by tick. Exit code."""
@@ -106,7 +122,9 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
         run = find_sim(z, opts.run, start_timeout_s)
         keys = Keys(run)
         s = fetch_scenario(z, keys)
-        ap = Autopilot(s.vehicles().get(drone_id, s.vehicle), s.sim.gravity, s.sim.control_dt)
+        model, _ = s.uncertainty.model_of(s.vehicles().get(drone_id, s.vehicle), s.sim.seed, drone_id)
+        ap = Autopilot(model, s.sim.gravity, s.sim.control_dt)  # (it flies on its model of the vehicle)
+        estimate = _estimator(s, drone_id)
         conn, reader = _open(drone_id, url, sysid, key, inbox)
         node = VehicleNode(ap, conn, sysid, drone_id, s.sim.gravity)
         gate = wire.Gate(_LOG.warning)
@@ -132,7 +150,7 @@ def serve_simhost(opts, drone_id: str, url: str, sysid: int, key: bytes | None, 
                 truth = gate.accept(DroneState, keys.truth(drone_id), item, drone_id=drone_id)
                 if truth is None:
                     continue
-                state = np.array(truth.state)
+                state = estimate(truth.t_s, np.array(truth.state))
                 t_ms = node.telemetry(state, truth.t_s)
                 if abs(truth.t_s - truth.tick * s.sim.control_dt) > 1e-9:
                     continue  # between ticks: telemetry only, the rotor forces hold until the next tick
@@ -187,6 +205,7 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
     scratch.add_drone(drone_id, vehicle, spec.start)
     scratch.step(np.zeros((1, 4)))  # compile (or load) the physics now: the link opens on a vehicle ready to fly
     ap = Autopilot(vehicle, s.sim.gravity, s.sim.control_dt, loop_dt_s)  # a setpoint plans one control tick ahead
+    estimate = _estimator(s, drone_id)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     conn, reader = _open(drone_id, url, sysid, key, inbox)
     node = VehicleNode(ap, conn, sysid, drone_id, s.sim.gravity)
@@ -206,7 +225,7 @@ def serve_standalone(scenario: Scenario, drone_id: str, url: str, sysid: int, ke
                 except queue.Empty:
                     break
                 node.handle(item, time.monotonic())
-            state = world.state(drone_id)
+            state = estimate(world.t_s, world.state(drone_id))
             node.telemetry(state, world.t_s)
             forces = ap.actuate(state, world.t_s, node.latest)
             node.beat(time.monotonic())

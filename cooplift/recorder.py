@@ -15,7 +15,7 @@ import numpy as np
 
 from cooplift.report import BoxReport, DroneReport, Outcome, Percentiles, Report, ShareSegment
 from cooplift.scenario import Scenario
-from cooplift.state import POS, QUAT
+from cooplift.state import POS, QUAT, euler_to_quat, quat_to_rotation
 from cooplift.wire import Clock, Command, Event, EventKind, Mode, Phase, Plan, Snapshot
 
 AIRBORNE_Z_M = 0.02
@@ -41,6 +41,10 @@ class DroneLog:
     ext_sum_n: float = 0.0
     share_sum: float = 0.0
     n_share: int = 0
+    sq_model: float = 0.0  # with [uncertainty]: against what the drone's model misses (see tick)
+    sq_est_pos: float = 0.0  # the controller's state estimate against the truth, over the airborne ticks
+    sq_est_att: float = 0.0
+    n_est: int = 0
 
 
 def tilts_deg(quats: np.ndarray) -> np.ndarray:
@@ -49,6 +53,12 @@ def tilts_deg(quats: np.ndarray) -> np.ndarray:
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     return np.rad2deg(np.maximum(np.abs(roll), np.abs(pitch)))
+
+
+def attitude_error_deg(rpy_rad, quat) -> float:
+    """[deg] the angle of the rotation from the truth (w, x, y, z) to the estimate (roll, pitch, yaw)."""
+    dot = abs(float(np.dot(euler_to_quat(np.asarray(rpy_rad, dtype=float)), quat)))
+    return float(np.rad2deg(2.0 * np.arccos(min(dot, 1.0))))
 
 
 def _percentiles(values: list[float]) -> Percentiles:
@@ -83,6 +93,8 @@ class Recorder:
     segments: dict[tuple[str, ...], dict] = field(default_factory=dict)  # load shares per hooked team
     max_ref_speed: float = 0.0
     _last_refs: dict[str, np.ndarray] = field(default_factory=dict)
+    _models: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    _thrust: dict[str, float] = field(default_factory=dict)  # with a motor lag: each drone's total rotor force [N]
 
     def __post_init__(self) -> None:
         self.waypoints_total = len(self.scenario.plan.waypoints)  # a goal sent at run time may change it
@@ -140,6 +152,12 @@ class Recorder:
             log.sq_track += float(np.sum((pos_at_ref[i] - refs[i]) ** 2))
             log.n_track += 1
             log.max_tilt_deg = max(log.max_tilt_deg, tilts[k])
+            c = commands.get(i)
+            if c is not None and c.estimate_pos_m is not None and c.estimate_att_rad is not None:
+                truth = before.states[before.ids.index(i)]
+                log.sq_est_pos += float(np.sum((np.array(c.estimate_pos_m) - pos_at_ref[i]) ** 2))
+                log.sq_est_att += attitude_error_deg(c.estimate_att_rad, np.array(truth)[QUAT]) ** 2
+                log.n_est += 1
             if payload:  # judged from ESTIMATE_GRACE_S after hooking (CONTRACT.md)
                 start = None if log.hooked_at_s is None else log.hooked_at_s + ESTIMATE_GRACE_S
             else:  # no rope: the estimate should read zero from ESTIMATE_GRACE_S after the drone starts
@@ -149,6 +167,10 @@ class Recorder:
                 log.sq_dist += float(np.sum((estimate - rope[k]) ** 2))
                 log.n_dist += 1
                 log.tension_sum_n += float(tension[k])
+                if self._model_error(i) is not None:
+                    missed = self._missed_n(i, commands[i], before.states[before.ids.index(i)],
+                                            rope[k] + (drag[k] if drag is not None else 0.0))
+                    log.sq_model += float(np.sum((estimate - missed) ** 2))
                 if drag is not None:
                     external = rope[k] + drag[k]
                     log.sq_ext += float(np.sum((estimate - external) ** 2))
@@ -178,6 +200,40 @@ class Recorder:
                     self.drones[i].share_sum += float(shares[k])
                     self.drones[i].n_share += 1
 
+    def _model_error(self, drone_id: str) -> tuple[float, float, float] | None:
+        """(model mass / true mass, true rotor force / commanded, its motor time constant [s]) of a drone whose
+        model is off, else None."""
+        s = self.scenario
+        if not (s.uncertainty.mass or s.uncertainty.thrust):
+            return None
+        if drone_id not in self._models:
+            true = s.vehicles().get(drone_id, s.vehicle)
+            model, gain = s.uncertainty.model_of(true, s.sim.seed, drone_id)
+            self._models[drone_id] = (model.mass / true.mass, gain, true.motor_time_constant_s)
+        return self._models[drone_id]
+
+    def _missed_n(self, drone_id: str, cmd: Command, truth, external_n: np.ndarray) -> np.ndarray:
+        """(3,) [N; world ENU] the force a drone's model must be told to explain its true acceleration: the
+        external force seen through the wrong mass, plus the thrust the wrong rotor gain adds
+        (m_model a_true - T_cmd R e_z + m_model g e_z, a_true from the truth; = external_n with no model error)."""
+        ratio, gain, _ = self._model_error(drone_id)
+        axis = quat_to_rotation(np.asarray(truth)[QUAT])[:, 2]
+        commanded, felt = float(np.sum(cmd.rotor_forces_n)), self._felt_thrust_n(drone_id, cmd)
+        return ratio * (external_n + gain * felt * axis) - commanded * axis
+
+    def _felt_thrust_n(self, drone_id: str, cmd: Command) -> float:
+        """[N] the total rotor force over the tick the command flew, through the vehicle's motor lag (its mean,
+        as the simulator integrates it; the controller's own model of the lag does the same)."""
+        tau = self._model_error(drone_id)[2]
+        total = float(np.sum(cmd.rotor_forces_n))
+        if tau <= 0.0:
+            return total
+        dt = self.scenario.sim.control_dt
+        decay = np.exp(-dt / tau)
+        now = self._thrust.get(drone_id, total)
+        self._thrust[drone_id] = total + decay * (now - total)
+        return now + (1.0 - tau / dt * (1.0 - decay)) * (total - now)
+
     def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: Mode, clock: Clock,
                pids: dict[str, int] | None = None) -> Report:
         """The report (CONTRACT.md), with the world as it is in `final`."""
@@ -189,11 +245,16 @@ class Recorder:
                 load_share=log.share_sum / log.n_share if log.n_share else None,
                 disturbance_rmse_n=_rms(log.sq_dist, log.n_dist),
                 mean_rope_tension_n=log.tension_sum_n / log.n_dist if log.n_dist else None,
-                joined_at_s=log.joined_at_s, hooked_at_s=log.hooked_at_s)
+                joined_at_s=log.joined_at_s, hooked_at_s=log.hooked_at_s,
+                estimate_rmse_pos_m=_rms(log.sq_est_pos, log.n_est),
+                estimate_rmse_att_deg=_rms(log.sq_est_att, log.n_est),
+                sensors=s.sensors_of(i).preset, estimator=s.controller.estimator_for(s.sensors_of(i)))
             if s.wind is not None:  # the observer sees rope and wind as one force: how much of it was wind
                 entry.disturbance_rmse_vs_rope_and_wind_n = _rms(log.sq_ext, log.n_dist)
                 entry.mean_wind_force_n = log.wind_sum_n / log.n_dist if log.n_dist else None
                 entry.wind_share_of_estimate = log.wind_sum_n / log.ext_sum_n if log.ext_sum_n > 0 else None
+            if self._model_error(i) is not None:
+                entry.disturbance_rmse_vs_model_n = _rms(log.sq_model, log.n_dist)
             if log.left_at_s is not None:
                 entry.left_at_s = log.left_at_s
             if pids is not None and i in pids:

@@ -81,6 +81,14 @@ class DroneReport(Struct):
     wind_share_of_estimate: float | None | UnsetType = UNSET
     left_at_s: float | UnsetType = UNSET
     pid: int | UnsetType = UNSET  # its agent process (distributed runs)
+    # with [uncertainty]: the force estimate against what its model misses (the rope, and the wind, seen through the
+    # model's mass, plus the thrust its wrong rotor gain adds): with a wrong model that is the estimator's job
+    disturbance_rmse_vs_model_n: float | None | UnsetType = UNSET
+    # its controller's state estimate against the truth, over its airborne ticks (0 on ideal sensors)
+    estimate_rmse_pos_m: float | None | UnsetType = UNSET
+    estimate_rmse_att_deg: float | None | UnsetType = UNSET
+    sensors: str | UnsetType = UNSET  # the preset its [sensors] start from
+    estimator: str | UnsetType = UNSET  # "observer" or "kalman"
 
 
 class BoxReport(Struct):

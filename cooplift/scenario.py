@@ -8,6 +8,7 @@ Errors surface as one `ScenarioError` line: ``FILE: FIELD: reason``.
 from __future__ import annotations
 
 import math
+import random
 import re
 from pathlib import Path
 from typing import Annotated
@@ -122,6 +123,110 @@ class Vehicle(_Config):
         return 2.0 * math.sqrt(2.0) * self.arm
 
 
+# --- what a drone knows of itself ([sensors]) and how far its model is off ([uncertainty]) ---------------------------
+Std = Annotated[float, msgspec.Meta(ge=0, le=100.0)]
+Std3 = tuple[Std, Std, Std]
+# Presets, each a measured system (the figures are one standard deviation; their sources):
+#   mocap  Vicon / OptiTrack: sub-millimetre position, ~0.1 deg attitude, 100-360 Hz, ~10 ms from exposure to the
+#          drone (the issue's figures; Vicon Tracker and Motive specs); velocity by differentiation, 1 cm/s
+#          (Molchanov et al., "Sim-to-(Multi)-Real", IROS 2019, the noise they train Crazyflies against)
+#   rtk    u-blox ZED-F9P: 1 cm + 1 ppm CEP horizontal, ~1.5x that vertical, 0.05 m/s velocity, up to 20 Hz, rounded
+#          up to 2 cm for a moving rover; attitude from the autopilot's EKF, 0.3 deg
+#   gps    a PX4 EKF2 estimate on a u-blox M8: ~0.5 m horizontal, 0.7 m vertical, drifting with a correlation time
+#          of tens of seconds (multipath and atmosphere, not white noise), 0.1 m/s velocity, 10 Hz, EKF2_GPS_DELAY's
+#          110 ms; attitude 0.5 deg
+#   every one: the gyro's white noise 0.05 deg/s and bias random walk 7e-4 deg/s/sqrt(s) (PX4 IEKF_GYRO_ND 9.8e-5
+#          rad/s/sqrt(Hz) over a 100 Hz band; IEKF_GYRO_RW_ND 1.2e-5 rad/s^2/sqrt(Hz))
+SENSOR_PRESETS: dict[str, dict] = {
+    "ideal": {},
+    "mocap": dict(pos_std_m=(5e-4,) * 3, vel_std_m_s=(0.01,) * 3, att_std_deg=0.1, rate_std_deg_s=0.05,
+                  gyro_bias_walk_deg_s=7e-4, rate_hz=100.0, latency_s=0.01),
+    "rtk": dict(pos_std_m=(0.02, 0.02, 0.03), vel_std_m_s=(0.05,) * 3, att_std_deg=0.3, rate_std_deg_s=0.05,
+                gyro_bias_walk_deg_s=7e-4, rate_hz=20.0, latency_s=0.05),
+    "gps": dict(pos_std_m=(0.5, 0.5, 0.7), pos_correlation_s=30.0, vel_std_m_s=(0.1,) * 3, att_std_deg=0.5,
+                rate_std_deg_s=0.05, gyro_bias_walk_deg_s=7e-4, rate_hz=10.0, latency_s=0.11),
+}
+
+
+class Sensors(_Config):
+    """What a drone's agent measures of its own state: the truth plus Gaussian noise, at a rate, with an age.
+
+    A preset fills every field; a field given here overrides it. All noise comes from sim.seed, per drone."""
+
+    preset: str = "ideal"  # ideal | mocap | rtk | gps (see SENSOR_PRESETS)
+    pos_std_m: Std3 | None = None  # position noise [m; world ENU x, y, z]
+    pos_correlation_s: Annotated[float, msgspec.Meta(ge=0, le=3600.0)] | None = None  # 0: white; else the
+    # position error is a Gauss-Markov process with this correlation time (an estimate's error drifts)
+    vel_std_m_s: Std3 | None = None  # velocity noise [m/s; world ENU]
+    att_std_deg: Std | None = None  # attitude noise, a small rotation about each body axis [deg]
+    rate_std_deg_s: Std | None = None  # body-rate (gyro) white noise [deg/s]
+    gyro_bias_walk_deg_s: Std | None = None  # gyro bias random walk [deg/s per sqrt(s)]; the bias starts at 0
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=10000.0)] | None = None  # measurements per second (None:
+    # every control tick); below the control rate the agent gets a new one every round(1 / (rate dt)) ticks
+    latency_s: Annotated[float, msgspec.Meta(ge=0, le=1.0)] | None = None  # the measurement's age on arrival
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preset not in SENSOR_PRESETS:
+            raise ValueError(f"preset: unknown sensor preset {self.preset!r} (known: {', '.join(SENSOR_PRESETS)})")
+
+    def resolved(self) -> SensorSpec:
+        """Every figure, the preset's where this table gives none."""
+        values = dict(SENSOR_PRESETS[self.preset])
+        values.update({k: getattr(self, k) for k in SensorSpec.__struct_fields__
+                       if k != "preset" and getattr(self, k) is not None})
+        return SensorSpec(preset=self.preset, **values)
+
+
+class SensorSpec(_Config):
+    """A drone's sensors, every figure known (what the simhost draws from and the agent's estimator is told)."""
+
+    preset: str = "ideal"
+    pos_std_m: Std3 = (0.0, 0.0, 0.0)
+    pos_correlation_s: float = 0.0
+    vel_std_m_s: Std3 = (0.0, 0.0, 0.0)
+    att_std_deg: float = 0.0
+    rate_std_deg_s: float = 0.0
+    gyro_bias_walk_deg_s: float = 0.0
+    rate_hz: float | None = None
+    latency_s: float = 0.0
+
+    @property
+    def ideal(self) -> bool:
+        """The truth, at once: today's behaviour to the last bit."""
+        return (not any(self.pos_std_m) and not any(self.vel_std_m_s) and self.att_std_deg == 0.0
+                and self.rate_std_deg_s == 0.0 and self.gyro_bias_walk_deg_s == 0.0 and self.latency_s == 0.0
+                and self.rate_hz is None)
+
+    def every_ticks(self, control_dt: float) -> int:
+        """A new measurement every this many control ticks."""
+        return 1 if self.rate_hz is None else max(1, round(1.0 / (self.rate_hz * control_dt)))
+
+
+Relative = Annotated[float, msgspec.Meta(ge=0, le=0.5)]
+
+
+class Uncertainty(_Config):
+    """How far each drone's controller model is off its true vehicle, as a fraction: each drone's model is off by
+    exactly this much, the sign drawn per drone and per quantity from sim.seed."""
+
+    mass: Relative = 0.0
+    inertia: Relative = 0.0  # each axis its own sign
+    thrust: Relative = 0.0  # the rotors give (1 +- thrust) times the force commanded
+    arm: Relative = 0.0
+
+    def model_of(self, vehicle: Vehicle, seed: int, drone_id: str) -> tuple[Vehicle, float]:
+        """(the vehicle as this drone's controller models it, the factor its true rotors give on a command)."""
+        if not (self.mass or self.inertia or self.thrust or self.arm):
+            return vehicle, 1.0
+        rnd = random.Random(f"uncertainty:{seed}:{drone_id}")  # (a str seed is hashed the same on every machine)
+        sign = [rnd.choice((-1.0, 1.0)) for _ in range(6)]  # mass, J_xx, J_yy, J_zz, arm, thrust
+        model = msgspec.structs.replace(
+            vehicle, mass=vehicle.mass * (1 + sign[0] * self.mass), arm=vehicle.arm * (1 + sign[4] * self.arm),
+            inertia=tuple(j * (1 + s * self.inertia) for j, s in zip(vehicle.inertia, sign[1:4], strict=True)))
+        return model, 1.0 + sign[5] * self.thrust
+
+
 class Payload(_Config):
     mass: Mass = 0.01  # kg, point mass
     start: Vec3 = (0.0, 0.0, 0.0)  # m, world ENU
@@ -138,6 +243,9 @@ class Payload(_Config):
         super().__post_init__()
         if self.start[2] < 0:
             raise ValueError("start: z must be >= 0 (the ground is z = 0)")
+
+
+ESTIMATORS = ("observer", "kalman")
 
 
 class ControllerConfig(_Config):
@@ -162,9 +270,20 @@ class ControllerConfig(_Config):
     # the observer's model of the external force: "ramp" (the force and its rate: a load taken up over seconds is
     # followed without lag) or "constant" (the paper's)
     disturbance_model: Annotated[str, msgspec.Meta(pattern=r"^(constant|ramp)$")] = "ramp"
+    # the state estimator: "observer" (the paper's pole placement: the state is taken as measured) or "kalman" (a
+    # steady-state Kalman filter on the same model, for noisy, late or sparse measurements); None: the observer
+    # when the drone's sensors are ideal, else the Kalman filter
+    estimator: str | None = None
+    # the Kalman filter's process noise: how fast the external force may wander, per sqrt(s), as a fraction of
+    # the drone's weight (its rate, with the ramp model, per s too); unmodelled accelerations [m/s^2, rad/s^2]
+    kalman_force_walk: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.01
+    kalman_accel_std: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.05
+    kalman_ang_accel_std: Annotated[float, msgspec.Meta(gt=0, le=1000.0)] = 0.5
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.estimator not in (None, *ESTIMATORS):
+            raise ValueError(f"estimator: unknown estimator {self.estimator!r} (known: {', '.join(ESTIMATORS)})")
         lo, hi = self.observer_time_constants_s
         if not lo < hi:
             raise ValueError("observer_time_constants_s: needs [shortest, longest] with shortest < longest")
@@ -193,6 +312,11 @@ class ControllerConfig(_Config):
         n = 18 if self.disturbance_model == "ramp" else 15
         return tuple(math.exp(-control_dt / (lo + (hi - lo) * k / (n - 1))) for k in range(n))
 
+    def estimator_for(self, sensors: SensorSpec) -> str:
+        """The estimator that flies: the one asked for, or the observer on ideal sensors and the Kalman filter
+        otherwise."""
+        return self.estimator or ("observer" if sensors.ideal else "kalman")
+
 
 RESERVED_IDS = ("box",)  # names the report and the trace use for other bodies
 
@@ -214,6 +338,7 @@ class DroneSpec(_Config):
     drag_area: DragArea | None = None
     hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
     motor_time_constant_s: MotorTimeConstant | None = None
+    sensors: Sensors | None = None  # this drone's own, replacing the scenario's [sensors] whole
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -288,6 +413,8 @@ class Scenario(_Config):
     controller: ControllerConfig = ControllerConfig()
     events: tuple[Event, ...] = ()
     wind: Wind | None = None
+    sensors: Sensors = Sensors()
+    uncertainty: Uncertainty = Uncertainty()
 
     def __post_init__(self) -> None:
         if not self.drones:
@@ -368,6 +495,18 @@ class Scenario(_Config):
             raise ValueError(f"sim.physics_dt: {dt:g} s is too coarse for these ropes: {cause} with a "
                              f"{p.mass:g} kg box; RK4 needs physics_dt <= {RK4_OMEGA_DT_MAX / fastest:.2g} s "
                              f"(or softer ropes, or a heavier box)")
+
+    def sensors_of(self, drone_id: str) -> SensorSpec:
+        """A drone's sensors: its own [[drones]] sensors, else the scenario's (joiners too)."""
+        own = next((d.sensors for d in self.drones if d.id == drone_id and d.sensors is not None), None)
+        return (own or self.sensors).resolved()
+
+    @property
+    def position_noise_m(self) -> float:
+        """[m] the largest position noise of any drone's sensors (the norm of its per-axis standard deviations):
+        how well the worst-informed drone can know where it is."""
+        specs = [self.sensors_of(d.id) for d in self.drones] + [self.sensors.resolved()]
+        return max(math.hypot(*spec.pos_std_m) for spec in specs)
 
     def vehicles(self) -> dict[str, Vehicle]:
         """Each initial drone's resolved vehicle, by id."""

@@ -34,7 +34,7 @@ from typing import Annotated, Literal, TypeVar
 import msgspec
 
 from cooplift.layout import QUAT
-from cooplift.scenario import ControllerConfig, DroneId, Vehicle
+from cooplift.scenario import ControllerConfig, DroneId, SensorSpec, Vehicle
 
 VERSION = 1
 MAX_ABS = 1e6  # bound on every number of a state, force or position [SI]: beyond it a message is nonsense
@@ -124,6 +124,8 @@ class DroneState(_Msg, frozen=True):
     flew_cmd_tick: Tick | None = None  # the tick of the command this drone flew over the last tick
     heard_cmd: tuple[Tick, Tick] | None = None  # (tick it is for, the first tick that could fly it) of the newest
                                                 # command heard from the agent
+    measured_t_s: SimTime | None = None  # with [sensors]: `state` is a measurement, taken at this time (its age is
+    # t_s - measured_t_s; unchanged from the last tick's when no new one came); None: the truth at t_s
 
     def check(self) -> None:
         super().check()
@@ -166,9 +168,12 @@ class Command(_Msg, frozen=True):
     next_att_rad: Vec3 | None = None  # the plan's (roll, pitch, yaw) at the next tick [rad; ENU/FLU, Z-Y-X]: what
     next_rate_rad_s: Vec3 | None = None  # a MAVLink bridge sends as the attitude setpoint; body rates [rad/s; FLU]
     rejected: Count = 0  # messages this agent has rejected so far (the report sums every process's count)
+    estimate_pos_m: Vec3 | None = None  # the state its controller planned from: position [m; world ENU] and
+    estimate_att_rad: Vec3 | None = None  # (roll, pitch, yaw) [rad] (the report's estimation error)
 
     def check(self) -> None:
         super().check()
+        _bounded("estimate_pos_m", (self.estimate_pos_m or ()) + (self.estimate_att_rad or ()))
         _bounded("rotor_forces_n", self.rotor_forces_n + self.force_estimate_n + (self.solve_ms, self.step_ms,
                                                                                   self.soft_violation))
         _bounded("plan_pos_m", _flat(self.plan_pos_m))
@@ -267,6 +272,7 @@ class JoinReply(_Msg, frozen=True):
     t_s: float = 0.0
     vehicle: Vehicle | None = None  # what the agent needs to build its controller
     controller: ControllerConfig | None = None
+    sensors: SensorSpec | None = None  # the drone's own sensors, as its estimator must know them (None: ideal)
     gravity: float = 9.81
     control_dt: float = 0.1
     clock: Clock = "lockstep"  # the simhost's: on the realtime clock an agent whose

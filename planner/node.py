@@ -27,7 +27,7 @@ class PlannerNode:
         self.s = scenario
         self.planner = Planner(scenario.plan, scenario.payload, scenario.sim.gravity, scenario.sim.control_dt,
                                box_start(scenario), {d.id: np.array(d.start) for d in scenario.drones},
-                               separation_m(scenario), lift_of(scenario))
+                               separation_m(scenario), lift_of(scenario), scenario.position_noise_m)
         self.rejected = 0  # messages the process around it has rejected (reported in every Plan)
 
     def step(self, snap: Snapshot) -> Plan:

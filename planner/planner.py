@@ -46,6 +46,8 @@ LOAD_S = 10.0  # a rope takes up (or gives up) its load over at least this long
 LOAD_RATE = 0.05  # ... and at most this fraction of its drone's weight per second (slower for a heavy box: the
 # observer's error, and with it the drone's sag, grows with the load's rate; the shipped classes' shares of
 # 0.37-0.44 of a drone's weight keep LOAD_S)
+NOISE_SETTLE = 2.0  # the worst drone's mean distance from its reference, in its sensors' position noise: its
+# estimate is off by ~1.6 sigma on average (the mean norm of a 3-D Gaussian), and the worst of a team more
 SETTLE_FRACTION = 0.2  # settled: every drone within this fraction of plan.tolerance of its reference and the box
 # drifting slower than that per second, both on average over settle_s (the paper's 0.15 m: 3 cm and 3 cm/s). The
 # box's drift is its mean velocity, not its mean speed: a box that swings in gusts about a point is on station.
@@ -90,13 +92,16 @@ class PlanStep:
 class Planner:
     def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
                  drone_starts_m: dict[str, np.ndarray], min_separation_m: float = MIN_SEPARATION_M,
-                 lift: Lift | None = None) -> None:
+                 lift: Lift | None = None, position_noise_m: float = 0.0) -> None:
         """min_separation_m: neighbouring slots at least this far apart (geometry.separation_m: from the vehicles'
-        size); lift: the lightest drone and the tilt limit, which bound the ropes' angle (geometry.lift_of)."""
+        size); lift: the lightest drone and the tilt limit, which bound the ropes' angle (geometry.lift_of);
+        position_noise_m: the worst drone's position noise (Scenario.position_noise_m), below which no drone can
+        hold its reference, so the settle radius is at least NOISE_SETTLE times it."""
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
         self.separation_m = min_separation_m
         self.lift = lift
-        self.settle_radius_m = plan.settle_radius or SETTLE_FRACTION * plan.tolerance
+        self.settle_radius_m = plan.settle_radius or max(SETTLE_FRACTION * plan.tolerance,
+                                                         NOISE_SETTLE * position_noise_m)
         self.hook_radius_m = plan.hook_radius or min(HOOK_RADIUS_M, plan.tolerance)
         self.landing_radius_m = max(LANDING_RADIUS_M, min_separation_m)
         self.box = Shaper(box_start_m, plan.speed, ACCEL_M_S2)

@@ -10,6 +10,7 @@ One tick k, in this order (the local runner and the simhost process both follow 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -18,6 +19,7 @@ from cooplift.geometry import team_problem_of
 from cooplift.recorder import Recorder, Trace, tilts_deg
 from cooplift.report import Outcome, Report, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
+from cooplift.sensors import SensorModel
 from cooplift.simhost.failsafe import Failsafe
 from cooplift.state import POS, QUAT, RATE, VEL
 from cooplift.wire import (
@@ -96,6 +98,20 @@ class SimHost:
         self._heard: dict[str, tuple[int, int]] = {}  # (tick it is for, first tick that could fly it) of the newest
                                                        # command from each drone's agent (see heard)
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
+        self.sensors: dict[str, SensorModel] = {}  # each drone's, where they are not ideal
+        self.thrust_gain: dict[str, float] = {}  # the true rotors' force per commanded force, where not 1
+        for i in self.world.ids:
+            self._fit(i)
+
+    def _fit(self, drone_id: str) -> None:
+        """A drone entering the world: its sensors take their first measurement, its true rotors their gain."""
+        spec = self.s.sensors_of(drone_id)
+        if not spec.ideal:
+            self.sensors[drone_id] = SensorModel(spec, drone_id, self.s.sim.seed)
+            self.sensors[drone_id].advance(self.world.t_s, self.world.state(drone_id))
+        _, gain = self.s.uncertainty.model_of(self.world.vehicles[drone_id], self.s.sim.seed, drone_id)
+        if gain != 1.0:
+            self.thrust_gain[drone_id] = gain
 
     # --- between ticks --------------------------------------------------------------------------------------
     @property
@@ -129,6 +145,7 @@ class SimHost:
             if start is None:  # a scheduled joiner started without --start takes the scenario's position
                 start = event.join.start
             self.world.add_drone(req.id, vehicle, start, hooked=False)
+            self._fit(req.id)
             self._events.append(Event(t=self.world.t_s, kind=EventKind.JOIN, id=req.id))
             self._snap = None
             if event is not None:
@@ -136,9 +153,12 @@ class SimHost:
         self.joined.add(req.id)
         if req.pid is not None:
             self.pids[req.id] = req.pid
+        model, _ = self.s.uncertainty.model_of(vehicle, self.s.sim.seed, req.id)  # what its controller believes
+        sensors = self.sensors.get(req.id)
         return JoinReply(ok=True, run=self.run, id=req.id, tick=self.world.tick, t_s=self.world.t_s,
-                         vehicle=vehicle, controller=self.s.controller, gravity=self.s.sim.gravity,
-                         control_dt=self.s.sim.control_dt, clock=self.clock)
+                         vehicle=model, controller=self.s.controller, gravity=self.s.sim.gravity,
+                         control_dt=self.s.sim.control_dt, clock=self.clock,
+                         sensors=None if sensors is None else sensors.spec)
 
     def _refusal(self, req: JoinRequest) -> str | None:
         if self.outcome is not None:
@@ -211,9 +231,17 @@ class SimHost:
     def states(self) -> list[DroneState]:
         """Each team drone's own state message for this tick."""
         s = self.snapshot()
-        return [DroneState(tick=s.tick, t_s=s.t_s, id=i, state=x, flew_cmd_tick=self._held_tick.get(i),
-                           heard_cmd=self._heard.get(i))
+        return [DroneState(tick=s.tick, t_s=s.t_s, id=i, flew_cmd_tick=self._held_tick.get(i),
+                           heard_cmd=self._heard.get(i), **self._measured(i, x))
                 for i, x, f in zip(s.ids, s.states, s.failsafe, strict=True) if not f]
+
+    def _measured(self, drone_id: str, truth: tuple) -> dict:
+        """A drone's state for its message: its measurement, or on ideal sensors the truth itself."""
+        model = self.sensors.get(drone_id)
+        if model is None:
+            return {"state": truth}
+        t_m, x = model.last
+        return {"state": tuple(x.tolist()), "measured_t_s": t_m}
 
     def heard(self, drone_id: str, cmd_tick: int) -> None:
         """A command for cmd_tick came from this drone's agent now (early, on time or late): the agent learns from
@@ -265,11 +293,16 @@ class SimHost:
             else:
                 self.deadline_misses += 1
                 forces[k] = self._flies(i, w.tick)
+            if i in self.thrust_gain:
+                forces[k] = forces[k] * self.thrust_gain[i]
         result = w.step(forces, wind_m_s=None if self.wind is None else self.wind.next(), chunks=chunks,
                         on_chunk=on_chunk)
         self._rope = dict(zip(w.ids, map(tuple, result.rope_force_mean_n.tolist()), strict=True))
         self._drag = dict(zip(w.ids, map(tuple, result.drag_force_mean_n.tolist()), strict=True))
         self._events, self._snap = [], None
+        for i, model in self.sensors.items():
+            if i in w.ids:
+                model.advance(w.t_s, w.state(i))
         failure = self._check() or self._failed_controller(commands)
         after = self.snapshot()
         self.rec.tick(before, self._plan, commands, after)
@@ -342,7 +375,22 @@ class SimHost:
         if not hit.any():
             return None
         a, b = np.argwhere(hit)[0]
-        return f"collision {w.ids[a]}-{w.ids[b]} at t = {w.t_s:.1f} s (centres {d[a, b]:.3f} m apart)"
+        why = self._noise_blame(w.ids[a], w.ids[b], float(max(span[a], span[b])))
+        return f"collision {w.ids[a]}-{w.ids[b]} at t = {w.t_s:.1f} s (centres {d[a, b]:.3f} m apart){why}"
+
+    def _noise_blame(self, a: str, b: str, span_m: float) -> str:
+        """Why two drones that collided could not help it, when their sensors are to blame: the distance between
+        two estimates each off by sigma is off by sqrt(2) sigma, and 3 of those beyond the clearance between their
+        references (their spacing less a rotor span) is a collision waiting to happen."""
+        noise = max(math.hypot(*self.s.sensors_of(i).pos_std_m) for i in (a, b))
+        refs = {} if self._plan is None else {r.id: np.array(r.pos_m) for r in self._plan.refs}
+        if noise == 0 or a not in refs or b not in refs:
+            return ""
+        clearance = float(np.linalg.norm(refs[a] - refs[b])) - span_m
+        if 3 * math.sqrt(2) * noise < clearance:
+            return ""
+        return (f": the position estimates' noise ({noise:.2f} m per drone) exceeds the formation's clearance "
+                f"({clearance:.2f} m)")
 
     def _failed_controller(self, commands: dict[str, Command]) -> str | None:
         for i, n in self._fallbacks.items():

@@ -127,6 +127,14 @@ BAD = [
      "controller.max_tilt_deg"),
     ("shorter than a tick", lambda t: t.replace("duration = 30.0", "duration = 0.05"), "sim.duration"),
     ("nested too deeply", lambda t: "x = " + "[" * 100000, "nested too deeply"),
+    ("a sensor preset that does not exist", lambda t: t + '[sensors]\npreset = "lidar"\n',
+     "sensors.preset: unknown sensor preset 'lidar'"),
+    ("an estimator that does not exist", lambda t: t + '[controller]\nestimator = "ukf"\n',
+     "controller.estimator: unknown estimator 'ukf'"),
+    ("a drone's sensor preset that does not exist", lambda t: t.replace('id = "d2"', 'id = "d2"\nsensors = '
+     '{ preset = "sonar" }'), "drones[1].sensors.preset: unknown sensor preset 'sonar'"),
+    ("negative noise", lambda t: t + '[sensors]\npreset = "mocap"\natt_std_deg = -1.0\n', "sensors.att_std_deg"),
+    ("a model error past half", lambda t: t + '[uncertainty]\nmass = 0.9\n', "uncertainty.mass"),
 ]
 
 
