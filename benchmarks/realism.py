@@ -139,7 +139,7 @@ def plot(rows: list[dict], path: Path) -> None:
         image = ax.imshow(np.minimum(grid, 1.2), cmap="viridis", vmin=0.0, vmax=1.2, aspect="auto")
         ax.set_title(f"{v} (motors {tau * 1e3:g} ms)", fontsize=9)
         ax.set_xticks(range(len(MASS_ERRORS)), [f"{e:.0%}" for e in MASS_ERRORS], fontsize=8)
-        ax.set_yticks(range(len(levels)), levels, fontsize=8)
+        ax.set_yticks(range(len(levels)), levels if ax is axes[0][0] else [], fontsize=8)
         ax.set_xlabel("mass error of the model", fontsize=8)
     fig.colorbar(image, ax=axes[0].tolist(), label="box waypoint error / tolerance (x: not completed)",
                  shrink=0.9)

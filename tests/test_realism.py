@@ -125,6 +125,26 @@ def test_a_preset_is_overridden_field_by_field():
     assert Sensors().resolved().ideal and not Sensors(preset="mocap").resolved().ideal
 
 
+def test_the_simhost_sends_each_agent_its_measurement_and_keeps_the_truth(tmp_path):
+    from cooplift.planner.node import PlannerNode
+    from cooplift.simhost.host import SimHost
+
+    s = load_scenario(REALISTIC / "paper-mocap.toml")
+    host, planner = SimHost(s), PlannerNode(s)
+    errors = []
+    for _ in range(200):  # 20 s on the ground, rotors off (no agent has joined)
+        snap = host.snapshot()
+        for msg in host.states():
+            truth = np.array(snap.states[snap.ids.index(msg.id)])
+            assert msg.measured_t_s == pytest.approx(max(snap.t_s - 0.01, 0.0), abs=1e-9)
+            errors.append(np.array(msg.state)[POS] - truth[POS])
+        host.plan(planner.step(snap))
+        host.step({})
+    # on the ground the truth is still, so the error is the noise alone (600 draws: 4 sigma is 12 %)
+    assert np.std(errors, axis=0) == pytest.approx([5e-4] * 3, rel=0.12)
+    assert host.world.state("d1")[2] == pytest.approx(0.0, abs=1e-9)  # the world itself is not noisy
+
+
 # --- the Kalman estimator ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("preset", ["mocap", "rtk", "gps"])
 @pytest.mark.parametrize("disturbance", ["constant", "ramp"])
@@ -244,3 +264,16 @@ def test_the_realistic_scenarios_complete_within_tolerance(name, local_report):
     assert r["status"] == "completed", r["failure"]
     assert max(r["box"]["waypoint_errors_m"]) < tolerance
     assert all(d["estimate_rmse_pos_m"] > 0 for d in r["drones"].values() if d["tracking_rmse_m"] is not None)
+
+
+def test_an_agent_is_told_its_model_and_its_sensors_while_the_world_flies_the_truth():
+    from cooplift.simhost.host import SimHost
+    from cooplift.wire import JoinRequest
+
+    s = load_scenario(REALISTIC / "f450-rtk.toml")
+    host = SimHost(s)
+    reply = host.admit(JoinRequest(id="d2"))
+    assert abs(reply.vehicle.mass / s.vehicle.mass - 1) == pytest.approx(0.1)
+    assert host.world.vehicles["d2"].mass == s.vehicle.mass
+    assert reply.sensors == s.sensors.resolved() and reply.sensors.preset == "rtk"
+    assert SimHost(load_scenario(ROOT / "scenarios" / "paper.toml")).admit(JoinRequest(id="d1")).sensors is None
