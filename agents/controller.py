@@ -89,6 +89,8 @@ def _inputs(name: str, value) -> np.ndarray:
     return arr
 
 
+LEAD_LIMIT = 0.1  # the motor compensation's lead, at most this fraction of the hover force per rotor: unbounded, it
+# amplified each tick's change 1.8x (the heavy class at 50 ms) and rang the stiff ropes' 10 Hz mode at lift-off
 MAX_REF_ACC_M_S2 = 0.5  # a reference accelerating faster than this jumped (the planner's are 0.1-0.3 m/s^2)
 
 
@@ -185,6 +187,8 @@ class Controller:
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)
+        u = self._ahead_of_motors(u)
+        plan[0] = u
         states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)
         predicted = np.vstack([x0, states])
 
@@ -212,6 +216,18 @@ class Controller:
             out.append(self._rotors + mean_gain * (u - self._rotors))
             self._rotors = u + decay * (self._rotors - u)
         return out
+
+    def _ahead_of_motors(self, u: np.ndarray) -> np.ndarray:
+        """The command (4,) [N] whose first-order response flies the planned forces u as its mean over the coming
+        tick, from where the rotors are now: the lag inverted over one tick (its gain g = 1 - tau/dt (1 - e^-dt/tau)
+        on the step), within the rotors' limits. The plan is unchanged; the rotors deliver it a tick at a time."""
+        tau = self.vehicle.motor_time_constant_s
+        if tau <= 0.0 or not self.cfg.motor_compensation or self._rotors is None:
+            return u
+        gain = 1.0 - tau / self.dt * (1.0 - math.exp(-self.dt / tau))
+        lead = (u - self._rotors) * (1.0 / gain - 1.0)
+        bound = LEAD_LIMIT * self._hover
+        return np.clip(u + np.clip(lead, -bound, bound), 0.0, self.vehicle.max_rotor_force)
 
     def _kalman(self, y: np.ndarray, t_s: float, t_m_s: float, flown) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(state (12,), attitude quaternion, force (3,)) estimated now from the measurement y (12,) of t_m_s, the

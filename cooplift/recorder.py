@@ -215,11 +215,12 @@ class Recorder:
     def _missed_n(self, drone_id: str, cmd: Command, truth, external_n: np.ndarray) -> np.ndarray:
         """(3,) [N; world ENU] the force a drone's model must be told to explain its true acceleration: the
         external force seen through the wrong mass, plus the thrust the wrong rotor gain adds
-        (m_model a_true - T_cmd R e_z + m_model g e_z, a_true from the truth; = external_n with no model error)."""
+        (m_model a_true - T R e_z + m_model g e_z, a_true from the truth, T the commanded rotor force through the
+        motor lag; = external_n with no model error)."""
         ratio, gain, _ = self._model_error(drone_id)
         axis = quat_to_rotation(np.asarray(truth)[QUAT])[:, 2]
-        commanded, felt = float(np.sum(cmd.rotor_forces_n)), self._felt_thrust_n(drone_id, cmd)
-        return ratio * (external_n + gain * felt * axis) - commanded * axis
+        felt = self._felt_thrust_n(drone_id, cmd)  # (the controller's model knows the lag: it is told this too)
+        return ratio * (external_n + gain * felt * axis) - felt * axis
 
     def _felt_thrust_n(self, drone_id: str, cmd: Command) -> float:
         """[N] the total rotor force over the tick the command flew, through the vehicle's motor lag (its mean,

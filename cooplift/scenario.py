@@ -279,6 +279,9 @@ class ControllerConfig(_Config):
     kalman_force_walk: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.01
     kalman_accel_std: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.05
     kalman_ang_accel_std: Annotated[float, msgspec.Meta(gt=0, le=1000.0)] = 0.5
+    # with a motor lag: command each tick what makes the lagging rotors give the planned force as its mean over the
+    # tick (the lag inverted over one tick; no effect on ideal rotors)
+    motor_compensation: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()

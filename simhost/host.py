@@ -406,6 +406,10 @@ class SimHost:
                    f"{self.s.sim.duration:g} s (phase {self.phase})")
         else:
             why = f"timeout: the mission did not finish {self.phase} within sim.duration = {self.s.sim.duration:g} s"
+        noise, settle = self.s.position_noise_m, self.s.plan.tolerance
+        if noise > 0.2 * settle:  # the planner's settle radius had to widen for it (planner.NOISE_SETTLE)
+            why += (f"; the drones' position estimates are off by {noise:.2f} m (their sensors' noise), against a "
+                    f"waypoint tolerance of {settle:g} m")
         return why + "".join(f"; {i} joined at t = {log.joined_at_s:.1f} s and is not hooked yet, "
                              f"{self._distance_to_team(i):.1f} m away" for i, log in self.rec.drones.items()
                              if i in self.joined and log.joined_at_s is not None and log.hooked_at_s is None)

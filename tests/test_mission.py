@@ -404,14 +404,23 @@ def test_a_far_joiner_does_not_hold_the_team_and_a_timeout_names_it(short_three,
 
 @pytest.mark.slow
 def test_the_team_carries_the_box_on_rotors_that_lag_their_commands(local_report):
-    """[vehicle] motor_time_constant_s = 40 ms (a hobby motor): the controller does not model it, the mission still
-    completes within tolerance, and the lag is really flown (the drones tilt further than on ideal rotors)."""
+    """[vehicle] motor_time_constant_s = 40 ms (a hobby motor): the mission completes within tolerance with the
+    controller's motor compensation (the default) and without it; the lag is really flown (uncompensated, the drones
+    tilt further than on ideal rotors), and compensating it tracks better than not."""
     import msgspec
 
     s = load_scenario(SCENARIOS / "paper-three.toml")
-    lagged = msgspec.structs.replace(s, vehicle=msgspec.structs.replace(s.vehicle, motor_time_constant_s=0.04))
-    report, ideal = run_local(lagged).to_builtins(), local_report("paper-three.toml")
-    assert report["ok"], report["failure"]
-    assert max(report["box"]["waypoint_errors_m"]) < s.plan.tolerance
-    tilt = {r: max(d["max_tilt_deg"] for d in x["drones"].values()) for r, x in (("lag", report), ("ideal", ideal))}
-    assert tilt["lag"] > tilt["ideal"] + 0.2, tilt
+    lagged = msgspec.structs.replace(s.vehicle, motor_time_constant_s=0.04)
+
+    def flown(**controller) -> dict:
+        c = msgspec.structs.replace(s.controller, **controller)
+        return run_local(msgspec.structs.replace(s, vehicle=lagged, controller=c)).to_builtins()
+
+    runs = {"compensated": flown(), "raw": flown(motor_compensation=False), "ideal": local_report("paper-three.toml")}
+    for r in runs.values():
+        assert r["ok"], r["failure"]
+        assert max(r["box"]["waypoint_errors_m"]) < s.plan.tolerance
+    tilt = {k: max(d["max_tilt_deg"] for d in r["drones"].values()) for k, r in runs.items()}
+    track = {k: max(d["tracking_rmse_m"] for d in r["drones"].values()) for k, r in runs.items()}
+    assert tilt["raw"] > tilt["ideal"] + 0.2, tilt
+    assert track["compensated"] < track["raw"], track

@@ -277,3 +277,15 @@ def test_an_agent_is_told_its_model_and_its_sensors_while_the_world_flies_the_tr
     assert host.world.vehicles["d2"].mass == s.vehicle.mass
     assert reply.sensors == s.sensors.resolved() and reply.sensors.preset == "rtk"
     assert SimHost(load_scenario(ROOT / "scenarios" / "paper.toml")).admit(JoinRequest(id="d1")).sensors is None
+
+
+def test_the_emulated_autopilot_flies_and_reports_the_noisy_estimate_its_sensors_give():
+    from cooplift.bridge.vehicle_process import _estimator
+
+    truth = drone_at_rest((1.0, 2.0, 3.0))
+    ideal = _estimator(load_scenario(ROOT / "scenarios" / "paper.toml"), "d1")
+    assert ideal(0.0, truth) is truth
+    gps = _estimator(load_scenario(REALISTIC / "heavy-gps.toml"), "d1")
+    seen = np.array([gps(0.02 * k, truth)[POS] for k in range(500)])
+    assert 0.05 < np.abs(seen - truth[POS]).mean() < 2.0  # off by the preset's ~0.5 m, drifting
+    assert not np.array_equal(seen[0], seen[-1])
