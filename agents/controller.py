@@ -20,7 +20,7 @@ from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_ba
 from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
-from cooplift.state import DRONE_DIM, L_ANG, LIN_DIM, N_INPUTS, QUAT, YAW, euler_to_quat, to_linear, wrap_rad
+from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear, wrap_rad
 
 
 class ControllerInputError(ValueError):
@@ -158,7 +158,7 @@ class Controller:
             flown = [self._last[2]] if flown is None or not len(flown) else flown
         felt = self._through_motors(flown)  # what the rotors gave (their lag known from the vehicle)
         if self.kalman is not None:
-            x, quat, force = self._kalman(x, t_s, t_s if measured_t_s is None else float(measured_t_s), felt)
+            x, quat, force = self._kalman(x, quat, t_s, t_s if measured_t_s is None else float(measured_t_s), felt)
         elif self._last is None:
             self.observer.reset(x)
         else:
@@ -229,9 +229,10 @@ class Controller:
         bound = LEAD_LIMIT * self._hover
         return np.clip(u + np.clip(lead, -bound, bound), 0.0, self.vehicle.max_rotor_force)
 
-    def _kalman(self, y: np.ndarray, t_s: float, t_m_s: float, flown) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(state (12,), attitude quaternion, force (3,)) estimated now from the measurement y (12,) of t_m_s, the
-        ticks flown since the last step told to the filter first."""
+    def _kalman(self, y: np.ndarray, quat: np.ndarray, t_s: float, t_m_s: float,
+                flown) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(state (12,), attitude quaternion, force (3,)) estimated now from the measurement y (12,) (attitude
+        quat) of t_m_s, the ticks flown since the last step told to the filter first."""
         kf, m, g = self.kalman, self.vehicle.mass, self.gravity
         if self._last is not None:
             x_prev, q_prev, _ = self._last
@@ -242,7 +243,8 @@ class Controller:
         self._z = kf.now(t_s)
         x = kf.state(self._z)
         x[YAW] = y[YAW] + wrap_rad(float(x[YAW] - y[YAW]))
-        return x, euler_to_quat(x[L_ANG]), kf.force_n(self._z)
+        return x, quat, kf.force_n(self._z)  # (the measured attitude for the thrust's direction: 0.1 deg off moves
+        # the residual by 0.2 % of the thrust's sideways part, and costs no conversion)
 
     def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
         """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step; none when

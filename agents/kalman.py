@@ -67,17 +67,21 @@ class KalmanModel:
         r[L_ANG] = max(math.radians(sensors.att_std_deg), R_FLOOR["att"])
         r[L_RATE] = max(math.radians(sensors.rate_std_deg_s), R_FLOOR["rate"])
         self.R = np.diag(r**2)
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[float, np.ndarray] = {}
 
     def over(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """(F (n, n), G (n, 8)) of z(t + h) = F z(t) + G [u; 1; r], the inputs held over h (exact)."""
+        FG = self.fused(h)
+        return FG[:, :self.n], FG[:, self.n:]
+
+    def fused(self, h: float) -> np.ndarray:
+        """[F G] (n, n + 8) over h: z(t + h) = [F G] [z(t); u; 1; r] in one product (cached per h)."""
         key = round(h, 12)
         if key not in self._cache:
             n, m = self.n, self.inputs.shape[1]
             block = np.zeros((n + m, n + m))
             block[:n, :n], block[:n, n:] = self.A, self.inputs
-            phi = expm(block * h)
-            self._cache[key] = (phi[:n, :n], phi[:n, n:])
+            self._cache[key] = np.ascontiguousarray(expm(block * h)[:n, :])
         return self._cache[key]
 
     def noise_over(self, h: float) -> np.ndarray:
@@ -106,6 +110,7 @@ class KalmanEstimator:
         self.model, self.dt = KalmanModel(vehicle, gravity, cfg, sensors), dt
         interval = dt * sensors.every_ticks(dt)
         self.K, self.P = self.model.gain(interval)
+        self._whole = self.model.fused(dt)  # [F G] over a whole tick, the common piece
         self.z: np.ndarray | None = None  # the estimate at t_measured_s, the newest measured instant
         self.t_measured_s = -math.inf
         self.flown: list[tuple[float, np.ndarray]] = []  # (start [s], [u; 1; r] (8,)) of each tick since then
@@ -127,10 +132,12 @@ class KalmanEstimator:
         if t_m_s <= self.t_measured_s + 1e-9:  # the same measurement again (none came since)
             return
         z = self._propagate(self.z, self.t_measured_s, t_m_s)
-        innovation = y - self.model.C @ z
+        innovation = y - z[:LIN_DIM]  # (C z: the state, the gyro's bias on the rates)
+        innovation[L_RATE] -= z[self.model.i_bias]
         innovation[YAW] = wrap_rad(float(innovation[YAW]))
         self.z, self.t_measured_s = z + self.K @ innovation, t_m_s
-        self.flown = [f for f in self.flown if f[0] + self.dt > t_m_s + 1e-9]  # what still lies ahead of it
+        while self.flown and self.flown[0][0] + self.dt <= t_m_s + 1e-9:  # what no longer lies ahead of it
+            self.flown.pop(0)
 
     def now(self, t_s: float) -> np.ndarray:
         """(n,) the estimate at t_s, predicted from the newest measured instant through what was flown since."""
@@ -154,6 +161,6 @@ class KalmanEstimator:
         for start, v in self.flown:
             lo, hi = max(start, t_from), min(start + self.dt, t_to)
             if hi - lo > 1e-9:
-                F, G = self.model.over(hi - lo)
-                z = F @ z + G @ v
+                FG = self._whole if abs(hi - lo - self.dt) < 1e-12 else self.model.fused(hi - lo)
+                z = FG @ np.concatenate((z, v))
         return z
