@@ -20,7 +20,7 @@ from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_ba
 from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
-from cooplift.state import DRONE_DIM, LIN_DIM, N_INPUTS, QUAT, YAW, to_linear, wrap_rad
+from cooplift.state import DRONE_DIM, L_ANG, LIN_DIM, N_INPUTS, QUAT, YAW, euler_to_quat, to_linear, wrap_rad
 
 
 class ControllerInputError(ValueError):
@@ -243,8 +243,8 @@ class Controller:
         self._z = kf.now(t_s)
         x = kf.state(self._z)
         x[YAW] = y[YAW] + wrap_rad(float(x[YAW] - y[YAW]))
-        return x, quat, kf.force_n(self._z)  # (the measured attitude for the thrust's direction: 0.1 deg off moves
-        # the residual by 0.2 % of the thrust's sideways part, and costs no conversion)
+        return x, euler_to_quat(x[L_ANG]), kf.force_n(self._z)  # (the estimated attitude for the thrust's
+        # direction: the measured one, 0.3 deg off on rtk, fed 0.5 % of the thrust as sideways noise to the plan)
 
     def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
         """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step; none when
