@@ -143,14 +143,18 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("mass error of the model", fontsize=8)
     fig.colorbar(image, ax=axes[0].tolist(), label="box waypoint error / tolerance (x: not completed)",
                  shrink=0.9)
-    fig.suptitle("cooplift bench realism: noise x model error at each vehicle's motor lag (Kalman estimator)",
+    fig.suptitle("cooplift bench realism: noise x model error at each vehicle's motor lag (Kalman estimator; "
+                 "the ideal row: the paper's observer)",
                  fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
+QUICK_VEHICLES = ("paper", "f450")  # --quick: a smoke test of the benchmark, not a sweep
+
+
 def run(json_path: str | None, quick: bool = False, vehicles=None, workers: int | None = None) -> dict:
-    todo = cells(vehicles or list(VEHICLES), quick)
+    todo = cells(vehicles or (QUICK_VEHICLES if quick else list(VEHICLES)), quick)
     with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
         rows = list(pool.map(fly, todo))
     doc = emit("realism", rows, json_path, notes={

@@ -73,3 +73,16 @@ def test_bench_faults_refuses_an_unknown_fault_in_one_line(capsys):
     assert main(["bench", "faults", "--fault", "lossy_link", "--fault", "meteor"]) == 2
     err = capsys.readouterr().err.strip()
     assert "meteor" in err and "lossy_link" in err and len(err.splitlines()) == 1
+
+
+def test_bench_realism_writes_its_rows_and_a_picture(tmp_path):
+    path = tmp_path / "realism.json"
+    assert main(["bench", "realism", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    assert doc["benchmark"] == "realism" and len(doc["results"]) == 4
+    names = ("vehicle", "sensors", "motor_time_constant_s", "mass_error", "estimator", "completed",
+             "box_error_max_m", "tracking_rmse_m", "force_error_pct")  # (the names: other tools read them)
+    assert all(all(k in row for k in names) for row in doc["results"])
+    assert {r["estimator"] for r in doc["results"]} == {"kalman", "observer"}
+    assert all(r["completed"] for r in doc["results"] if r["estimator"] == "kalman"), doc["results"]
+    assert path.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
