@@ -24,7 +24,7 @@ demo: $(VENV)/.installed-run
 # Four workers on two cores, test by test (pytest-xdist); tests that share a fixture which flies a mission keep to
 # one worker (xdist_group). Many tests wait on a realtime clock or a wall-clock pace (MAVLink, the realtime faults),
 # so two workers left the cores idle: 9:24-9:55 with -n 2, 8:27 with -n 3, 7:15-8:13 with -n 4 (342 tests, one
-# afternoon); beside `stress-ng --cpu 2` -n 4 passed too (10:29).
+# afternoon); beside `stress-ng --cpu 2` -n 4 passed too (10:29). Today's figures: README, Tests.
 # The sources are byte-compiled first: where PYTHONDONTWRITEBYTECODE is set (as on this machine) each of the suite's
 # ~300 processes would otherwise compile them again on import (0.1 CPU-s each).
 test: $(VENV)/.installed-test

@@ -162,7 +162,8 @@ class Sensors(_Config):
     rate_std_deg_s: Std | None = None  # body-rate (gyro) white noise [deg/s]
     gyro_bias_walk_deg_s: Std | None = None  # gyro bias random walk [deg/s per sqrt(s)]; the bias starts at 0
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=10000.0)] | None = None  # measurements per second (None:
-    # every control tick); below the control rate the agent gets a new one every round(1 / (rate dt)) ticks
+    # every control tick); below the control rate a new one comes on the first tick it is due (1 / rate apart, the
+    # phase kept), the last one again in between; the Kalman gain assumes one every round(1 / (rate dt)) ticks
     latency_s: Annotated[float, msgspec.Meta(ge=0, le=1.0)] | None = None  # the measurement's age on arrival
 
     def __post_init__(self) -> None:
@@ -275,7 +276,8 @@ class ControllerConfig(_Config):
     # when the drone's sensors are ideal, else the Kalman filter
     estimator: str | None = None
     # the Kalman filter's process noise: how fast the external force may wander, per sqrt(s), as a fraction of
-    # the drone's weight (its rate, with the ramp model, per s too); unmodelled accelerations [m/s^2, rad/s^2]
+    # the drone's weight (with the ramp model this drives the force's rate, per s, and a tenth of it the force
+    # itself); and the unmodelled accelerations [m/s^2, rad/s^2] (per sqrt(s))
     kalman_force_walk: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.01
     kalman_accel_std: Annotated[float, msgspec.Meta(gt=0, le=100.0)] = 0.05
     kalman_ang_accel_std: Annotated[float, msgspec.Meta(gt=0, le=1000.0)] = 0.5
