@@ -588,4 +588,12 @@ def summary(s: Scenario) -> str:
     else:
         lines.append("  payload: none (drones only)")
     lines.append(f"  thrust margin: {s.thrust_margin:.2f}x the weight carried (needs >= {LIFT_MARGIN}x)")
+    spec = s.sensors.resolved()
+    if not spec.ideal or any(not s.sensors_of(d.id).ideal for d in s.drones):
+        lines.append(f"  sensors: {spec.preset} (position noise up to {s.position_noise_m * 1e3:.3g} mm, "
+                     f"latency {spec.latency_s * 1e3:g} ms), estimator {s.controller.estimator_for(spec)}")
+    u = s.uncertainty
+    if u.mass or u.inertia or u.thrust or u.arm:
+        lines.append(f"  model error: mass {u.mass:.0%}, inertia {u.inertia:.0%}, thrust {u.thrust:.0%}, "
+                     f"arm {u.arm:.0%} (signs drawn per drone from sim.seed)")
     return "\n".join(lines)

@@ -289,3 +289,14 @@ def test_the_emulated_autopilot_flies_and_reports_the_noisy_estimate_its_sensors
     seen = np.array([gps(0.02 * k, truth)[POS] for k in range(500)])
     assert 0.05 < np.abs(seen - truth[POS]).mean() < 2.0  # off by the preset's ~0.5 m, drifting
     assert not np.array_equal(seen[0], seen[-1])
+
+
+def test_check_names_the_sensors_and_the_model_error(capsys):
+    from cooplift.app.cli import main
+
+    assert main(["check", str(REALISTIC / "f450-rtk.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "sensors: rtk (position noise up to 41.2 mm, latency 50 ms), estimator kalman" in out
+    assert "model error: mass 10%" in out
+    assert main(["check", str(ROOT / "scenarios" / "paper.toml")]) == 0
+    assert "sensors" not in capsys.readouterr().out
