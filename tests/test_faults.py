@@ -18,7 +18,10 @@ TRIAL_SPEED = 2.0
 def test_a_frozen_agent_is_seen_within_the_lease_and_the_team_carries_on(short_four):
     """SIGSTOP: nothing closes its link, only Zenoh's lease (1 s, keep-alive every 250 ms) can tell; the target is
     1.25 s. Its rope is released, its drone's failsafe lands it and the rest keep the box up."""
-    got = trial("agent_freeze", seed=3, scenario_path=short_four, window_s=WINDOW_S, speed=TRIAL_SPEED)
+    # at 1x (a 100 ms tick): on 2026-12-21's machine, 1.7x slower than the one the 2x was tuned on, beside a CPU
+    # hog, the on-time agents of the 2x trial came late while the three re-formed, and d3-d4 collided (1 hog run
+    # in 4); the lease is wall time, so the detection it measures is the same at any speed
+    got = trial("agent_freeze", seed=3, scenario_path=short_four, window_s=WINDOW_S, speed=1.0)
     assert got["completed"], (got["failure"], got)
     # the bench's target is 1.25 s; a loaded machine wakes Zenoh's lease timer late, so the test only asks that it
     # was the lease (not before it) and soon after it
