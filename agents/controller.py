@@ -19,6 +19,7 @@ from cooplift.agents.model import hover_input, hover_model
 from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
 from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
+from cooplift.airframe import motor_lag
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
 from cooplift.state import DRONE_DIM, L_ANG, LIN_DIM, N_INPUTS, QUAT, YAW, euler_to_quat, to_linear, wrap_rad
 
@@ -207,8 +208,7 @@ class Controller:
         tau = self.vehicle.motor_time_constant_s
         if flown is None or tau <= 0.0:
             return flown
-        decay = math.exp(-self.dt / tau)
-        mean_gain = 1.0 - tau / self.dt * (1.0 - decay)  # of the step towards the command, over the tick
+        decay, mean_gain = motor_lag(self.dt, tau)
         if self._rotors is None:
             self._rotors = np.asarray(flown[0], dtype=float).copy()
         out = []
@@ -224,7 +224,7 @@ class Controller:
         tau = self.vehicle.motor_time_constant_s
         if tau <= 0.0 or not self.cfg.motor_compensation or self._rotors is None:
             return u
-        gain = 1.0 - tau / self.dt * (1.0 - math.exp(-self.dt / tau))
+        _, gain = motor_lag(self.dt, tau)
         lead = (u - self._rotors) * (1.0 / gain - 1.0)
         bound = LEAD_LIMIT * self._hover
         return np.clip(u + np.clip(lead, -bound, bound), 0.0, self.vehicle.max_rotor_force)

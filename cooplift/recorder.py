@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+from cooplift.airframe import motor_lag
 from cooplift.report import BoxReport, DroneReport, Outcome, Percentiles, Report, ShareSegment
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT, euler_to_quat, quat_to_rotation
@@ -229,11 +230,10 @@ class Recorder:
         total = float(np.sum(cmd.rotor_forces_n))
         if tau <= 0.0:
             return total
-        dt = self.scenario.sim.control_dt
-        decay = np.exp(-dt / tau)
+        decay, mean_gain = motor_lag(self.scenario.sim.control_dt, tau)
         now = self._thrust.get(drone_id, total)
         self._thrust[drone_id] = total + decay * (now - total)
-        return now + (1.0 - tau / dt * (1.0 - decay)) * (total - now)
+        return now + mean_gain * (total - now)
 
     def report(self, final: Snapshot, outcome: Outcome, wall_s: float, *, mode: Mode, clock: Clock,
                pids: dict[str, int] | None = None) -> Report:

@@ -199,6 +199,11 @@ class SensorSpec(_Config):
                 and self.rate_std_deg_s == 0.0 and self.gyro_bias_walk_deg_s == 0.0 and self.latency_s == 0.0
                 and self.rate_hz is None)
 
+    @property
+    def position_noise_m(self) -> float:
+        """[m] the norm of the per-axis position noise: how far off its own position a drone is, typically."""
+        return math.hypot(*self.pos_std_m)
+
     def every_ticks(self, control_dt: float) -> int:
         """A new measurement every this many control ticks."""
         return 1 if self.rate_hz is None else max(1, round(1.0 / (self.rate_hz * control_dt)))
@@ -511,7 +516,7 @@ class Scenario(_Config):
         """[m] the largest position noise of any drone's sensors (the norm of its per-axis standard deviations):
         how well the worst-informed drone can know where it is."""
         specs = [self.sensors_of(d.id) for d in self.drones] + [self.sensors.resolved()]
-        return max(math.hypot(*spec.pos_std_m) for spec in specs)
+        return max(spec.position_noise_m for spec in specs)
 
     def vehicles(self) -> dict[str, Vehicle]:
         """Each initial drone's resolved vehicle, by id."""

@@ -382,7 +382,7 @@ class SimHost:
         """Why two drones that collided could not help it, when their sensors are to blame: the distance between
         two estimates each off by sigma is off by sqrt(2) sigma, and 3 of those beyond the clearance between their
         references (their spacing less a rotor span) is a collision waiting to happen."""
-        noise = max(math.hypot(*self.s.sensors_of(i).pos_std_m) for i in (a, b))
+        noise = max(self.s.sensors_of(i).position_noise_m for i in (a, b))
         refs = {} if self._plan is None else {r.id: np.array(r.pos_m) for r in self._plan.refs}
         if noise == 0 or a not in refs or b not in refs:
             return ""
