@@ -85,6 +85,11 @@ class Launched:
         assert self.report.is_file(), err
         return self.proc.returncode, json.loads(self.report.read_text())
 
+    def logs(self) -> str:
+        """The run's logs (for a failure's message: what each process said)."""
+        folder = self.report.with_name(self.report.stem + "-logs")
+        return "\n".join(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}" for f in sorted(folder.glob("*.log")))
+
     def close(self) -> None:
         if not self.session.is_closed():
             self.session.close()
@@ -314,7 +319,7 @@ def test_a_signal_to_the_launcher_exits_128_plus_n_in_every_phase(launched, shor
         assert report["status"] == "completed" and report["ok"], report["failure"]
         assert f"interrupted{by} after the mission ended (its report is complete)" in run.err, run.err
         return
-    assert (report["status"], report["signal"]) == ("interrupted", name), report
+    assert (report["status"], report["signal"]) == ("interrupted", name), (report["failure"], run.err, run.logs())
     if phase == "start-up":
         assert report["sim_time_s"] == 0.0 and report["failure"] == f"interrupted{by} at t = 0.0 s", report["failure"]
     else:
