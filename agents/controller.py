@@ -15,7 +15,7 @@ import numpy as np
 
 from cooplift.agents.kalman import KalmanEstimator
 from cooplift.agents.linalg import solve_dare
-from cooplift.agents.model import hover_input, hover_model
+from cooplift.agents.model import continuous, discretize, hover_input, hover_model, with_rotor_lag
 from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
 from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
@@ -101,10 +101,16 @@ class Controller:
         cfg = cfg or ControllerConfig()
         sensors = sensors or SensorSpec()
         self.cfg, self.vehicle, self.gravity, self.dt = cfg, vehicle, gravity, dt
-        self.model = hover_model(vehicle, gravity, dt, cfg.discretization)
+        self.model = hover_model(vehicle, gravity, dt, cfg.discretization)  # (the estimators' and the target's)
+        tau = vehicle.motor_time_constant_s
+        self.rotor_states = cfg.motor_states and tau > 0.0  # the MPC plans the commands through the rotors' lag
+        plan_model = self.model
         Q, R = weights(cfg, vehicle, gravity)
-        P = solve_dare(self.model.A, self.model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
-        self.problem = MPCProblem(self.model, Q, R, 0.5 * (P + P.T), cfg.horizon, vehicle.max_rotor_force,
+        if self.rotor_states:  # (always exact: Euler's step of a lag shorter than half a tick is unstable)
+            plan_model = discretize(with_rotor_lag(continuous(vehicle, gravity), tau), dt, "zoh")
+            Q = np.block([[Q, np.zeros((LIN_DIM, N_INPUTS))], [np.zeros((N_INPUTS, LIN_DIM + N_INPUTS))]])
+        P = solve_dare(plan_model.A, plan_model.B, Q, R)  # infinite-horizon LQR cost-to-go as terminal
+        self.problem = MPCProblem(plan_model, Q, R, 0.5 * (P + P.T), cfg.horizon, vehicle.max_rotor_force,
                                   np.deg2rad(cfg.max_tilt_deg), np.deg2rad(cfg.max_rate_deg_s))
         self.backend = make_backend(cfg.backend, self.problem)
         self.observer = DisturbanceObserver(self.model, cfg.poles(dt))
@@ -113,7 +119,7 @@ class Controller:
         self._z: np.ndarray | None = None  # the Kalman estimate now
         self._rotors: np.ndarray | None = None  # with a motor lag: the rotor forces now, as the lag has them [N]
         self.target = SteadyStateTarget(self.model, R)
-        self._gamma, self._free = free_response_map(self.problem)
+        self._gamma, self._free = free_response_map(self.problem)  # (the fallback plan's states: all n of them)
         self._hover = hover_input(vehicle, gravity)
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
         self._plan: np.ndarray | None = None  # (N, 4) last successful plan
@@ -172,25 +178,31 @@ class Controller:
         u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
         d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
         x0 = x
+        pending_felt, rotors_ahead = self._pending_through_motors(pending)
         if len(pending):  # what flies before this command does: plan from the state and force predicted after it
-            residuals = [thrust_residual_n(x, quat, u.sum(), m, g) for u in pending]
+            residuals = [thrust_residual_n(x, quat, u.sum(), m, g) for u in pending_felt]
             if self.kalman is not None:
-                z = self.kalman.predict(self._z, pending, residuals)
+                z = self.kalman.predict(self._z, pending_felt, residuals)
                 x0, force_ahead = self.kalman.state(z), self.kalman.force_n(z)
             else:
-                x0, force_ahead = self.observer.predict(x, pending, residuals)
+                x0, force_ahead = self.observer.predict(x, pending_felt, residuals)
             d_model = force_ahead + thrust_residual_n(x, quat, u_last.sum(), m, g)
         lead_s, ref_acc = self.dt * len(pending), self._ref_acc(ref_vel, t_s)  # the reference when it flies
         ref_ahead = ref + ref_vel * lead_s + 0.5 * ref_acc * lead_s**2  # (with its velocity alone it lags a
         vel_ahead = ref_vel + ref_acc * lead_s  # speeding reference by the lead: 1.74x the tracking error at 2 ticks)
         x_inf, u_inf = self.target.solve(ref_ahead, ref_yaw, d_model)
-        w = pack_w(x0, d_model, x_inf, u_inf, vel_ahead)
+        if self.rotor_states:  # the rotors as they will be, heading for the target's forces
+            w = pack_w(np.concatenate((x0, rotors_ahead)), d_model, np.concatenate((x_inf, u_inf)), u_inf, vel_ahead)
+        else:
+            w = pack_w(x0, d_model, x_inf, u_inf, vel_ahead)
         self.last_w = w  # the QP data of this tick (for checks against a reference solver)
         sol = self.backend.solve(w)
         u, plan, fallback = self._choose(sol, u_inf)
-        u = self._ahead_of_motors(u)
+        if not self.rotor_states:
+            u = self._ahead_of_motors(u)
         plan[0] = u
-        states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(-1, LIN_DIM)
+        states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(
+            -1, self.problem.n)[:, :LIN_DIM]
         predicted = np.vstack([x0, states])
 
         self._last = (x, quat.copy(), pending[0].copy() if len(pending) else u)
@@ -216,6 +228,22 @@ class Controller:
             out.append(self._rotors + mean_gain * (u - self._rotors))
             self._rotors = u + decay * (self._rotors - u)
         return out
+
+    def _pending_through_motors(self, pending: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(the mean rotor forces over each pending tick (d, 4) [N], the rotors after them (4,) [N]), through the
+        motor lag as _through_motors has it (nothing changed); the commands themselves and None on ideal rotors."""
+        tau = self.vehicle.motor_time_constant_s
+        if tau <= 0.0:
+            return pending, None
+        rotors = self._hover if self._rotors is None else self._rotors  # (first step: as good a guess as any)
+        if not len(pending):  # (an on-time link)
+            return pending, rotors
+        decay, mean_gain = motor_lag(self.dt, tau)
+        felt = np.empty_like(pending)
+        for k, u in enumerate(pending):
+            felt[k] = rotors + mean_gain * (u - rotors)
+            rotors = u + decay * (rotors - u)
+        return felt, rotors
 
     def _ahead_of_motors(self, u: np.ndarray) -> np.ndarray:
         """The command (4,) [N] whose first-order response flies the planned forces u as its mean over the coming

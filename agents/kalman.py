@@ -27,6 +27,8 @@ from cooplift.state import L_ANG, L_POS, L_RATE, L_VEL, LIN_DIM, N_DIST, N_INPUT
 R_FLOOR = {"pos": 1e-5, "vel": 1e-4, "att": 1e-5, "rate": 1e-5}  # m, m/s, rad, rad/s (one standard deviation)
 STILL = 1e-9  # [unit^2/s] process noise of the positions and angles, which follow their rates exactly
 
+_ONE = np.ones(1)  # the gravity input, between the rotor forces and the residual force
+
 
 class KalmanModel:
     """The continuous augmented model and its noise, discretised on demand over any interval h (cached)."""
@@ -121,7 +123,7 @@ class KalmanEstimator:
 
     def fly(self, t_start_s: float, u_n: np.ndarray, residual_n: np.ndarray) -> None:
         """The rotor forces u_n (4,) [N] and the known residual force (3,) flown over the tick from t_start_s."""
-        self.flown.append((t_start_s, np.r_[u_n, 1.0, residual_n]))
+        self.flown.append((t_start_s, np.concatenate((u_n, _ONE, residual_n))))  # (np.r_: 10x the time)
 
     def measure(self, y: np.ndarray, t_m_s: float) -> None:
         """A measurement y (12,) of the drone at t_m_s (rates as the gyro reads them, bias and all)."""
@@ -147,7 +149,7 @@ class KalmanEstimator:
         """z (n,) carried over whole ticks with these rotor forces (d, 4) and residual forces (d, 3)."""
         F, G = self.model.over(self.dt)
         for u_n, r_n in zip(inputs_n, residuals_n, strict=True):
-            z = F @ z + G @ np.r_[u_n, 1.0, r_n]
+            z = F @ z + G @ np.concatenate((u_n, _ONE, r_n))
         return z
 
     def force_n(self, z: np.ndarray) -> np.ndarray:

@@ -20,14 +20,14 @@ from cooplift.state import L_ANG, L_POS, L_RATE, L_VEL, LIN_DIM, N_DIST, N_INPUT
 class LinearModel:
     """x[k+1] = A x[k] + B u[k] + b + Bd d (discrete) or the continuous matrices (dt = 0)."""
 
-    A: np.ndarray  # (12, 12)
-    B: np.ndarray  # (12, 4)  [per N]
-    b: np.ndarray  # (12,)    gravity term
-    Bd: np.ndarray  # (12, 3) [per N of disturbance force]
+    A: np.ndarray  # (n, n): n = 12, or 16 with the rotors' lag (with_rotor_lag)
+    B: np.ndarray  # (n, 4)  [per N]
+    b: np.ndarray  # (n,)    gravity term
+    Bd: np.ndarray  # (n, 3) [per N of disturbance force]
     dt: float  # s; 0 for the continuous model
 
     def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
-        """One discrete step (12,) -> (12,)."""
+        """One discrete step (n,) -> (n,)."""
         out = self.A @ x + self.B @ u + self.b
         return out if d is None else out + self.Bd @ d
 
@@ -51,18 +51,30 @@ def continuous(vehicle: Vehicle, gravity: float) -> LinearModel:
 
 def discretize(model: LinearModel, dt: float, method: str = "zoh") -> LinearModel:
     """Exact zero-order hold (inputs, gravity and disturbance held over dt) or forward Euler (the paper's eq. 7-8)."""
+    n = model.A.shape[0]
     if method == "euler":
-        return LinearModel(np.eye(LIN_DIM) + model.A * dt, model.B * dt, model.b * dt, model.Bd * dt, dt)
+        return LinearModel(np.eye(n) + model.A * dt, model.B * dt, model.b * dt, model.Bd * dt, dt)
     if method != "zoh":
         raise ValueError(f"discretization must be 'zoh' or 'euler', not {method!r}")
     inputs = np.hstack([model.B, model.b[:, None], model.Bd])
     m = inputs.shape[1]
-    block = np.zeros((LIN_DIM + m, LIN_DIM + m))
-    block[:LIN_DIM, :LIN_DIM] = model.A
-    block[:LIN_DIM, LIN_DIM:] = inputs
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = model.A
+    block[:n, n:] = inputs
     phi = expm(block * dt)
-    Ad, G = phi[:LIN_DIM, :LIN_DIM], phi[:LIN_DIM, LIN_DIM:]
+    Ad, G = phi[:n, :n], phi[:n, n:]
     return LinearModel(Ad, G[:, :N_INPUTS], G[:, N_INPUTS], G[:, N_INPUTS + 1:], dt)
+
+
+def with_rotor_lag(model: LinearModel, tau_s: float) -> LinearModel:
+    """The continuous model with each rotor's force a first-order lag of its command (time constant tau_s):
+    state (x (12,), f (4,) the rotor forces [N]), input the commands; x' = A x + B f + ..., f' = (u - f) / tau_s."""
+    n, m = model.A.shape[0], model.B.shape[1]
+    A = np.zeros((n + m, n + m))
+    A[:n, :n], A[:n, n:], A[n:, n:] = model.A, model.B, -np.eye(m) / tau_s
+    B = np.vstack([np.zeros((n, m)), np.eye(m) / tau_s])
+    return LinearModel(A, B, np.r_[model.b, np.zeros(m)], np.vstack([model.Bd, np.zeros((m, model.Bd.shape[1]))]),
+                       0.0)
 
 
 def hover_model(vehicle: Vehicle, gravity: float, dt: float, method: str = "zoh") -> LinearModel:

@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from functools import lru_cache
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -32,13 +33,31 @@ from cooplift.agents.model import LinearModel
 from cooplift.state import LIN_DIM, N_DIST, N_INPUTS, PITCH, PITCH_RATE, ROLL, ROLL_RATE
 
 N_SLACK = 4  # roll, pitch, roll rate, pitch rate
-# the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) and its parts
-W_X0 = slice(0, LIN_DIM)
-W_D = slice(W_X0.stop, W_X0.stop + N_DIST)
-W_XINF = slice(W_D.stop, W_D.stop + LIN_DIM)
-W_UINF = slice(W_XINF.stop, W_XINF.stop + N_INPUTS)
-W_VREF = slice(W_UINF.stop, W_UINF.stop + 3)
-W_DIM = W_VREF.stop + 1
+
+
+class WLayout(NamedTuple):
+    """Where the parts of the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) sit, for a model of n states (the
+    hover model's 12, or 16 with the rotors' lag: cooplift.agents.model.with_rotor_lag)."""
+
+    x0: slice
+    d: slice
+    x_inf: slice
+    u_inf: slice
+    v_ref: slice
+    dim: int
+
+
+@lru_cache
+def w_layout(n: int) -> WLayout:
+    x0 = slice(0, n)
+    d = slice(n, n + N_DIST)
+    x_inf = slice(d.stop, d.stop + n)
+    u_inf = slice(x_inf.stop, x_inf.stop + N_INPUTS)
+    v_ref = slice(u_inf.stop, u_inf.stop + 3)
+    return WLayout(x0, d, x_inf, u_inf, v_ref, v_ref.stop + 1)
+
+
+W_X0, W_D, W_XINF, W_UINF, W_VREF, W_DIM = w_layout(LIN_DIM)  # the hover model's
 SLACK_LINEAR = 1e5  # w1: exact-penalty weight per unit of violation [cost / rad or rad/s]
 SLACK_QUADRATIC = 1e2  # w2: keeps the Hessian positive definite
 # DAQP's active-set iterations per solve: our missions need at most 14, closed-loop steps a few dozen; the default
@@ -50,14 +69,22 @@ DAQP_ITER_LIMIT = 500
 class MPCProblem:
     """Everything that defines the QP except the per-tick vector w."""
 
-    model: LinearModel
-    Q: np.ndarray  # (12, 12)
+    model: LinearModel  # n states: the hover model's 12, the rotors' 4 after them when the lag is modelled
+    Q: np.ndarray  # (n, n)
     R: np.ndarray  # (4, 4)
-    P: np.ndarray  # (12, 12) terminal weight
+    P: np.ndarray  # (n, n) terminal weight
     horizon: int
     max_force_n: float
     max_tilt_rad: float
     max_rate_rad_s: float
+
+    @property
+    def n(self) -> int:
+        return self.model.A.shape[0]
+
+    @property
+    def w(self) -> WLayout:
+        return w_layout(self.n)
 
     def constrained_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Indices into the stacked states X = (x_1..x_N) of the limited quantities, their limits and slack index."""
@@ -67,23 +94,22 @@ class MPCProblem:
                                                 (ROLL_RATE, self.max_rate_rad_s), (PITCH_RATE, self.max_rate_rad_s))):
                 if j >= 2 and k == self.horizon:
                     continue  # rate limits on steps 1..N-1 (paper)
-                idx.append((k - 1) * LIN_DIM + state)
+                idx.append((k - 1) * self.n + state)
                 lim.append(limit)
                 slack.append(j)
         return np.array(idx), np.array(lim), np.array(slack)
 
     def stage_weights(self) -> np.ndarray:
-        """(N*12, N*12) block diagonal of Q (steps 1..N-1) and P (step N)."""
-        n = LIN_DIM * self.horizon
+        """(N*n, N*n) block diagonal of Q (steps 1..N-1) and P (step N)."""
         out = np.kron(np.eye(self.horizon), self.Q)
-        out[n - LIN_DIM:, n - LIN_DIM:] = self.P
+        out[-self.n:, -self.n:] = self.P
         return out
 
 
 @dataclass(frozen=True)
 class Solution:
     u_n: np.ndarray  # (N, 4) planned rotor forces [N]
-    states: np.ndarray  # (N, 12) predicted x_1..x_N of the plan (the solver's own, for the sparse problem)
+    states: np.ndarray  # (N, 12) predicted hover-model states (with rotor states: those of the rotors not kept) x_1..x_N of the plan (the solver's own, for the sparse problem)
     slack: np.ndarray  # (4,) violation of (roll, pitch, roll rate, pitch rate) limits [rad, rad/s]
     ok: bool
     status: str
@@ -95,13 +121,13 @@ class Backend(Protocol):
     problem: MPCProblem
 
     def solve(self, w: np.ndarray) -> Solution:
-        """Solve for the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) (W_DIM,)."""
+        """Solve for the per-tick data w = (x0, d, x_inf, u_inf, v_ref, 1) (problem.w.dim,)."""
         ...
 
 
 def prediction_matrices(model: LinearModel, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X = Phi x0 + Gamma U + Lambda c for X = (x_1..x_N), U = (u_0..u_{N-1}): (Phi, Gamma, Lambda)."""
-    n, m = LIN_DIM, N_INPUTS
+    n, m = model.A.shape[0], N_INPUTS
     A, B = model.A, model.B
     Phi = np.zeros((horizon * n, n))
     Gamma = np.zeros((horizon * n, horizon * m))
@@ -119,14 +145,14 @@ def prediction_matrices(model: LinearModel, horizon: int) -> tuple[np.ndarray, n
 
 
 def reference_map(problem: MPCProblem) -> np.ndarray:
-    """(N*12, W_DIM) map of w to the stacked state reference r_1..r_N, r_k = x_inf + (k dt v, v, 0, 0)."""
-    N, dt = problem.horizon, problem.model.dt
-    out = np.zeros((N * LIN_DIM, W_DIM))
+    """(N*n, w.dim) map of w to the stacked state reference r_1..r_N, r_k = x_inf + (k dt v, v, 0, 0)."""
+    N, dt, n, w = problem.horizon, problem.model.dt, problem.n, problem.w
+    out = np.zeros((N * n, w.dim))
     for k in range(1, N + 1):
-        rows = slice((k - 1) * LIN_DIM, k * LIN_DIM)
-        out[rows, W_XINF] = np.eye(LIN_DIM)
-        out[rows.start:rows.start + 3, W_VREF] = k * dt * np.eye(3)
-        out[rows.start + 3:rows.start + 6, W_VREF] = np.eye(3)
+        rows = slice((k - 1) * n, k * n)
+        out[rows, w.x_inf] = np.eye(n)
+        out[rows.start:rows.start + 3, w.v_ref] = k * dt * np.eye(3)
+        out[rows.start + 3:rows.start + 6, w.v_ref] = np.eye(3)
     return out
 
 
@@ -134,22 +160,29 @@ def free_response_map(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
     """(Gamma, M) with X = Gamma U + M w: the predicted states as a map of the per-tick data."""
     model, N = problem.model, problem.horizon
     Phi, Gamma, Lam = prediction_matrices(model, N)
-    M = np.zeros((N * LIN_DIM, W_DIM))
-    M[:, W_X0] = Phi
-    M[:, W_D] = Lam @ model.Bd
+    M = np.zeros((N * problem.n, problem.w.dim))
+    M[:, problem.w.x0] = Phi
+    M[:, problem.w.d] = Lam @ model.Bd
     M[:, -1] = Lam @ model.b
     return Gamma, M
 
 
+def _hover_rows(problem: MPCProblem, stacked: np.ndarray) -> np.ndarray:
+    """The rows of a map to the stacked states X that give the hover model's 12 of each step (the plan's report
+    needs no more, and with rotor states a quarter of the mat-vec is saved)."""
+    rows = (np.arange(problem.horizon)[:, None] * problem.n + np.arange(LIN_DIM)).reshape(-1)
+    return stacked if problem.n == LIN_DIM else np.ascontiguousarray(stacked[rows])
+
+
 def condensed_cost(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
-    """(H (4N, 4N), F (4N, W_DIM)): the cost in the inputs U alone is 0.5 U' H U + (F w)' U + const."""
+    """(H (4N, 4N), F (4N, w.dim)): the cost in the inputs U alone is 0.5 U' H U + (F w)' U + const."""
     N = problem.horizon
     Gamma, M = free_response_map(problem)
     Qbar = problem.stage_weights()
     Rbar = np.kron(np.eye(N), problem.R)
     H = Gamma.T @ Qbar @ Gamma + Rbar
     F = Gamma.T @ Qbar @ (M - reference_map(problem))  # deviation of the free response from the reference
-    F[:, W_UINF] -= Rbar @ np.tile(np.eye(N_INPUTS), (N, 1))
+    F[:, problem.w.u_inf] -= Rbar @ np.tile(np.eye(N_INPUTS), (N, 1))
     return 0.5 * (H + H.T), F
 
 
@@ -166,7 +199,7 @@ class DaqpBackend:
         self.H = np.zeros((nu + N_SLACK, nu + N_SLACK))
         self.H[:nu, :nu] = Hu
         self.H[nu:, nu:] = SLACK_QUADRATIC * np.eye(N_SLACK)
-        self.F = np.zeros((nu + N_SLACK, W_DIM))  # f = F w
+        self.F = np.zeros((nu + N_SLACK, problem.w.dim))  # f = F w
         self.F[:nu] = Fu
         self.F[nu:, -1] = 0.5 * SLACK_LINEAR
         idx, lim, slack = problem.constrained_rows()
@@ -178,7 +211,7 @@ class DaqpBackend:
         self.lim = np.r_[lim, lim]
         self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
-        self.Gamma, self.M = Gamma, M
+        self.Gamma, self.M = _hover_rows(problem, Gamma), _hover_rows(problem, M)
         self.model = daqp.Model()
         self.model.settings = {"iter_limit": DAQP_ITER_LIMIT}
         self._set_up = False
@@ -211,7 +244,7 @@ class OsqpBackend:
 
         self.slack_unit = slack_unit
         self.problem = problem
-        N, n, m = problem.horizon, LIN_DIM, N_INPUTS
+        N, n, m = problem.horizon, problem.n, N_INPUTS
         A, B = problem.model.A, problem.model.B
         nx, nu = N * n, N * m
         self.nx, self.nu = nx, nu
@@ -232,15 +265,16 @@ class OsqpBackend:
         Acon = sp.vstack([Aeq, Abox, Asoft], format="csc")
         self.n_eq = nx
         # equality right-hand side as a map of w: first block A x0 + b + Bd d, the rest b + Bd d
-        E = np.zeros((nx, W_DIM))
-        E[:n, W_X0] = A
-        E[:, W_D] = np.tile(problem.model.Bd, (N, 1))
+        lay = problem.w
+        E = np.zeros((nx, lay.dim))
+        E[:n, lay.x0] = A
+        E[:, lay.d] = np.tile(problem.model.Bd, (N, 1))
         E[:, -1] = np.tile(problem.model.b, N)
         self.E = E
         # q as a map of w: -Qbar r, -Rbar 1 u_inf, w1 / 2
-        Fq = np.zeros((nz, W_DIM))
+        Fq = np.zeros((nz, lay.dim))
         Fq[:nx] = -(Qbar @ reference_map(problem))
-        Fq[nx:nx + nu, W_UINF] = -np.kron(np.eye(N), problem.R) @ np.tile(np.eye(m), (N, 1))
+        Fq[nx:nx + nu, lay.u_inf] = -np.kron(np.eye(N), problem.R) @ np.tile(np.eye(m), (N, 1))
         Fq[nx + nu:, -1] = 0.5 * SLACK_LINEAR * slack_unit
         self.Fq = Fq
         inf = np.inf
@@ -258,7 +292,7 @@ class OsqpBackend:
 
     def _shifted(self, x: np.ndarray) -> np.ndarray:
         """The last solution moved one step on (the usual MPC warm start): x_2..x_N, x_N; u_1..u_{N-1}, u_{N-1}."""
-        n, m = LIN_DIM, N_INPUTS
+        n, m = self.problem.n, N_INPUTS
         X, U = x[:self.nx], x[self.nx:self.nx + self.nu]
         return np.concatenate([X[n:], X[-n:], U[m:], U[-m:], x[self.nx + self.nu:]])
 
@@ -277,7 +311,7 @@ class OsqpBackend:
         ok = res.info.status_val == 1 and res.x is not None and bool(np.all(np.isfinite(res.x)))
         self._last_x = res.x.copy() if ok else None
         x = res.x if res.x is not None else np.full(self.nx + self.nu + N_SLACK, np.nan)
-        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[:self.nx].reshape(-1, LIN_DIM),
+        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[:self.nx].reshape(-1, self.problem.n)[:, :LIN_DIM],
                         x[self.nx + self.nu:] * self.slack_unit, ok,
                         f"osqp:{status}", int(res.info.iter), dt_ms)
 
@@ -290,8 +324,8 @@ class LqrBackend:
     def __init__(self, problem: MPCProblem) -> None:
         self.problem = problem
         H, F = condensed_cost(problem)
-        self.K = -np.linalg.solve(H, F)  # (4N, W_DIM)
-        self.Gamma, self.M = free_response_map(problem)
+        self.K = -np.linalg.solve(H, F)  # (4N, w.dim)
+        self.Gamma, self.M = (_hover_rows(problem, a) for a in free_response_map(problem))
 
     def solve(self, w: np.ndarray) -> Solution:
         t0 = time.perf_counter()
@@ -314,5 +348,5 @@ def make_backend(name: str, problem: MPCProblem) -> Backend:
 
 def pack_w(x0: np.ndarray, d: np.ndarray, x_inf: np.ndarray, u_inf: np.ndarray,
            v_ref: np.ndarray | None = None) -> np.ndarray:
-    """The per-tick data vector (W_DIM,)."""
+    """The per-tick data vector (w_layout(len(x0)).dim,)."""
     return np.concatenate([x0, d, x_inf, u_inf, np.zeros(3) if v_ref is None else v_ref, (1.0,)])

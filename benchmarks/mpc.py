@@ -43,31 +43,57 @@ class CvxpyBackend:
         return Solution(U, np.full((n, 12), np.nan), s, ok, f"cvxpy:{status}", -1, ms)
 
 
-def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
-    """Fly one drone from the ground to (1, 1, 1.5), then at half time to (-1, 0, 1), timing every step."""
-    vehicle = Vehicle()
-    backend = {"cooplift": "daqp", "cooplift_osqp": "osqp", "cooplift_lqr": "lqr"}.get(variant, "daqp")
-    kalman = variant == "cooplift_kalman"  # the same step with the Kalman estimator on mocap (its extra states)
-    ctl = Controller(vehicle, G, DT, ControllerConfig(horizon=horizon, backend=backend),
-                     Sensors(preset="mocap").resolved() if kalman else None)
-    if variant.startswith("cvxpy"):
-        ctl.backend = CvxpyBackend(ctl.problem, rebuild=variant == "cvxpy_rebuild")
-    world = World(DT, 0.001, G)
-    world.add_drone("a", vehicle, (0.0, 0.0, 0.0))
-    step_ms, solve_ms = [], []
-    for k in range(ticks):
-        target = (1.0, 1.0, 1.5) if k < ticks // 2 else (-1.0, 0.0, 1.0)
-        state = world.state("a")
+class ClosedLoop:
+    """One drone flown from the ground to (1, 1, 1.5), then at half time to (-1, 0, 1), every step timed."""
+
+    def __init__(self, variant: str, horizon: int, ticks: int) -> None:
+        realistic = variant == "cooplift_realistic"  # and on rotors that lag 72 ms (RotorPy's Crazyflie): the
+        self.vehicle = Vehicle(motor_time_constant_s=0.072 if realistic else 0.0)  # MPC's 4 rotor states too
+        backend = {"cooplift": "daqp", "cooplift_osqp": "osqp", "cooplift_lqr": "lqr"}.get(variant, "daqp")
+        self.kalman = variant in ("cooplift_kalman", "cooplift_realistic")  # the Kalman estimator on mocap
+        self.ctl = Controller(self.vehicle, G, DT, ControllerConfig(horizon=horizon, backend=backend),
+                              Sensors(preset="mocap").resolved() if self.kalman else None)
+        if variant.startswith("cvxpy"):
+            self.ctl.backend = CvxpyBackend(self.ctl.problem, rebuild=variant == "cvxpy_rebuild")
+        self.world = World(DT, 0.001, G)
+        self.world.add_drone("a", self.vehicle, (0.0, 0.0, 0.0))
+        self.variant, self.horizon, self.ticks = variant, horizon, ticks
+        self.step_ms: list[float] = []
+        self.solve_ms: list[float] = []
+
+    def tick(self, k: int) -> None:
+        target = (1.0, 1.0, 1.5) if k < self.ticks // 2 else (-1.0, 0.0, 1.0)
+        state = self.world.state("a")
         t0 = time.perf_counter()
-        out = ctl.step(state, target, k * DT, measured_t_s=k * DT) if kalman else ctl.step(state, target, k * DT)
-        step_ms.append((time.perf_counter() - t0) * 1e3)
-        solve_ms.append(out.solve_ms)
-        world.step(out.rotor_forces_n[None, :])
-    s = np.array(step_ms[1:])  # the first tick sets the solver up
-    return {"variant": variant, "horizon": horizon, "ticks": ticks, "p50_ms": float(np.median(s)),
-            "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max()),
-            "solver_p50_ms": float(np.median(solve_ms[1:])), "fallbacks": ctl.fallbacks,
-            "soft_limit_ticks": ctl.soft_active_ticks}
+        if self.kalman:
+            out = self.ctl.step(state, target, k * DT, measured_t_s=k * DT)
+        else:
+            out = self.ctl.step(state, target, k * DT)
+        self.step_ms.append((time.perf_counter() - t0) * 1e3)
+        self.solve_ms.append(out.solve_ms)
+        self.world.step(out.rotor_forces_n[None, :])
+
+    def row(self) -> dict:
+        s = np.array(self.step_ms[1:])  # the first tick sets the solver up
+        return {"variant": self.variant, "horizon": self.horizon, "ticks": self.ticks, "p50_ms": float(np.median(s)),
+                "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max()),
+                "solver_p50_ms": float(np.median(self.solve_ms[1:])), "fallbacks": self.ctl.fallbacks,
+                "soft_limit_ticks": self.ctl.soft_active_ticks}
+
+
+def closed_loops(variants, horizon: int, ticks: int) -> list[dict]:
+    """The variants flown side by side, a tick of each in turn: a machine that slows down mid-run slows them all
+    alike, so their ratios hold (run one after the other, the ratio of two identical steps read 0.73 to 1.14)."""
+    loops = [ClosedLoop(v, horizon, ticks) for v in variants]
+    for k in range(ticks):
+        for loop in loops:
+            loop.tick(k)
+    return [loop.row() for loop in loops]
+
+
+def closed_loop(variant: str, horizon: int, ticks: int) -> dict:
+    """One variant alone."""
+    return closed_loops([variant], horizon, ticks)[0]
 
 
 _RSS_PROBE = """
@@ -87,22 +113,23 @@ def controller_rss_mb(horizon: int) -> float:
 
 
 def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=(10, 20)) -> dict:
-    variants = variants or ("cooplift", "cooplift_kalman", "cooplift_osqp", "cooplift_lqr", "cvxpy_param",
+    variants = variants or ("cooplift", "cooplift_kalman", "cooplift_realistic", "cooplift_osqp", "cooplift_lqr", "cvxpy_param",
                             "cvxpy_rebuild")
     rows = []
     for horizon in horizons:
-        group = [closed_loop(v, horizon, ticks) for v in variants]
+        group = closed_loops(variants, horizon, ticks)
         base = {r["variant"]: r for r in group}
         for r in group:
             for ref in ("cvxpy_rebuild", "cvxpy_param"):
                 if ref in base and r["variant"] != ref:
                     r[f"speedup_p50_vs_{ref}"] = base[ref]["p50_ms"] / r["p50_ms"]
-        if "cooplift_kalman" in base and "cooplift" in base:  # the estimator's cost, in the same run
-            base["cooplift_kalman"]["p50_vs_observer"] = base["cooplift_kalman"]["p50_ms"] / base["cooplift"]["p50_ms"]
+        for extra in ("cooplift_kalman", "cooplift_realistic"):  # the estimator's (and rotors') cost, in the same run
+            if extra in base and "cooplift" in base:
+                base[extra]["p50_vs_observer"] = base[extra]["p50_ms"] / base["cooplift"]["p50_ms"]
         rows += group
     rows.append({"variant": "memory", "horizon": max(horizons), "rss_mb": controller_rss_mb(max(horizons))})
     notes = {"targets": "horizon 20, cooplift: p50 <= 0.5 ms, p99 <= 1.5 ms, >= 200x faster than cvxpy_rebuild "
-                        "at p50; rss <= 150 MB; cooplift_kalman p50_vs_observer <= 1.2",
+                        "at p50; rss <= 150 MB; cooplift_kalman and cooplift_realistic p50_vs_observer <= 1.2",
              "loop": "one drone, ground -> (1, 1, 1.5), then (-1, 0, 1); whole Controller.step timed"}
     return emit("mpc", rows, json_path, notes)
 

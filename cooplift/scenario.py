@@ -289,6 +289,9 @@ class ControllerConfig(_Config):
     # with a motor lag: command each tick what makes the lagging rotors give the planned force as its mean over the
     # tick (the lag inverted over one tick; no effect on ideal rotors)
     motor_compensation: bool = True
+    # with a motor lag: the MPC models it (the 4 rotor forces as states, their commands as its inputs), so that it
+    # plans what to command through the lag over its whole horizon; motor_compensation's lead is then not applied
+    motor_states: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cooplift.agents.controller import Controller, ControllerInputError
-from cooplift.agents.model import continuous, discretize, hover_input, hover_model
+from cooplift.agents.model import continuous, discretize, hover_input, hover_model, with_rotor_lag
 from cooplift.agents.mpc import W_D, W_UINF, W_VREF, W_X0, W_XINF, DaqpBackend, MPCProblem, OsqpBackend, Solution
 from cooplift.agents.observer import augmented, observer_gain
 from cooplift.agents.target import SteadyStateTarget
@@ -65,6 +65,58 @@ def test_zoh_and_euler_discretisations():
     assert zoh.B[2, 0] == pytest.approx(DT**2 / 2 / V.mass) and zoh.b[2] == pytest.approx(-G * DT**2 / 2)
     with pytest.raises(ValueError):
         discretize(c, DT, "rk4")
+
+
+def test_the_rotor_lag_model_flies_a_tick_as_the_physics_does():
+    """with_rotor_lag, discretised: the rotors' block is the exact first-order step (e^-dt/tau), and a level drone
+    in the air, its rotors still and commanded 1.2x hover, ends the tick where the simulator's lagging rotors take it
+    (its height and vertical speed within the physics' substep error); the hover model, lag-blind, is far off."""
+    from cooplift.scenario import Vehicle
+    from cooplift.state import LIN_DIM, VEL0
+
+    tau = 0.04
+    v = Vehicle(motor_time_constant_s=tau)
+    lagged = discretize(with_rotor_lag(continuous(v, G), tau), DT)
+    decay = np.exp(-DT / tau)
+    np.testing.assert_allclose(lagged.A[LIN_DIM:, LIN_DIM:], decay * np.eye(4), atol=1e-14)
+    np.testing.assert_allclose(lagged.B[LIN_DIM:], (1 - decay) * np.eye(4), atol=1e-14)
+    u = np.full(4, 1.2 * v.mass * G / 4)
+    x = np.zeros(13)
+    x[2], x[6] = 5.0, 1.0
+    w = World(DT, 0.001)
+    w.add_drone("a", v, (0.0, 0.0, 5.0), state=x)
+    w.rotor_forces_n[:] = 0.0
+    w.step(u[None, :])
+    z0 = np.r_[0, 0, 5.0, np.zeros(9), np.zeros(4)]
+    model = lagged.step(z0, u)
+    truth = (w.states[0, 2], w.states[0, VEL0 + 2])
+    assert model[2] == pytest.approx(truth[0], abs=1e-6) and model[5] == pytest.approx(truth[1], abs=1e-6)
+    np.testing.assert_allclose(model[LIN_DIM:], w.rotor_forces_n[0], rtol=1e-12)
+    blind = hover_model(v, G, DT).step(z0[:LIN_DIM], u)
+    assert abs(blind[5] - truth[1]) > 0.3, (blind[5], truth)
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp", "lqr"])
+def test_the_mpc_with_rotor_states_plans_through_the_lag_on_every_backend(backend):
+    """[controller] motor_states on lagging rotors: 16 states, the same outputs (the plan's 12 states), and DAQP and
+    OSQP agree on the plan."""
+    from cooplift.scenario import Vehicle
+
+    v = Vehicle(motor_time_constant_s=0.05)
+    ctl = Controller(v, G, DT, ControllerConfig(backend=backend, horizon=12))
+    assert ctl.rotor_states and ctl.problem.n == 16
+    out = ctl.step(drone_at_rest((0, 0, 1)), (0.3, 0, 1), 0.0)
+    assert out.predicted_states.shape == (13, 12) and np.all(np.isfinite(out.predicted_states))
+    assert not out.fallback and out.status.startswith(backend)
+    if backend != "lqr":
+        daqp = Controller(v, G, DT, ControllerConfig(horizon=12)).step(drone_at_rest((0, 0, 1)), (0.3, 0, 1), 0.0)
+        np.testing.assert_allclose(out.planned_u_n, daqp.planned_u_n, atol=2e-3)
+    hold = Controller(v, G, DT, ControllerConfig(backend=backend, horizon=12))  # at its reference: the rotors,
+    for k in range(10):  # known to hold the weight, are commanded to keep on doing so (not spun up from zero)
+        held = hold.step(drone_at_rest((0, 0, 1)), (0, 0, 1), k * DT).rotor_forces_n
+    np.testing.assert_allclose(held, hover_input(v, G), rtol=0.01)
+    blind = Controller(v, G, DT, ControllerConfig(backend=backend, horizon=12, motor_states=False))
+    assert blind.problem.n == 12 and not Controller(V, G, DT).rotor_states  # (ideal rotors: no states to add)
 
 
 def test_observer_poles_are_the_requested_ones():

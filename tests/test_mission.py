@@ -404,9 +404,10 @@ def test_a_far_joiner_does_not_hold_the_team_and_a_timeout_names_it(short_three,
 
 @pytest.mark.slow
 def test_the_team_carries_the_box_on_rotors_that_lag_their_commands(local_report):
-    """[vehicle] motor_time_constant_s = 40 ms (a hobby motor): the mission completes within tolerance with the
-    controller's motor compensation (the default) and without it; the lag is really flown (uncompensated, the drones
-    tilt further than on ideal rotors), and compensating it tracks better than not."""
+    """[vehicle] motor_time_constant_s = 40 ms (a hobby motor): the mission completes within tolerance with the MPC
+    modelling the lag (the default: motor_states), with the one-tick lead instead, and with neither; the lag is really
+    flown (blind to it, the drones tilt further than on ideal rotors and misjudge the rope), the lead tracks better
+    than nothing, and the modelled lag tilts no more than on ideal rotors and judges the rope better than blind."""
     import msgspec
 
     s = load_scenario(SCENARIOS / "paper-three.toml")
@@ -416,11 +417,13 @@ def test_the_team_carries_the_box_on_rotors_that_lag_their_commands(local_report
         c = msgspec.structs.replace(s.controller, **controller)
         return run_local(msgspec.structs.replace(s, vehicle=lagged, controller=c)).to_builtins()
 
-    runs = {"compensated": flown(), "raw": flown(motor_compensation=False), "ideal": local_report("paper-three.toml")}
+    runs = {"states": flown(), "lead": flown(motor_states=False),
+            "raw": flown(motor_states=False, motor_compensation=False), "ideal": local_report("paper-three.toml")}
     for r in runs.values():
         assert r["ok"], r["failure"]
         assert max(r["box"]["waypoint_errors_m"]) < s.plan.tolerance
-    tilt = {k: max(d["max_tilt_deg"] for d in r["drones"].values()) for k, r in runs.items()}
-    track = {k: max(d["tracking_rmse_m"] for d in r["drones"].values()) for k, r in runs.items()}
-    assert tilt["raw"] > tilt["ideal"] + 0.2, tilt
-    assert track["compensated"] < track["raw"], track
+    tilt, track, force = ({k: max(d[f] for d in r["drones"].values()) for k, r in runs.items()}
+                          for f in ("max_tilt_deg", "tracking_rmse_m", "disturbance_rmse_n"))
+    assert tilt["raw"] > tilt["ideal"] + 0.2 and tilt["states"] < tilt["ideal"] + 0.1, tilt
+    assert track["lead"] < track["raw"], track
+    assert force["states"] < 0.8 * force["raw"], force
