@@ -21,6 +21,10 @@ class JoinRefused(RuntimeError):
 
 
 _LOG = logging.getLogger("cooplift.agent")
+# how long a join request waits for the simhost's answer: it answers between its ticks, and at its start only once it
+# has compiled its physics (a cold numba cache: 11 s on this machine alone, past the 30 s this once was beside a
+# loaded test suite; the agents of a run then died unanswered). The simhost's own start timeout bounds the start.
+JOIN_REPLY_TIMEOUT_S = 150.0
 
 
 def join(z, keys: Keys, req: JoinRequest, timeout_s: float) -> JoinReply:
@@ -48,7 +52,7 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         ]
         req = JoinRequest(id=drone_id, start=None if start_m is None else tuple(start_m), pid=os.getpid(),
                           host=socket.gethostname()[:255], token=token)
-        reply = join(z, keys, req, start_timeout_s)
+        reply = join(z, keys, req, max(start_timeout_s, JOIN_REPLY_TIMEOUT_S))
         _LOG.info(f"joined run {run!r} at t = {reply.t_s:.1f} s")
         pub = z.declare_publisher(keys.cmd(drone_id))
         fly(AgentNode(reply), inbox, pub.put, keys, drone_id, slow_ms)

@@ -273,15 +273,18 @@ def fly(launch: Launch, on_progress=None) -> tuple[Report | None, str | None]:
     except KeyboardInterrupt as exc:
         interrupted = exc
     except ZenohSetupError as exc:  # our own session: the simhost may have refused its input meanwhile
-        launch.stop()
+        _stop_all(launch)
         _refused(launch, sim)
         return None, str(exc)
     finally:
-        launch.stop()
+        late = _stop_all(launch)  # (a signal that came meanwhile: obeyed once every child is stopped)
+    if interrupted is None and late is not None and not_started is not None:  # the run had already failed: its
+        launch.stopped_by = getattr(late, "signal_name", "SIGINT")  # report stands
+    interrupted = interrupted or late
     signal_name = getattr(interrupted, "signal_name", "SIGINT")
     launch.report_found_at = next((p for p in report_paths if p.is_file()), None)
-    if not_started is not None and interrupted is None:  # the simhost, stopped by us, reported an interruption
-        return _not_started(launch, sim, last, not_started), None
+    if not_started is not None and (interrupted is None or launch.stopped_by):  # the simhost, stopped by us,
+        return _not_started(launch, sim, last, not_started), None  # reported an interruption: say why it was
     if launch.report_found_at is None:
         if last is None:
             if interrupted is not None:  # stopped before the flight began: nothing was measured
@@ -298,6 +301,17 @@ def fly(launch: Launch, on_progress=None) -> tuple[Report | None, str | None]:
     elif interrupted is not None:  # in teardown: the mission had ended, its report stands; the command was stopped
         launch.stopped_by = signal_name
     return report, None
+
+
+def _stop_all(launch: Launch) -> KeyboardInterrupt | None:
+    """Stop every child, to the end even when a signal comes meanwhile (a stop cut short by one left the team
+    running and the report unwritten); returns that signal, to be obeyed after."""
+    try:
+        launch.stop()
+    except KeyboardInterrupt as exc:
+        launch.stop()  # (the handler ignores any further signal: this one runs to its end)
+        return exc
+    return None
 
 
 def _start_team(launch: Launch) -> None:

@@ -300,7 +300,7 @@ def test_a_signal_to_the_launcher_exits_128_plus_n_in_every_phase(launched, shor
     name = signal.Signals(sig).name
     if phase == "start-up":
         run = launched(short_drones)
-        run.wait_for(lambda p: p.tick == 0)
+        run.wait_for(lambda p: p.tick == 0 and not p.ended)  # (a run that ended at its start says tick 0 too)
     elif phase == "flight":  # paced (--speed 2): the signal must reach a run still flying, however late a loaded
         run = launched(short_drones, "--speed", "2")  # machine delivers the progress awaited (unpaced: exit 0)
         run.wait_for(lambda p: p.t_s > 1.0)
