@@ -85,6 +85,8 @@ def closed_loops(variants, horizon: int, ticks: int) -> list[dict]:
     """The variants flown side by side, a tick of each in turn: a machine that slows down mid-run slows them all
     alike, so their ratios hold (run one after the other, the ratio of two identical steps read 0.73 to 1.14)."""
     loops = [ClosedLoop(v, horizon, ticks) for v in variants]
+    if not loops:
+        return []
     for k in range(ticks):
         for loop in loops:
             loop.tick(k)
@@ -117,7 +119,9 @@ def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=
                             "cvxpy_rebuild")
     rows = []
     for horizon in horizons:
-        group = closed_loops(variants, horizon, ticks)
+        ours = [v for v in variants if not v.startswith("cvxpy")]  # (a CVXPY step between two of ours evicts the
+        group = closed_loops(ours, horizon, ticks) + closed_loops(  # caches: the next step read 4.5 ms at p99)
+            [v for v in variants if v.startswith("cvxpy")], horizon, ticks)
         base = {r["variant"]: r for r in group}
         for r in group:
             for ref in ("cvxpy_rebuild", "cvxpy_param"):

@@ -233,22 +233,86 @@ class Uncertainty(_Config):
         return model, 1.0 + sign[5] * self.thrust
 
 
+RopeLength = Annotated[float, msgspec.Meta(ge=0.05, le=100.0)]  # m, unstretched l0
+BodyLength = Annotated[float, msgspec.Meta(gt=0, le=50.0)]  # m, a payload's extent along one body axis
+CONTACT_SINK_M = 2e-4  # a rigid payload's default ground contact: resting on four corners it sinks this much
+# (a stiff spring, its vertical mode sqrt(g / sink) = 221 rad/s at any mass: 0.22 per substep of 1 ms), critically
+# damped
+
+
 class Payload(_Config):
-    mass: Mass = 0.01  # kg, point mass
-    start: Vec3 = (0.0, 0.0, 0.0)  # m, world ENU
-    rope_length: Annotated[float, msgspec.Meta(ge=0.05, le=100.0)] = 1.0  # m, unstretched l0
+    mass: Mass = 0.01  # kg
+    start: Vec3 = (0.0, 0.0, 0.0)  # m, world ENU: where it stands (a body: its centre's x, y, its lowest point's z)
+    rope_length: RopeLength = 1.0  # m, unstretched l0 ([[drones]] rope_length overrides it per drone)
     rope_stiffness: Annotated[float, msgspec.Meta(gt=0, le=1e7)] = 0.11  # N/m
     rope_damping: Annotated[float, msgspec.Meta(ge=0, le=1e5)] = 0.0222  # N s/m, along the rope
     drag_area: DragArea | None = None  # m^2, Cd * A in the wind; None: a cube of 500 kg/m^3 (Cd 1.05)
+    # "point": every rope meets at its centre (the paper's box; the physics as it always was, to the last bit);
+    # "box": a rigid body of `size`, its ropes acting at their hooks (force and torque), its corners on the ground
+    shape: Annotated[str, msgspec.Meta(pattern=r"^(point|box)$")] = "point"
+    size: tuple[BodyLength, BodyLength, BodyLength] | None = None  # m, along its body x, y, z ("box")
+    inertia: tuple[Inertia, Inertia, Inertia] | None = None  # kg m^2, principal, body axes; None: a uniform solid
+    # the hooks [m; body frame, from the centre of mass], at least one per drone of the largest team; None: evenly
+    # spaced on the ellipse inscribed in the top face, the first on its +x axis
+    attach_points: tuple[tuple[float, float, float], ...] | None = None
+    friction: Annotated[float, msgspec.Meta(ge=0, le=2.0)] = 0.5  # Coulomb coefficient against the ground
+    contact_stiffness: Annotated[float, msgspec.Meta(gt=0, le=1e9)] | None = None  # N/m per corner; None: see
+    contact_damping: Annotated[float, msgspec.Meta(ge=0, le=1e7)] | None = None  # N s/m per corner  CONTACT_SINK_M
 
     @property
     def cd_area_m2(self) -> float:
         return self.drag_area if self.drag_area is not None else 1.05 * (self.mass / 500.0) ** (2.0 / 3.0)
 
+    @property
+    def rigid(self) -> bool:
+        return self.shape != "point"
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.start[2] < 0:
             raise ValueError("start: z must be >= 0 (the ground is z = 0)")
+        if not self.rigid:
+            for name in ("size", "inertia", "attach_points", "contact_stiffness", "contact_damping"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: only a rigid payload has one (shape = \"box\"; this one is a point)")
+            return
+        if self.size is None:
+            raise ValueError(f"size: a {self.shape} needs its size [x, y, z] in m")
+        half = [c / 2 for c in self.size]
+        for k, hook in enumerate(self.attach_points or ()):
+            if any(abs(h) > e + 1e-9 for h, e in zip(hook, half, strict=True)):
+                raise ValueError(f"attach_points[{k}]: {list(hook)} m lies outside the {self.shape} "
+                                 f"(half its size: {half} m)")
+        if self.attach_points is not None and len(self.attach_points) < 1:
+            raise ValueError("attach_points: needs at least one hook")
+
+    @property
+    def principal_inertia(self) -> tuple[float, float, float]:
+        """[kg m^2] about its body axes: as given, or a uniform solid box's m (b^2 + c^2) / 12 ..."""
+        if self.inertia is not None:
+            return self.inertia
+        a, b, c = self.size
+        return (self.mass * (b * b + c * c) / 12, self.mass * (a * a + c * c) / 12, self.mass * (a * a + b * b) / 12)
+
+    def hooks(self, n: int) -> tuple[tuple[float, float, float], ...]:
+        """The attach points [m; body frame]: as given, or n evenly spaced on the top face's inscribed ellipse."""
+        if self.attach_points is not None:
+            return tuple(tuple(float(c) for c in h) for h in self.attach_points)
+        a, b, c = (x / 2 for x in self.size)
+        return tuple((a * math.cos(2 * math.pi * k / n), b * math.sin(2 * math.pi * k / n), c) for k in range(n))
+
+    def vertices(self) -> tuple[tuple[float, float, float], ...]:
+        """[m; body frame] the corners of its hull (those that can touch the ground)."""
+        a, b, c = (x / 2 for x in self.size)
+        return tuple((sx * a, sy * b, sz * c) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1))
+
+    def contact(self, gravity: float) -> tuple[float, float]:
+        """(stiffness [N/m], damping [N s/m]) of each corner's ground contact."""
+        omega = math.sqrt(gravity / CONTACT_SINK_M)
+        k = self.contact_stiffness if self.contact_stiffness is not None else \
+            self.mass * gravity / (4 * CONTACT_SINK_M)
+        c = self.contact_damping if self.contact_damping is not None else 2.0 * self.mass * omega / 4
+        return k, c
 
 
 ESTIMATORS = ("observer", "kalman")
@@ -352,6 +416,10 @@ class DroneSpec(_Config):
     hover_thrust: Annotated[float, msgspec.Meta(gt=0, le=1.0)] | None = None
     motor_time_constant_s: MotorTimeConstant | None = None
     sensors: Sensors | None = None  # this drone's own, replacing the scenario's [sensors] whole
+    # its rope: the payload hook it ties to (an index into [payload] attach_points; None: the planner gives it the
+    # nearest free one) and its own length [m] (None: the payload's rope_length)
+    hook: Annotated[int, msgspec.Meta(ge=0)] | None = None
+    rope_length: RopeLength | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -465,12 +533,49 @@ class Scenario(_Config):
                 f"drones: the team's total thrust is {margin:.3f}x the weight of drones plus payload; "
                 f"needs >= {LIFT_MARGIN}x"
             )
-        if self.payload is not None:
+        if self.payload is not None and self.payload.rigid:
+            self._check_body()
+        elif self.payload is not None:
             for i, d in enumerate(self.drones):
-                gap = math.dist(d.start, self.payload.start)
-                if gap > self.payload.rope_length:
+                gap, rope = math.dist(d.start, self.payload.start), self.rope_length_of(d)
+                if gap > rope:
                     raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from the payload, beyond "
-                                     f"rope_length = {self.payload.rope_length:g} m (its rope would be taut at t = 0)")
+                                     f"rope_length = {rope:g} m (its rope would be taut at t = 0)")
+
+    def rope_length_of(self, d: DroneSpec) -> float:
+        return d.rope_length if d.rope_length is not None else self.payload.rope_length
+
+    def _check_body(self) -> None:
+        """A rigid payload: a hook for every drone of its largest team, each named hook one that exists and is
+        nobody else's, every drone within its rope's reach of a hook at the start, and a ground contact RK4
+        resolves."""
+        p, team = self.payload, len(self.drones) + len(self.events)
+        hooks = p.hooks(team)
+        if len(hooks) < team:
+            raise ValueError(f"payload.attach_points: {len(hooks)} hooks for a team of up to {team} drones (one "
+                             f"each)")
+        taken: dict[int, str] = {}
+        rest = (p.start[0], p.start[1], p.start[2] + p.size[2] / 2)  # its centre, resting level
+        for i, d in enumerate(self.drones):
+            if d.hook is not None:
+                if d.hook >= len(hooks):
+                    raise ValueError(f"drones[{i}].hook: {d.hook} is not an attach point (there are {len(hooks)})")
+                if d.hook in taken:
+                    raise ValueError(f"drones[{i}].hook: attach point {d.hook} is taken by {taken[d.hook]}")
+                taken[d.hook] = d.id
+            near = [d.hook] if d.hook is not None else range(len(hooks))
+            gap = min(math.dist(d.start, [r + c for r, c in zip(rest, hooks[h], strict=True)]) for h in near)
+            if gap > self.rope_length_of(d):
+                what = f"its hook {d.hook}" if d.hook is not None else "every hook"
+                raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from {what}, beyond its rope's "
+                                 f"{self.rope_length_of(d):g} m (the rope would be taut at t = 0)")
+        k, c = p.contact(self.sim.gravity)
+        omega, rate = math.sqrt(8 * k / p.mass), 8 * c / p.mass  # all eight corners at once: the stiffest it gets
+        if max(omega, rate) * self.sim.physics_dt > RK4_OMEGA_DT_MAX:
+            raise ValueError(f"sim.physics_dt: {self.sim.physics_dt:g} s is too coarse for the payload's ground "
+                             f"contact (stiffness {k:.4g} N/m, damping {c:.4g} N s/m per corner: {max(omega, rate):.0f}"
+                             f" rad/s on {p.mass:g} kg); RK4 needs physics_dt <= "
+                             f"{RK4_OMEGA_DT_MAX / max(omega, rate):.2g} s (or a softer contact)")
 
     def _resolved_vehicles(self) -> list[Vehicle]:
         out = []

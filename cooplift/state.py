@@ -8,6 +8,11 @@ import math
 import numpy as np
 
 from cooplift.layout import (  # noqa: F401  (the layouts, re-exported beside the math on them)
+    BODY_DIM,
+    BODY_QUAT,
+    BODY_QUAT0,
+    BODY_RATE,
+    BODY_RATE0,
     BOX_DIM,
     BOX_POS,
     BOX_VEL,

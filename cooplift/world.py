@@ -12,7 +12,7 @@ import numpy as np
 
 from cooplift.physics import step_system
 from cooplift.scenario import Payload, Scenario, Vehicle
-from cooplift.state import BOX_DIM, BOX_POS, DRONE_DIM, drone_at_rest
+from cooplift.state import BODY_DIM, BODY_QUAT, BODY_QUAT0, BOX_DIM, DRONE_DIM, POS, drone_at_rest, quat_to_rotation
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,8 @@ class World:
     """Drones + optional box + ropes + ground, advanced by `step` one control tick at a time."""
 
     def __init__(self, control_dt: float, physics_dt: float, gravity: float = 9.81,
-                 payload: Payload | None = None, air_density: float | None = None) -> None:
+                 payload: Payload | None = None, air_density: float | None = None, hooks: int = 4) -> None:
+        """hooks: how many attach points a rigid payload without its own gets (its largest team)."""
         self.control_dt = control_dt
         self.physics_dt = physics_dt
         self.substeps = round(control_dt / physics_dt)
@@ -42,26 +43,54 @@ class World:
         self.vehicles: dict[str, Vehicle] = {}
         self.states = np.zeros((0, DRONE_DIM))
         self.rotor_forces_n = np.zeros((0, 4))  # (N, 4) [N]: what each rotor gives now (it lags its command)
-        self.box = np.zeros(BOX_DIM)
+        self.body = np.zeros(BODY_DIM)  # the payload (cooplift.layout; a point: its quaternion stays level)
+        self.body[BODY_QUAT0] = 1.0
+        self.hook_points = np.zeros((0, 3))  # a rigid payload's attach points [m; body frame]
+        self._rigid = payload is not None and payload.rigid
         if payload is not None:
-            self.box[BOX_POS] = payload.start
+            self.body[:3] = payload.start
+        if self._rigid:
+            k, c = payload.contact(gravity)
+            self.body[2] += payload.size[2] / 2 - payload.mass * gravity / (4 * k)  # resting on its four corners
+            self.hook_points = np.array(payload.hooks(hooks), dtype=float)
+            self._inertia_b = np.array(payload.principal_inertia, dtype=float)
+            self._vertices = np.array(payload.vertices(), dtype=float)
+            self._contact = np.array([k, c, payload.friction])
+        else:
+            self._inertia_b, self._vertices, self._contact = np.ones(3), np.zeros((0, 3)), np.zeros(3)
+        self._anchors = np.zeros((len(self._vertices), 3))  # where each corner sticks to the ground
         self._hooked: dict[str, bool] = {}
+        self._hook_of: dict[str, int | None] = {}  # each drone's attach point (a rigid payload's)
+        self._rope_l0: dict[str, float] = {}
         self._pack()
+
+    @property
+    def box(self) -> np.ndarray:
+        """(6,) the payload's centre of mass: position and velocity (a view of `body`)."""
+        return self.body[:BOX_DIM]
+
+    @property
+    def rigid(self) -> bool:
+        return self._rigid
 
     @classmethod
     def from_scenario(cls, s: Scenario) -> World:
         """A world with the scenario's payload and initial drones on their start poses, all hooked."""
         world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload,
-                    s.wind.air_density if s.wind is not None else None)
-        for d in s.drones:
-            world.add_drone(d.id, d.vehicle(s.vehicle), d.start, hooked=s.payload is not None)
+                    s.wind.air_density if s.wind is not None else None, hooks=len(s.drones) + len(s.events))
+        for d in s.drones:  # (named hooks first: the nearest free one for the rest is then free of them)
+            world.add_drone(d.id, d.vehicle(s.vehicle), d.start, rope_length_m=d.rope_length)
+        for d in sorted(s.drones, key=lambda d: d.hook is None):
+            if s.payload is not None:
+                world.hook(d.id, d.hook)
         return world
 
     # --- team changes (between ticks) -------------------------------------------------------------------------
     def add_drone(self, drone_id: str, vehicle: Vehicle, start_m, hooked: bool = False,
-                  state: np.ndarray | None = None) -> None:
+                  state: np.ndarray | None = None, rope_length_m: float | None = None) -> None:
         """Add a drone at rest at start_m [m; world ENU], its rotors still (or with a full (13,) state, its rotors
-        holding its weight)."""
+        holding its weight); its rope rope_length_m long (None: the payload's). hooked: its rope tied to the
+        payload at once (a rigid one's nearest free hook)."""
         if drone_id in self.vehicles:
             raise ValueError(f"drone {drone_id!r} is already in the world")
         x = drone_at_rest(start_m) if state is None else np.asarray(state, dtype=float).copy()
@@ -69,11 +98,16 @@ class World:
             raise ValueError(f"drone {drone_id!r}: state must be {DRONE_DIM} finite numbers")
         self.ids.append(drone_id)
         self.vehicles[drone_id] = vehicle
-        self._hooked[drone_id] = bool(hooked) and self.payload is not None
+        self._hooked[drone_id] = False
+        self._hook_of[drone_id] = None
+        self._rope_l0[drone_id] = rope_length_m if rope_length_m is not None else \
+            (self.payload.rope_length if self.payload is not None else 1.0)
         self.states = np.vstack([self.states, x[None, :]])
         spin = 0.0 if state is None else vehicle.mass * self.gravity / 4.0
         self.rotor_forces_n = np.vstack([self.rotor_forces_n, np.full((1, 4), spin)])
         self._pack()
+        if hooked and self.payload is not None:
+            self.hook(drone_id)
 
     def remove_drone(self, drone_id: str) -> np.ndarray:
         """Remove a drone; returns its last state."""
@@ -82,18 +116,42 @@ class World:
         self.ids.pop(i)
         del self.vehicles[drone_id]
         del self._hooked[drone_id]
+        del self._hook_of[drone_id]
+        del self._rope_l0[drone_id]
         self.states = np.delete(self.states, i, axis=0)
         self.rotor_forces_n = np.delete(self.rotor_forces_n, i, axis=0)
         self._pack()
         return x
 
-    def hook(self, drone_id: str) -> None:
-        """Attach the drone's rope to the box."""
+    def hook(self, drone_id: str, index: int | None = None) -> None:
+        """Attach the drone's rope to the box: a rigid one's attach point `index`, or (None) the free one nearest
+        to the drone now (the one it had, if it had one)."""
         if self.payload is None:
             raise ValueError("this world has no payload to hook to")
         self.index(drone_id)
+        if self._rigid:
+            taken = {h for i, h in self._hook_of.items() if i != drone_id and h is not None}
+            index = index if index is not None else self._hook_of[drone_id]
+            if index is None:
+                free = [h for h in range(len(self.hook_points)) if h not in taken]
+                if not free:
+                    raise ValueError(f"no free attach point for {drone_id!r}: all {len(self.hook_points)} are taken")
+                at = self.hook_positions_m()
+                index = min(free, key=lambda h: float(np.linalg.norm(at[h] - self.state(drone_id)[POS])))
+            elif not 0 <= index < len(self.hook_points) or index in taken:
+                raise ValueError(f"attach point {index} for {drone_id!r}: "
+                                 + ("taken" if index in taken else f"there are {len(self.hook_points)}"))
+            self._hook_of[drone_id] = index
         self._hooked[drone_id] = True
         self._pack()
+
+    def hook_of(self, drone_id: str) -> int | None:
+        """The attach point a drone's rope is (or was last) tied to; None on a point payload."""
+        return self._hook_of[drone_id]
+
+    def hook_positions_m(self) -> np.ndarray:
+        """(H, 3) the rigid payload's attach points where they are now [m; world ENU]."""
+        return self.body[:3] + self.hook_points @ quat_to_rotation(self.body[BODY_QUAT]).T
 
     def release(self, drone_id: str) -> None:
         """Let go of the drone's rope (its cargo hook opens)."""
@@ -119,6 +177,9 @@ class World:
         self._fmax = np.array([v.max_rotor_force for v in vs], dtype=float)
         self._cd_area = np.array([v.cd_area_m2 for v in vs], dtype=float)
         self._hook_mask = np.array([self._hooked[i] for i in self.ids], dtype=np.bool_)
+        self._l0 = np.array([self._rope_l0[i] for i in self.ids], dtype=float)
+        self._hooks = np.array([self.hook_points[h] if h is not None else (0.0, 0.0, 0.0)
+                                for h in (self._hook_of[i] for i in self.ids)], dtype=float).reshape(-1, 3)
         self.states = np.ascontiguousarray(self.states, dtype=float).reshape(-1, DRONE_DIM)
         self.rotor_forces_n = np.ascontiguousarray(self.rotor_forces_n, dtype=float).reshape(-1, 4)
         tau = np.array([v.motor_time_constant_s for v in vs], dtype=float)
@@ -130,12 +191,13 @@ class World:
 
     # --- stepping -------------------------------------------------------------------------------------------
     def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None,
-             wind_m_s=None, chunks: int = 1, on_chunk=None) -> TickResult:
+             wind_m_s=None, chunks: int = 1, on_chunk=None, payload_force_n=None) -> TickResult:
         """Advance one control tick. rotor_forces_n (N, 4) [N] in `ids` order, clipped to each drone's [0, max]
         (actuator saturation); external_force_n (N, 3) [N; world ENU], constant over the tick; wind_m_s (3,)
         [m/s; world ENU] the air's velocity over the tick (drag on every body from its velocity relative to it).
         chunks > 1 (a divisor of the substeps) calls on_chunk(t_s) inside the tick after each but the last chunk,
-        the states then being those of t_s (a vehicle's telemetry between ticks)."""
+        the states then being those of t_s (a vehicle's telemetry between ticks). payload_force_n (3,) [N; world
+        ENU]: a force on a rigid payload's centre of mass over the tick (a push)."""
         n = len(self.ids)
         u = np.asarray(rotor_forces_n, dtype=float).reshape(n, 4)
         if not np.all(np.isfinite(u)):
@@ -154,13 +216,15 @@ class World:
         if self.substeps % chunks:
             raise ValueError(f"chunks: {chunks} does not divide the {self.substeps} substeps of a tick")
         part, part_rope, part_drag = self.substeps // chunks, np.zeros((n, 3)), np.zeros((n, 3))
+        push = np.zeros(3) if payload_force_n is None else np.asarray(payload_force_n, dtype=float).reshape(3)
+        body = (self._inertia_b, self._hooks, self._vertices, self._contact, push, self._anchors)
         for c in range(chunks):
-            step_system(self.states, self.box, u, ext, self._mass, self._inertia, self._arm, self._kappa,
-                        p is not None, p.mass if p else 1.0, self._hook_mask, p.rope_length if p else 1.0,
+            step_system(self.states, self.body, u, ext, self._mass, self._inertia, self._arm, self._kappa,
+                        p is not None, p.mass if p else 1.0, self._hook_mask, self._l0,
                         p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0, self.gravity, air,
                         self._cd_area, self.physics_dt, part, part_rope if chunks > 1 else rope_mean, rope_end,
                         part_drag if chunks > 1 else drag, self._has_lag, self._lag_decay, self._lag_mean,
-                        self.rotor_forces_n)
+                        self.rotor_forces_n, self._rigid, body)
             if chunks > 1:
                 rope_mean += part_rope / chunks
                 drag += part_drag / chunks

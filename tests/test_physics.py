@@ -81,7 +81,7 @@ def _rope(drone_pos, drone_vel, box_pos, box_vel, l0=1.0, k=0.11, c=0.0222):
     d[0, POS], d[0, VEL], d[0, 6] = drone_pos, drone_vel, 1.0
     box = np.r_[box_pos, box_vel].astype(float)
     out = np.zeros((1, 3))
-    fb = np.array(rope_forces(d, box, np.array([True]), l0, k, c, out))
+    fb = np.array(rope_forces(d, box, np.array([True]), np.array([l0]), k, c, out))
     return out[0], fb
 
 
