@@ -698,6 +698,10 @@ def summary(s: Scenario) -> str:
         p = s.payload
         lines.append(f"  payload: {p.mass * 1e3:g} g on ropes l0 {p.rope_length:g} m, k {p.rope_stiffness:g} N/m, "
                      f"c {p.rope_damping:g} N s/m")
+        if p.rigid:
+            lines.append(f"  payload body: a {p.shape} {' x '.join(f'{c:g}' for c in p.size)} m, inertia "
+                         f"{', '.join(f'{j:.3g}' for j in p.principal_inertia)} kg m^2, "
+                         f"{len(p.hooks(len(s.drones) + len(s.events)))} hooks, friction {p.friction:g}")
     else:
         lines.append("  payload: none (drones only)")
     lines.append(f"  thrust margin: {s.thrust_margin:.2f}x the weight carried (needs >= {LIFT_MARGIN}x)")

@@ -266,3 +266,17 @@ start = [-0.5, 0.0, 0.0]'''}
 def test_a_rigid_payload_that_cannot_be_built_is_refused_by_name(payload, drones, message):
     with pytest.raises(ScenarioError, match=message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
         parse_scenario(_body_scenario(payload, drones), "t.toml")
+
+
+def test_a_rigid_payload_is_read_with_its_defaults_and_summarised():
+    """`shape = "box"` alone: a uniform solid's inertia, hooks evenly on the top face's ellipse (as many as the
+    team), corners at its hull; `cooplift check`'s summary names the body."""
+    from cooplift.scenario import summary
+
+    s = parse_scenario(_body_scenario('shape = "box"\nsize = [0.6, 0.4, 0.2]'), "t.toml")
+    p = s.payload
+    assert p.principal_inertia == pytest.approx((0.5 * (0.16 + 0.04) / 12, 0.5 * (0.36 + 0.04) / 12,
+                                                 0.5 * (0.36 + 0.16) / 12))
+    np.testing.assert_allclose(p.hooks(2), [(0.3, 0.0, 0.1), (-0.3, 0.0, 0.1)], atol=1e-12)
+    assert len(p.vertices()) == 8 and max(v[2] for v in p.vertices()) == 0.1
+    assert "payload body: a box 0.6 x 0.4 x 0.2 m" in summary(s) and "2 hooks" in summary(s)
