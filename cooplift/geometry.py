@@ -51,6 +51,120 @@ def formation(n: int, payload: Payload, gravity: float, rope_angle_deg: float = 
     raise ValueError(f"no formation of {n} drones keeps them {min_separation_m} m apart on these ropes")
 
 
+@dataclass(frozen=True)
+class BodyFormation:
+    """The slots of a team holding a rigid payload level at its heading: each drone above its own hook, its rope
+    leaning out along the hook's horizontal offset from the centre of mass (in proportion to it), the weight shared
+    by the body's statics. Offsets are from the payload's reference point, its bottom centre (on the ground: z = 0)."""
+
+    n: int
+    anchors: dict[str, np.ndarray]  # each drone's hook [m], from the bottom centre, the body level
+    ropes: dict[str, np.ndarray]  # its loaded rope, hook -> slot [m]
+    tensions: dict[str, float]  # static tension [N]
+    shares: dict[str, float]  # each rope's vertical pull over the payload's weight: the statics' load shares
+    rope_angle_rad: float  # the widest rope's angle from the vertical
+
+    def offsets(self) -> dict[str, np.ndarray]:
+        return {i: self.anchors[i] + self.ropes[i] for i in self.anchors}
+
+    @property
+    def radius_m(self) -> float:
+        return max(float(np.linalg.norm(o[:2])) for o in self.offsets().values())
+
+    @property
+    def height_m(self) -> float:
+        return float(np.mean([o[2] for o in self.offsets().values()]))
+
+    @property
+    def tension_n(self) -> float:
+        return max(self.tensions.values())
+
+    @property
+    def separation_m(self) -> float:
+        slots = list(self.offsets().values())
+        return min((float(np.linalg.norm(a - b)) for k, a in enumerate(slots) for b in slots[:k]), default=np.inf)
+
+
+def body_shares(payload: Payload, hooks_b: np.ndarray, gravity: float) -> np.ndarray:
+    """The vertical pull (n,) [N] of each rope on hooks hooks_b (n, 3) [m; body frame] that holds the body level
+    (force and moment balance: sum V = m g, sum V x = sum V y = 0; the least-norm solution when more than three
+    ropes share it). ValueError naming why when none exists with every rope pulling."""
+    weight = payload.mass * gravity
+    a = np.vstack([np.ones(len(hooks_b)), hooks_b[:, 0], hooks_b[:, 1]])
+    pulls, *_ = np.linalg.lstsq(a, np.array([weight, 0.0, 0.0]), rcond=None)
+    if np.abs(a @ pulls - (weight, 0.0, 0.0)).max() > 1e-6 * weight:
+        raise ValueError(f"hooks {hooks_b[:, :2].round(3).tolist()} m cannot hold the {payload.shape} level: its "
+                         f"centre of mass is not above a point the ropes can balance (outside their hooks' hull)")
+    if pulls.min() < -1e-9 * weight:
+        k = int(np.argmin(pulls))
+        raise ValueError(f"the rope at hook {hooks_b[k].round(3).tolist()} m would have to push ({pulls[k]:.3g} N) "
+                         f"to hold the {payload.shape} level")
+    return np.maximum(pulls, 0.0)
+
+
+def body_formation(payload: Payload, hooks_b: dict[str, np.ndarray], rope_m: dict[str, float], gravity: float,
+                   rope_angle_deg: float = 25.0, min_separation_m: float = 0.5) -> BodyFormation:
+    """Static equilibrium of a level rigid payload on each drone's rope (hooks_b: its hook [m; body frame], rope_m:
+    its unstretched length [m]): the vertical pulls from body_shares, each rope leaning out by kappa times its hook's
+    horizontal offset (so the horizontal pulls cancel as the moments do), kappa such that the widest rope leans
+    rope_angle_deg, widened until the slots are min_separation_m apart. ValueError if no level hold exists."""
+    ids = list(hooks_b)
+    r = np.array([hooks_b[i] for i in ids], dtype=float)
+    pulls = body_shares(payload, r, gravity)
+    rho = np.hypot(r[:, 0], r[:, 1])
+    if len(ids) > 1 and rho.max() < 1e-9:
+        raise ValueError(f"every hook lies on the vertical through the {payload.shape}'s centre: {len(ids)} drones "
+                         f"would stand on one another")
+    rest = np.array([0.0, 0.0, payload.size[2] / 2])
+    for angle in np.arange(rope_angle_deg if len(ids) > 1 else 0.0, 80.0, 0.5):
+        kappa = np.tan(np.deg2rad(angle)) / max(rho.max(), 1e-9)
+        lean = np.column_stack([kappa * r[:, 0], kappa * r[:, 1], np.ones(len(ids))])
+        tension = pulls * np.linalg.norm(lean, axis=1)
+        lengths = np.array([rope_m[i] for i in ids]) + tension / payload.rope_stiffness
+        ropes = lean / np.linalg.norm(lean, axis=1)[:, None] * lengths[:, None]
+        f = BodyFormation(len(ids), {i: r[k] + rest for k, i in enumerate(ids)},
+                          {i: ropes[k] for k, i in enumerate(ids)}, {i: float(tension[k]) for k, i in enumerate(ids)},
+                          {i: float(pulls[k] / (payload.mass * gravity)) for k, i in enumerate(ids)},
+                          float(np.arctan(kappa * rho.max())))
+        if f.separation_m >= min_separation_m:
+            return f
+    raise ValueError(f"no level hold of the {payload.shape} keeps its {len(ids)} drones {min_separation_m} m apart")
+
+
+def initial_hooks(payload: Payload, hooks_b: np.ndarray, drones: dict[str, np.ndarray],
+                  named: dict[str, int]) -> dict[str, int]:
+    """Which hook each initial drone's rope ties to: its named one, the others by the least total squared distance
+    from their starts to the free hooks of the body resting level at its start (the simulator and the planner both
+    take it from here)."""
+    from scipy.optimize import linear_sum_assignment
+
+    rest = np.array(payload.start, dtype=float) + (0.0, 0.0, payload.size[2] / 2)
+    out = dict(named)
+    free = [h for h in range(len(hooks_b)) if h not in named.values()]
+    rest_ids = [i for i in drones if i not in named]
+    if rest_ids:
+        cost = np.array([[float(np.sum((drones[i] - rest - hooks_b[h]) ** 2)) for h in free] for i in rest_ids])
+        rows, cols = linear_sum_assignment(cost)
+        out.update({rest_ids[r]: free[c] for r, c in zip(rows, cols, strict=True)})
+    return out
+
+
+def initial_hooks_of(s: Scenario) -> dict[str, int]:
+    """initial_hooks for a scenario with a rigid payload."""
+    p = s.payload
+    points = np.array(p.hooks(len(s.drones) + len(s.events)), dtype=float)
+    return initial_hooks(p, points, {d.id: np.array(d.start, dtype=float) for d in s.drones},
+                         {d.id: d.hook for d in s.drones if d.hook is not None})
+
+
+def nearest_free_hook(hooks_w: np.ndarray, taken: set[int], pos_m: np.ndarray) -> int:
+    """The free hook (an index into hooks_w (H, 3), world ENU) nearest to pos_m: a joiner's."""
+    free = [h for h in range(len(hooks_w)) if h not in taken]
+    if not free:
+        raise ValueError(f"all {len(hooks_w)} hooks are taken")
+    return min(free, key=lambda h: float(np.linalg.norm(hooks_w[h] - pos_m)))
+
+
 SLACK_M = 0.05  # a slack slot leaves the rope this much shorter than its unstretched length
 
 
@@ -170,9 +284,33 @@ def team_problem_of(s: Scenario, n: int) -> tuple[str, str] | None:
     return team_problem(n, carried(s, n), s.sim.gravity, separation_m(s), lift_of(s) if s.payload else None)
 
 
+def check_body_formations(s: Scenario, source: str) -> None:
+    """A rigid payload: the initial team on its hooks, then each joiner on the free hook nearest its start, must
+    hold the body level with every rope pulling (body_formation); ScenarioError naming the field otherwise."""
+    p = s.payload
+    points = np.array(p.hooks(len(s.drones) + len(s.events)), dtype=float)
+    hooks = initial_hooks_of(s)
+    ropes = {d.id: s.rope_length_of(d) for d in s.drones}
+    rest = np.array(p.start, dtype=float) + (0.0, 0.0, p.size[2] / 2)
+    steps = [("drones", None)] + [(f"events[{k}]", e.join) for k, e in enumerate(s.events)]
+    for field, join in steps:
+        if join is not None:
+            hooks[join.id] = nearest_free_hook(rest + points, set(hooks.values()), np.array(join.start))
+            ropes[join.id] = p.rope_length
+        n = len(hooks)
+        try:
+            body_formation(p, {i: points[h] for i, h in hooks.items()}, ropes, s.sim.gravity,
+                           rope_angle_deg(n, p, lift_of(s)), separation_m(s))
+        except ValueError as exc:
+            raise ScenarioError(f"{source}: payload.attach_points: {exc} (team of {n}, {field})") from None
+
+
 def check_formations(s: Scenario, source: str) -> None:
     """Every team size the scenario reaches (initial team, then one more per join) must have a formation;
     raise ScenarioError naming the field otherwise (so nothing starts)."""
+    if s.payload is not None and s.payload.rigid:
+        check_body_formations(s, source)
+        return
     sizes = [(len(s.drones), "drones")] + [(len(s.drones) + k + 1, f"events[{k}]") for k in range(len(s.events))]
     for n, field in sizes:
         problem = team_problem_of(s, n)

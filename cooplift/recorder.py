@@ -192,7 +192,8 @@ class Recorder:
         team = [k for k, f in enumerate(after.failsafe) if not f]
         ids = tuple(after.ids[k] for k in team)
         total = tension[team].sum()
-        if all(after.hooked[k] for k in team) and plan.steady and after.box[2] > BOX_AIRBORNE_Z_M and total > 0:
+        lifted = after.box[2] - self.scenario.payload.rest_height_m > BOX_AIRBORNE_Z_M  # (its lowest point)
+        if all(after.hooked[k] for k in team) and plan.steady and lifted and total > 0:
             shares = tension[team] / total
             seg = self.segments.setdefault(ids, {"from_s": t, "n": 0, "sums": np.zeros(len(ids))})
             seg["to_s"], seg["n"], seg["sums"] = t, seg["n"] + 1, seg["sums"] + shares
@@ -266,7 +267,7 @@ class Recorder:
             final_state = {"box": list(final.box), **final_state}
             box = BoxReport(waypoint_errors_m=self.waypoint_errors, max_height_m=self.box_max_z,
                             min_height_cruise_m=self.box_min_cruise_z, final_position_m=list(final.box[:3]),
-                            landed=bool(final.box[2] <= 0.01))
+                            landed=bool(final.box[2] - s.payload.rest_height_m <= 0.01))
         else:
             box = BoxReport(waypoint_errors_m=self.waypoint_errors, virtual=True)
         return Report(

@@ -267,6 +267,12 @@ class Payload(_Config):
     def rigid(self) -> bool:
         return self.shape != "point"
 
+    @property
+    def rest_height_m(self) -> float:
+        """[m] its centre of mass above its lowest point, level (a point: 0): the box's height off the ground is
+        its centre's z less this."""
+        return self.size[2] / 2 if self.rigid else 0.0
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.start[2] < 0:

@@ -111,6 +111,7 @@ class Event(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True, forbi
     index: int | None = None  # waypoint index
     error_m: float | None = None  # box distance to the waypoint when it was reached
     reason: str | None = None  # why a drone left
+    hook: int | None = None  # hooked: the rigid payload's attach point its rope ties to
 
 
 class DroneState(_Msg, frozen=True):

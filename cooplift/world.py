@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cooplift.geometry import initial_hooks_of, nearest_free_hook
 from cooplift.physics import step_system
 from cooplift.scenario import Payload, Scenario, Vehicle
 from cooplift.state import BODY_DIM, BODY_QUAT, BODY_QUAT0, BOX_DIM, DRONE_DIM, POS, drone_at_rest, quat_to_rotation
@@ -78,11 +79,12 @@ class World:
         """A world with the scenario's payload and initial drones on their start poses, all hooked."""
         world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload,
                     s.wind.air_density if s.wind is not None else None, hooks=len(s.drones) + len(s.events))
-        for d in s.drones:  # (named hooks first: the nearest free one for the rest is then free of them)
+        for d in s.drones:
             world.add_drone(d.id, d.vehicle(s.vehicle), d.start, rope_length_m=d.rope_length)
-        for d in sorted(s.drones, key=lambda d: d.hook is None):
+        hooks = initial_hooks_of(s) if world.rigid else {}
+        for d in s.drones:
             if s.payload is not None:
-                world.hook(d.id, d.hook)
+                world.hook(d.id, hooks.get(d.id))
         return world
 
     # --- team changes (between ticks) -------------------------------------------------------------------------
@@ -133,11 +135,7 @@ class World:
             taken = {h for i, h in self._hook_of.items() if i != drone_id and h is not None}
             index = index if index is not None else self._hook_of[drone_id]
             if index is None:
-                free = [h for h in range(len(self.hook_points)) if h not in taken]
-                if not free:
-                    raise ValueError(f"no free attach point for {drone_id!r}: all {len(self.hook_points)} are taken")
-                at = self.hook_positions_m()
-                index = min(free, key=lambda h: float(np.linalg.norm(at[h] - self.state(drone_id)[POS])))
+                index = nearest_free_hook(self.hook_positions_m(), taken, self.state(drone_id)[POS])
             elif not 0 <= index < len(self.hook_points) or index in taken:
                 raise ValueError(f"attach point {index} for {drone_id!r}: "
                                  + ("taken" if index in taken else f"there are {len(self.hook_points)}"))

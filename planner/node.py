@@ -5,9 +5,10 @@ whose failsafe has taken over are not its business)."""
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
-from cooplift.geometry import lift_of, separation_m
+from cooplift.geometry import initial_hooks_of, lift_of, separation_m
 from cooplift.planner.planner import Observation, Planner
 from cooplift.scenario import Scenario
 from cooplift.state import BOX_POS, BOX_VEL, POS, VEL
@@ -25,9 +26,22 @@ def box_start(s: Scenario) -> tuple[float, float, float]:
 class PlannerNode:
     def __init__(self, scenario: Scenario) -> None:
         self.s = scenario
-        self.planner = Planner(scenario.plan, scenario.payload, scenario.sim.gravity, scenario.sim.control_dt,
+        p = scenario.payload
+        self.rest = np.array([0.0, 0.0, p.rest_height_m if p is not None else 0.0])  # (a rigid payload's centre of
+        # mass above its box point, the bottom centre, which the planner steers: on the ground it is at z = 0)
+        plan = scenario.plan
+        rigid = {}
+        if p is not None and p.rigid:
+            plan = msgspec.structs.replace(plan, waypoints=tuple(tuple((np.array(w) - self.rest).tolist())
+                                                                 for w in plan.waypoints))
+            rigid = dict(hook_points=np.array(p.hooks(len(scenario.drones) + len(scenario.events))),
+                         hook_of=initial_hooks_of(scenario),
+                         rope_m={d.id: d.rope_length for d in scenario.drones if d.rope_length is not None})
+        elif p is not None:
+            rigid = dict(rope_m={d.id: d.rope_length for d in scenario.drones if d.rope_length is not None})
+        self.planner = Planner(plan, p, scenario.sim.gravity, scenario.sim.control_dt,
                                box_start(scenario), {d.id: np.array(d.start) for d in scenario.drones},
-                               separation_m(scenario), lift_of(scenario), scenario.position_noise_m)
+                               separation_m(scenario), lift_of(scenario), scenario.position_noise_m, **rigid)
         self.rejected = 0  # messages the process around it has rejected (reported in every Plan)
 
     def step(self, snap: Snapshot) -> Plan:
@@ -44,7 +58,7 @@ class PlannerNode:
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
         box = None if snap.box is None else np.array(snap.box)
         obs = Observation(snap.t_s, {i: np.array(x[POS]) for i, x in team}, {i: np.array(x[VEL]) for i, x in team},
-                          None if box is None else box[BOX_POS], None if box is None else box[BOX_VEL])
+                          None if box is None else box[BOX_POS] - self.rest, None if box is None else box[BOX_VEL])
         step = p.step(obs)
         refs = tuple(Reference(tick=snap.tick, t_s=snap.t_s, id=i, pos_m=tuple(r.tolist()),
                                vel_m_s=tuple(step.vels_m_s[i].tolist())) for i, r in step.refs_m.items())
@@ -59,5 +73,5 @@ class PlannerNode:
         return sorted(i for i in self.planner.ids if i not in team and i not in leaving)
 
     def goal(self, goal: Goal) -> GoalReply:
-        reason = self.planner.set_goal(goal.waypoints)
+        reason = self.planner.set_goal([np.array(w) - self.rest for w in goal.waypoints])
         return GoalReply(ok=reason is None, reason=reason)

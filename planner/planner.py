@@ -30,9 +30,12 @@ import numpy as np
 from cooplift.geometry import (
     MIN_SEPARATION_M,
     SLACK_M,
+    BodyFormation,
     Formation,
     Lift,
+    body_formation,
     formation,
+    nearest_free_hook,
     rope_angle_deg,
     slack_offset,
     virtual_payload,
@@ -92,12 +95,20 @@ class PlanStep:
 class Planner:
     def __init__(self, plan: Plan, payload: Payload | None, gravity: float, dt: float, box_start_m,
                  drone_starts_m: dict[str, np.ndarray], min_separation_m: float = MIN_SEPARATION_M,
-                 lift: Lift | None = None, position_noise_m: float = 0.0) -> None:
+                 lift: Lift | None = None, position_noise_m: float = 0.0, hook_points=None,
+                 hook_of: dict[str, int] | None = None, rope_m: dict[str, float] | None = None) -> None:
         """min_separation_m: neighbouring slots at least this far apart (geometry.separation_m: from the vehicles'
         size); lift: the lightest drone and the tilt limit, which bound the ropes' angle (geometry.lift_of);
         position_noise_m: the worst drone's position noise (Scenario.position_noise_m), below which no drone can
-        hold its reference, so the settle radius is at least NOISE_SETTLE times it."""
+        hold its reference, so the settle radius is at least NOISE_SETTLE times it.
+        A rigid payload (its box point: the bottom centre, level): hook_points (H, 3) [m; body frame], hook_of the
+        initial team's hooks (geometry.initial_hooks), rope_m each drone's own rope length (the rest: the
+        payload's); each slot then sits above its drone's hook (geometry.body_formation)."""
         self.plan, self.payload, self.gravity, self.dt = plan, payload, gravity, dt
+        self.rigid = payload is not None and payload.rigid
+        self.hook_points = np.zeros((0, 3)) if hook_points is None else np.asarray(hook_points, dtype=float)
+        self.hook_of: dict[str, int] = dict(hook_of or {})
+        self.rope_m: dict[str, float] = dict(rope_m or {})
         self.separation_m = min_separation_m
         self.lift = lift
         self.settle_radius_m = plan.settle_radius or max(SETTLE_FRACTION * plan.tolerance,
@@ -144,7 +155,14 @@ class Planner:
             self.parked[drone_id] = np.asarray(pos_m, dtype=float)
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
-        self._formation(len(self.ids) + 1 + len(self.approaching))  # raises before any change
+        if self.rigid:  # the nearest free hook, as the body rests level at its reference
+            hooks_w = self.box.pos + self._rest + self.hook_points
+            self.hook_of[drone_id] = nearest_free_hook(hooks_w, set(self.hook_of.values()), np.asarray(pos_m))
+        try:
+            self._formation(len(self.ids) + 1 + len(self.approaching), extra=drone_id)  # raises before any change
+        except ValueError:
+            self.hook_of.pop(drone_id, None)
+            raise
         if self._far(np.asarray(pos_m, dtype=float)):
             self.approaching[drone_id] = np.asarray(pos_m, dtype=float)
             return
@@ -189,7 +207,7 @@ class Planner:
             return
         self._assign_slots()
         now = self._current_offsets()
-        self._move_to({i: self._slack(self._slot[i]) if i in self.pending else now[i] for i in self.ids})
+        self._move_to({i: self._slack(i, self._slot[i]) if i in self.pending else now[i] for i in self.ids})
 
     def set_goal(self, waypoints) -> str | None:
         """New box waypoints replacing those not reached yet; the reason if refused (nothing changes then)."""
@@ -213,6 +231,7 @@ class Planner:
     def leave(self, drone_id: str) -> None:
         """A drone leaves: the others re-form around the box, taking up its share over LOAD_S while the box is
         held, and the plan resumes once they have settled."""
+        self.hook_of.pop(drone_id, None)  # (its hook is free again)
         if self.approaching.pop(drone_id, None) is not None:
             return  # it never was in the formation
         self.ids.remove(drone_id)
@@ -227,10 +246,31 @@ class Planner:
         """The payload whose formation n drones fly (without a box: a virtual one, sized for the ring)."""
         return self.payload if self.payload is not None else virtual_payload(n, self.gravity, self.separation_m)
 
-    def _formation(self, n: int) -> Formation:
+    def _formation(self, n: int, extra: str | None = None) -> Formation | BodyFormation:
+        """The formation of n drones (a rigid payload: the team's and `extra`'s hooks)."""
         payload = self._geometry(n)
         lift = self.lift if self.payload is not None else None
-        return formation(n, payload, self.gravity, rope_angle_deg(n, payload, lift), self.separation_m)
+        angle = rope_angle_deg(n, payload, lift)
+        if not self.rigid:
+            return formation(n, payload, self.gravity, angle, self.separation_m)
+        team = [*self.ids, *self.approaching, *([extra] if extra else [])]
+        return body_formation(payload, {i: self.hook_points[self.hook_of[i]] for i in team},
+                              {i: self._rope(i) for i in team}, self.gravity, angle, self.separation_m)
+
+    def _rope(self, drone_id: str) -> float:
+        """[m] a drone's own rope length (unstretched)."""
+        return self.rope_m.get(drone_id, self.geometry_payload.rope_length)
+
+    @property
+    def _rest(self) -> np.ndarray:
+        """A rigid payload's centre of mass above its box point (its bottom centre) when level."""
+        return np.array([0.0, 0.0, self.payload.size[2] / 2 if self.rigid else 0.0])
+
+    def _anchor(self, drone_id: str) -> np.ndarray:
+        """Where a drone's rope is tied, from the box point (a point payload: the point itself)."""
+        if not self.rigid:
+            return np.zeros(3)
+        return self._rest + self.hook_points[self.hook_of[drone_id]]
 
     @property
     def geometry_payload(self) -> Payload:
@@ -239,6 +279,9 @@ class Planner:
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
         self.formation = self._formation(len(self.ids))
+        if self.rigid:  # each drone's slot is above its own hook
+            self._slot = {i: o for i, o in self.formation.offsets().items() if i in self.ids}
+            return
         goals = self.formation.offsets()
         now = self._current_offsets()
         slot = assign(np.array([now[i] for i in self.ids]), goals)
@@ -247,10 +290,13 @@ class Planner:
     def _reform(self, loaded: set[str], min_s: float = 1.0) -> None:
         """New slots for the current team; drones in `loaded` go to their loaded slot, the others to a slack one."""
         self._assign_slots()
-        self._move_to({i: self._slot[i] if i in loaded else self._slack(self._slot[i]) for i in self.ids}, min_s)
+        self._move_to({i: self._slot[i] if i in loaded else self._slack(i, self._slot[i]) for i in self.ids}, min_s)
 
-    def _slack(self, offset: np.ndarray) -> np.ndarray:
-        return slack_offset(offset, self.geometry_payload.rope_length, self.slack_m)
+    def _slack(self, drone_id: str, offset: np.ndarray, slack_m: float | None = None) -> np.ndarray:
+        """The slot with this drone's rope slack (slack_m short of its length; None: slack_m of the team)."""
+        anchor = self._anchor(drone_id)
+        return anchor + slack_offset(offset - anchor, self._rope(drone_id),
+                                     self.slack_m if slack_m is None else slack_m)
 
     @property
     def slack_m(self) -> float:
@@ -267,8 +313,7 @@ class Planner:
         """The ropes take the load over LOAD_S of tension, not of travel: first to where each rope is just taut
         (quickly: nothing pulls yet), then to the loaded slots over LOAD_S. On a stiff rope the whole load comes in
         its last centimetre of stretch, which a single move would cross in a fraction of a second."""
-        l0 = self.geometry_payload.rope_length
-        self._move_to({i: slack_offset(loaded[i], l0, 0.0) for i in self.ids})
+        self._move_to({i: self._slack(i, loaded[i], 0.0) for i in self.ids})
         self._then = ({i: loaded[i] for i in self.ids}, self.load_s)
 
     def _move_to(self, targets: dict[str, np.ndarray], min_s: float = 1.0) -> None:
@@ -340,14 +385,14 @@ class Planner:
         it had to."""
         if self.payload is None or not self._box_left_ground:
             return False
-        reach = self.geometry_payload.rope_length - self.slack_m
         now = self._current_offsets()
         targets, far = dict(now), False
         for i in self.pending:
-            d = self._refs[i] - box_obs
+            reach, hook = self._rope(i) - self.slack_m, box_obs + self._anchor(i)
+            d = self._refs[i] - hook
             r = float(np.linalg.norm(d))
             if r > reach + self.hook_radius_m:
-                targets[i] = now[i] + (box_obs + d * (reach / r)) - self._refs[i]
+                targets[i] = now[i] + (hook + d * (reach / r)) - self._refs[i]
                 far = True
         if far:
             self._move_to(targets)
@@ -447,13 +492,13 @@ class Planner:
         waits until it has settled."""
         if self.moving or self._within_reach(box_obs):
             return False
-        reach = self.geometry_payload.rope_length
         ready = [i for i in sorted(self.pending)
                  if np.linalg.norm(obs.drone_pos_m[i] - self._refs[i]) < self.hook_radius_m
-                 and (self.payload is None or np.linalg.norm(obs.drone_pos_m[i] - box_obs) <= reach)]
+                 and (self.payload is None
+                      or np.linalg.norm(obs.drone_pos_m[i] - box_obs - self._anchor(i)) <= self._rope(i))]
         for i in ready:
             self.pending.discard(i)
-            self._events.append(Event(t=self._t, kind=EventKind.HOOKED, id=i))
+            self._events.append(Event(t=self._t, kind=EventKind.HOOKED, id=i, hook=self.hook_of.get(i)))
         if ready and not self.pending and self.phase != Phase.GATHER:  # while gathering all are at slack slots already
             self._assign_slots()  # from where the drones are now, so the synchronised paths do not cross
             self._move_to({i: self._slot[i] for i in self.ids}, min_s=self.load_s)
@@ -507,7 +552,7 @@ class Planner:
             if not self._released and settled and self.box.at_rest and on_ground:
                 self._events.append(Event(t=self._t, kind=EventKind.BOX_LANDED))
                 self._released = True
-                self._move_to({i: self._slack(self._slot[i]) for i in self.ids}, min_s=self.load_s)
+                self._move_to({i: self._slack(i, self._slot[i]) for i in self.ids}, min_s=self.load_s)
             elif self._released and settled:
                 self._start_landing()
         elif self.phase == Phase.LANDING:

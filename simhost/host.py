@@ -10,6 +10,7 @@ One tick k, in this order (the local runner and the simhost process both follow 
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 
@@ -36,6 +37,8 @@ from cooplift.wire import (
     Snapshot,
 )
 from cooplift.world import World
+
+_LOG = logging.getLogger("cooplift.sim")
 
 LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission fails
 MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails
@@ -258,12 +261,22 @@ class SimHost:
         self.rec.plan(plan)
         for e in plan.events:
             if e.kind == EventKind.HOOKED and self.world.payload is not None and e.id in self.world.ids:
-                self.world.hook(e.id)
+                self._hook(e.id, e.hook)
         if plan.done:
             ok = len(self.rec.waypoint_errors) == plan.waypoints_total
             self.outcome = Outcome(Status.COMPLETED) if ok else \
                 Outcome.failed("the plan ended before every waypoint was reached")
         return plan.done
+
+    def _hook(self, drone_id: str, hook: int | None) -> None:
+        """Tie a drone's rope to the hook the planner named; one that is taken or not there is refused (logged),
+        and the nearest free one taken instead, if there is one (the run goes on)."""
+        try:
+            self.world.hook(drone_id, hook)
+        except ValueError as exc:
+            _LOG.warning(f"hooking {drone_id}: {exc}")
+            if hook is not None:
+                self._hook(drone_id, None)
 
     def step(self, commands: dict[str, Command], actuators: dict[str, Command] | None = None, chunks: int = 1,
              on_chunk=None) -> Snapshot:

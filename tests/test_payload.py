@@ -280,3 +280,74 @@ def test_a_rigid_payload_is_read_with_its_defaults_and_summarised():
     np.testing.assert_allclose(p.hooks(2), [(0.3, 0.0, 0.1), (-0.3, 0.0, 0.1)], atol=1e-12)
     assert len(p.vertices()) == 8 and max(v[2] for v in p.vertices()) == 0.1
     assert "payload body: a box 0.6 x 0.4 x 0.2 m" in summary(s) and "2 hooks" in summary(s)
+
+
+def _tilt_deg(body: np.ndarray) -> float:
+    """The body's tilt from level (its z axis from the vertical) [deg]."""
+    return math.degrees(math.acos(min(1.0, quat_to_rotation(body[BODY_QUAT])[2, 2])))
+
+
+@pytest.mark.slow
+def test_a_fourth_drone_joins_a_box_in_cruise_and_takes_the_free_corner():
+    """payloads/box-join.toml: three drones lift a box by three of its four top corners, a fourth joins in cruise.
+    The statics decide the shares (three corners of a square: the middle one carries nothing, the other two half
+    each; four: a quarter each, within 0.02), the joiner's rope goes to the free corner, every waypoint is reached
+    within tolerance, and the box stays within 5 deg of level in cruise while the load changes hands."""
+    from cooplift.app.local import LocalMission
+    from cooplift.scenario import SCENARIOS, load_scenario
+
+    s = load_scenario(SCENARIOS / "payloads" / "box-join.toml")
+    mission = LocalMission(s)
+    tilts: list[float] = []
+    report = mission.run(lambda m, t: tilts.append(_tilt_deg(m.host.world.body)) if m.host.phase == "cruise"
+                         else None)
+    assert report.ok, report.failure
+    assert max(report.box.waypoint_errors_m) <= s.plan.tolerance
+    assert mission.host.world.hook_of("d4") == 3
+    segments = {tuple(seg.team): seg.shares for seg in report.load_share_segments}
+    three, four = segments[("d1", "d2", "d3")], segments[("d1", "d2", "d3", "d4")]
+    assert abs(three["d1"] - 0.5) <= 0.02 and three["d2"] <= 0.02 and abs(three["d3"] - 0.5) <= 0.02, three
+    assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
+    assert tilts and max(tilts) <= 5.0, max(tilts)
+
+
+@pytest.mark.slow
+def test_a_bar_carried_by_its_two_ends_completes_level():
+    """payloads/bar-two.toml: a 2 m bar, one drone at each end: completed within tolerance, half the load each,
+    within 10 deg of level in cruise."""
+    from cooplift.app.local import LocalMission
+    from cooplift.scenario import SCENARIOS, load_scenario
+
+    s = load_scenario(SCENARIOS / "payloads" / "bar-two.toml")
+    mission = LocalMission(s)
+    tilts: list[float] = []
+    report = mission.run(lambda m, t: tilts.append(_tilt_deg(m.host.world.body)) if m.host.phase == "cruise"
+                         else None)
+    assert report.ok, report.failure
+    assert max(report.box.waypoint_errors_m) <= s.plan.tolerance and report.box.landed
+    assert all(abs(d.load_share - 0.5) <= 0.02 for d in report.drones.values())
+    assert tilts and max(tilts) <= 10.0, max(tilts)
+
+
+def test_the_statics_share_a_body_by_its_hooks_and_refuse_what_cannot_hold_it_level():
+    """body_shares: hooks at x = 1 and -0.5 m carry 1/3 and 2/3 of the weight (an off-centre hook carries more);
+    body_formation leans each rope out with its hook and balances; a team whose hooks all lie to one side of the
+    centre of mass is refused, by name, at `cooplift check`."""
+    from cooplift.geometry import body_formation, body_shares
+
+    p = Payload(mass=1.0, shape="box", size=(2.0, 0.2, 0.1))
+    pulls = body_shares(p, np.array([[1.0, 0.0, 0.05], [-0.5, 0.0, 0.05]]), G)
+    np.testing.assert_allclose(pulls, [G / 3, 2 * G / 3], rtol=1e-12)
+    f = body_formation(p, {"a": np.array([1.0, 0.0, 0.05]), "b": np.array([-0.5, 0.0, 0.05])},
+                       {"a": 1.0, "b": 1.0}, G)
+    force = sum(f.tensions[i] * f.ropes[i] / np.linalg.norm(f.ropes[i]) for i in "ab")
+    np.testing.assert_allclose(force, [0.0, 0.0, G], atol=1e-9)  # the ropes hold the weight, nothing sideways
+    assert f.shares == pytest.approx({"a": 1 / 3, "b": 2 / 3})
+    with pytest.raises(ValueError, match="cannot hold the box level"):
+        body_shares(p, np.array([[1.0, 0.0, 0.05], [0.5, 0.1, 0.05]]), G)
+    one_sided = _body_scenario('shape = "box"\nsize = [0.6, 0.6, 0.3]\nattach_points = [[0.3, 0.3, 0.15], '
+                               '[0.3, -0.3, 0.15]]')
+    from cooplift.geometry import check_formations
+
+    with pytest.raises(ScenarioError, match=r"payload.attach_points: .*cannot hold the box level.*team of 2"):
+        check_formations(parse_scenario(one_sided, "t.toml"), "t.toml")
