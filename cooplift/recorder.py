@@ -14,6 +14,7 @@ import msgspec
 import numpy as np
 
 from cooplift.airframe import motor_lag
+from cooplift.geometry import body_shares
 from cooplift.report import BoxReport, DroneReport, Outcome, Percentiles, Report, ShareSegment
 from cooplift.scenario import Scenario
 from cooplift.state import POS, QUAT, euler_to_quat, quat_to_rotation
@@ -96,6 +97,11 @@ class Recorder:
     _last_refs: dict[str, np.ndarray] = field(default_factory=dict)
     _models: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     _thrust: dict[str, float] = field(default_factory=dict)  # with a motor lag: each drone's total rotor force [N]
+    tilt_sq_sum: float = 0.0  # a rigid payload's tilt in the cruise [deg^2], summed over ticks
+    tilt_n: int = 0
+    tilt_max: float = 0.0
+    heading_max: float = 0.0
+    box_attitude: np.ndarray | None = None  # its quaternion now
 
     def __post_init__(self) -> None:
         self.waypoints_total = len(self.scenario.plan.waypoints)  # a goal sent at run time may change it
@@ -193,14 +199,46 @@ class Recorder:
         ids = tuple(after.ids[k] for k in team)
         total = tension[team].sum()
         lifted = after.box[2] - self.scenario.payload.rest_height_m > BOX_AIRBORNE_Z_M  # (its lowest point)
+        body = after.box_attitude is not None
+        if body:
+            self._body_tick(after, plan)
+            pull = np.maximum(-np.asarray(after.rope_force_n, dtype=float)[team, 2], 0.0)  # (what holds the weight:
+            total = pull.sum()  # the statics' shares are of it)
         if all(after.hooked[k] for k in team) and plan.steady and lifted and total > 0:
-            shares = tension[team] / total
+            shares = pull / total if body else tension[team] / total
             seg = self.segments.setdefault(ids, {"from_s": t, "n": 0, "sums": np.zeros(len(ids))})
+            if body and "predicted" not in seg:
+                seg["predicted"] = self._predicted_shares(after, team)
             seg["to_s"], seg["n"], seg["sums"] = t, seg["n"] + 1, seg["sums"] + shares
             if plan.phase == Phase.CRUISE:
                 for k, i in enumerate(ids):
                     self.drones[i].share_sum += float(shares[k])
                     self.drones[i].n_share += 1
+
+    def _body_tick(self, after: Snapshot, plan: Plan) -> None:
+        """A rigid payload's tilt and heading in the cruise, and its attitude now."""
+        q = np.asarray(after.box_attitude[:4])
+        self.box_attitude = q
+        if plan.phase != Phase.CRUISE:
+            return
+        r = quat_to_rotation(q)
+        tilt = float(np.degrees(np.arccos(np.clip(r[2, 2], -1.0, 1.0))))
+        heading = abs(float(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))  # (held at its start: 0)
+        self.tilt_sq_sum += tilt * tilt
+        self.tilt_n += 1
+        self.tilt_max = max(self.tilt_max, tilt)
+        self.heading_max = max(self.heading_max, heading)
+
+    def _predicted_shares(self, after: Snapshot, team: list[int]) -> dict[str, float]:
+        """The statics' shares (geometry.body_shares) of the body's weight for this team's hooks."""
+        p = self.scenario.payload
+        points = np.array(p.hooks(len(self.scenario.drones) + len(self.scenario.events)))
+        hooks = [after.hooks[k] for k in team]
+        try:
+            pulls = body_shares(p, points[hooks], self.scenario.sim.gravity)
+        except ValueError:  # (no level hold for this team: nothing to predict)
+            return {}
+        return {after.ids[k]: float(v / pulls.sum()) for k, v in zip(team, pulls, strict=True)}
 
     def _model_error(self, drone_id: str) -> tuple[float, float, float] | None:
         """(model mass / true mass, true rotor force / commanded, its motor time constant [s]) of a drone whose
@@ -268,6 +306,13 @@ class Recorder:
             box = BoxReport(waypoint_errors_m=self.waypoint_errors, max_height_m=self.box_max_z,
                             min_height_cruise_m=self.box_min_cruise_z, final_position_m=list(final.box[:3]),
                             landed=bool(final.box[2] - s.payload.rest_height_m <= 0.01))
+            if final.box_attitude is not None:
+                rms = float(np.sqrt(self.tilt_sq_sum / self.tilt_n)) if self.tilt_n else None
+                box = msgspec.structs.replace(
+                    box, tilt_rms_deg=rms, tilt_max_deg=self.tilt_max if self.tilt_n else None,
+                    heading_error_max_deg=self.heading_max if self.tilt_n else None,
+                    final_attitude=list(final.box_attitude[:4]))
+                final_state["box"] = list(final.box) + list(final.box_attitude)
         else:
             box = BoxReport(waypoint_errors_m=self.waypoint_errors, virtual=True)
         return Report(
@@ -283,14 +328,16 @@ class Recorder:
             deadline_misses=final.deadline_misses, rejected_messages=final.rejected_messages,
             load_share_segments=[
                 ShareSegment(team=list(team), from_s=seg["from_s"], to_s=seg["to_s"],
-                             shares=dict(zip(team, (seg["sums"] / seg["n"]).tolist(), strict=True)))
+                             shares=dict(zip(team, (seg["sums"] / seg["n"]).tolist(), strict=True)),
+                             **({"predicted": seg["predicted"]} if seg.get("predicted") else {}))
                 for team, seg in self.segments.items()],
             events=self.events, final_state=final_state)
 
 
 class Trace:
-    """Per-tick time series of a run (opt-in), saved as one .npz: for each body its times and states, and for each
-    drone its reference, rotor forces, rope force (mean over the tick) and force estimate."""
+    """Per-tick time series of a run (opt-in), saved as one .npz: for each body its times and states (a rigid
+    payload's attitude too, box/attitude), and for each drone its reference, rotor forces, rope force (mean over the
+    tick) and force estimate."""
 
     def __init__(self) -> None:
         self.series: dict[str, list] = {}
@@ -302,6 +349,8 @@ class Trace:
         if after.box is not None:
             self.add("box/t_s", after.t_s)
             self.add("box/state", after.box)
+        if after.box_attitude is not None:  # a rigid payload: quaternion (w, x, y, z) and body rates [rad/s]
+            self.add("box/attitude", after.box_attitude)
         for k, i in enumerate(after.ids):
             ref, cmd = plan.ref(i), commands.get(i)
             if ref is None or cmd is None:  # a drone its failsafe flies: no reference, no agent command

@@ -98,6 +98,12 @@ class BoxReport(Struct):
     min_height_cruise_m: float | None | UnsetType = UNSET
     final_position_m: list[float] | None | UnsetType = UNSET
     landed: bool | None | UnsetType = UNSET
+    # a rigid payload: its tilt from level over the cruise [deg] (RMS and max), its heading's largest error [deg]
+    # against the one held, and its final attitude (quaternion w, x, y, z)
+    tilt_rms_deg: float | None | UnsetType = UNSET
+    tilt_max_deg: float | None | UnsetType = UNSET
+    heading_error_max_deg: float | None | UnsetType = UNSET
+    final_attitude: list[float] | UnsetType = UNSET
 
 
 class ShareSegment(Struct):
@@ -105,6 +111,7 @@ class ShareSegment(Struct):
     from_s: float
     to_s: float
     shares: dict[str, float]
+    predicted: dict[str, float] | UnsetType = UNSET  # a rigid payload: the statics' shares for this team's hooks
 
 
 class Report(Struct, kw_only=True):

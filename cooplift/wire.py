@@ -51,6 +51,7 @@ Mode = Literal["local", "distributed"]  # one process, or one per role over Zeno
 Vec3 = tuple[float, float, float]
 State13 = Annotated[tuple[float, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
 Box6 = Annotated[tuple[float, ...], msgspec.Meta(min_length=6, max_length=6)]
+Attitude7 = Annotated[tuple[float, ...], msgspec.Meta(min_length=7, max_length=7)]  # quat (w, x, y, z), body rates
 Rotors4 = Annotated[tuple[float, ...], msgspec.Meta(min_length=4, max_length=4)]
 Tick = Annotated[int, msgspec.Meta(ge=0, le=2**40)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=2**31)]
@@ -199,10 +200,19 @@ class Snapshot(_Msg, frozen=True):
     rejected_messages: Count = 0
     wind_m_s: Vec3 | None = None  # the air's velocity over the last tick [m/s; world ENU]; None: no [wind]
     wind_force_n: tuple[Vec3, ...] = ()  # the wind's drag on each drone over the last tick (mean) [N]; () if no wind
+    # a rigid payload: its attitude (quaternion body -> world, body rates [rad/s]; cooplift.layout) and each drone's
+    # hook (an index into its attach points, -1 for none); None and () for a point payload
+    box_attitude: Attitude7 | None = None
+    hooks: tuple[int, ...] = ()
 
     def check(self) -> None:
         super().check()
         n = len(self.ids)
+        if self.hooks and len(self.hooks) != n:
+            raise ValueError(f"hooks: {len(self.hooks)} rows for {n} drones")
+        _bounded("box_attitude", self.box_attitude or ())
+        if self.box_attitude is not None and abs(math.hypot(*self.box_attitude[:4]) - 1.0) > 1e-6:
+            raise ValueError("box_attitude: its quaternion must have unit norm")
         if len(set(self.ids)) != n:
             raise ValueError("ids: duplicate drone ids")
         if self.wind_force_n and len(self.wind_force_n) != n:

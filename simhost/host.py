@@ -22,7 +22,7 @@ from cooplift.report import Outcome, Report, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.sensors import SensorModel
 from cooplift.simhost.failsafe import Failsafe
-from cooplift.state import POS, QUAT, RATE, VEL
+from cooplift.state import BOX_DIM, POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Clock,
     Command,
@@ -225,6 +225,9 @@ class SimHost:
                 hooked=tuple(w.is_hooked(i) for i in w.ids), failsafe=tuple(i in self.failsafes for i in w.ids),
                 rope_force_n=tuple(self._rope.get(i, (0.0, 0.0, 0.0)) for i in w.ids),
                 box=tuple(w.box.tolist()) if w.payload is not None else None, events=tuple(self._events),
+                **({} if not w.rigid else dict(
+                    box_attitude=tuple(w.body[BOX_DIM:].tolist()),
+                    hooks=tuple(-1 if w.hook_of(i) is None else w.hook_of(i) for i in w.ids))),
                 deadline_misses=self.deadline_misses, rejected_messages=self.rejected_messages,
                 **({} if self.wind is None else dict(
                     wind_m_s=tuple(self.wind.last.tolist()),

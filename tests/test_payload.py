@@ -309,6 +309,12 @@ def test_a_fourth_drone_joins_a_box_in_cruise_and_takes_the_free_corner():
     assert abs(three["d1"] - 0.5) <= 0.02 and three["d2"] <= 0.02 and abs(three["d3"] - 0.5) <= 0.02, three
     assert all(abs(v - 0.25) <= 0.02 for v in four.values()), four
     assert tilts and max(tilts) <= 5.0, max(tilts)
+    box = report.box  # the report says the same: tilt over the cruise, the shares against the statics' prediction
+    assert box.tilt_max_deg == pytest.approx(max(tilts)) and 0 < box.tilt_rms_deg <= box.tilt_max_deg
+    assert box.heading_error_max_deg < 1.0 and abs(np.linalg.norm(box.final_attitude) - 1.0) < 1e-9
+    for seg in report.load_share_segments:
+        assert all(abs(seg.shares[i] - seg.predicted[i]) <= 0.02 for i in seg.team), seg
+    assert report.final_state["box"][6:10] == box.final_attitude
 
 
 @pytest.mark.slow

@@ -236,3 +236,29 @@ def test_viewer_spawn_starts_the_native_viewer_on_loopback_and_a_viewer_that_exi
             os.kill(pid, signal.SIGKILL)
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(10)
+
+
+def test_a_rigid_payload_is_recorded_oriented_with_its_ropes_at_the_hooks_and_its_tilt(tmp_path):
+    """payloads/bar-two.toml's first 40 s to an .rrd: world/box carries a pose per tick (an oriented box of the
+    bar's size), plots/box/tilt_deg its tilt, and the ropes end at the bar's ends, not its centre; trace.npz has
+    box/attitude."""
+    import numpy as np
+
+    rrd, trace = tmp_path / "bar.rrd", tmp_path / "trace.npz"
+    scenario = tmp_path / "bar-40s.toml"
+    scenario.write_text((ROOT / "scenarios" / "payloads" / "bar-two.toml").read_text()
+                        .replace("duration = 200.0", "duration = 40.0"))
+    main(["run", str(scenario), "--local", "--quiet", "--rrd", str(rrd), "--trace", "--out", str(tmp_path / "o"),
+          "--report", str(tmp_path / "report.json")])
+    verify(rrd)
+    rows = rows_per_entity(rrd)
+    assert rows["/world/box"] > 300 and rows["/plots/box/tilt_deg"] > 300, rows
+    printed = subprocess.run([str(RERUN), "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True,
+                             check=True).stdout
+    assert "Quaternion" in printed or "quaternion" in printed
+    arrays = np.load(tmp_path / "o" / "trace.npz")
+    att = arrays["box/attitude"]
+    assert att.shape[1] == 7 and np.allclose(np.linalg.norm(att[:, :4], axis=1), 1.0)
+    box, d1 = arrays["box/state"][-1, :3], arrays["d1/state"][-1, :3]
+    assert abs(d1[0] - box[0]) > 1.3  # d1 flies above the bar's end, a metre out, plus its rope's lean (1.7 m here;
+    # the slots of a point box: 0.9 m)

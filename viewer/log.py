@@ -15,6 +15,7 @@ Entities (world ENU, z up, metres):
     plots/solve_ms/<id>           QP solve time
     plots/tension_n/<id>          rope tension
     plots/box/height_m            box height
+    plots/box/tilt_deg            a rigid payload's tilt from level (world/box is then oriented, its size)
     plots/wind/<id>/{x,y,z}       with [wind]: the wind's drag on each drone [N]; plots/wind/air_m_s the wind
 (grouped by quantity, then drone: a view's contents are a path prefix, which holds every drone, joiners too)
     events                        phase, waypoint, join, hook, leave, ... as text
@@ -31,7 +32,7 @@ import rerun.blueprint as rrb
 
 from cooplift.airframe import rotor_positions_m
 from cooplift.scenario import Scenario
-from cooplift.state import BOX_POS, POS, QUAT
+from cooplift.state import BOX_POS, POS, QUAT, quat_to_rotation
 from cooplift.wire import Command, Plan, Snapshot
 
 TIMELINE = "sim_time"
@@ -67,7 +68,7 @@ def blueprint() -> rrb.Blueprint:
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/plots/force", name="force estimate vs rope [N]"),
             rrb.TimeSeriesView(origin="/plots", contents=["/plots/tension_n/**", "/plots/box/**"],
-                               name="rope tensions [N], box height [m]"),
+                               name="rope tensions [N], box height [m], tilt [deg]"),
             rrb.TimeSeriesView(origin="/plots/rotors", name="rotor forces [N]"),
             rrb.TimeSeriesView(origin="/plots/solve_ms", name="QP solve time [ms]"),
             rrb.TimeSeriesView(origin="/plots/wind", name="wind drag [N], wind [m/s]"),
@@ -93,7 +94,13 @@ class RunLog:
         rec.log("world/waypoints", rr.Points3D(scenario.plan.waypoints, radii=0.03, colors=(60, 200, 60),
                                                labels=[str(k + 1) for k in range(len(scenario.plan.waypoints))]),
                 static=True)
-        rec.log("world/box", rr.Boxes3D(half_sizes=[(0.05, 0.05, 0.05)], colors=(200, 140, 60)), static=True)
+        self.hook_points = np.zeros((0, 3))  # a rigid payload's attach points [m; body frame]
+        if p is not None and p.rigid:  # an oriented box of its size, its ropes to their hooks
+            self.hook_points = np.array(p.hooks(len(scenario.drones) + len(scenario.events)))
+            rec.log("world/box", rr.Boxes3D(half_sizes=[tuple(c / 2 for c in p.size)], colors=(200, 140, 60)),
+                    static=True)
+        else:
+            rec.log("world/box", rr.Boxes3D(half_sizes=[(0.05, 0.05, 0.05)], colors=(200, 140, 60)), static=True)
         rec.log("world/ground", rr.Boxes3D(centers=[(*centre, -0.005)], half_sizes=[(*half, 0.005)],
                                            colors=(90, 90, 90, 60)), static=True)
 
@@ -124,8 +131,16 @@ class RunLog:
         for e in snap.events + (plan.events if plan is not None else ()):
             rec.log("events", rr.TextLog(_describe(e), level="INFO"))
         box = None if snap.box is None else np.array(snap.box[BOX_POS])
-        if box is not None:
+        hooks_w = None
+        if box is not None and snap.box_attitude is not None:
+            qw, qx, qy, qz = snap.box_attitude[:4]
+            rotation = quat_to_rotation(np.array(snap.box_attitude[:4]))
+            hooks_w = box + self.hook_points @ rotation.T
+            self._column("world/box", snap.t_s, centers=box, quaternions=(qx, qy, qz, qw))  # rerun: xyzw
+            self._scalar("plots/box/tilt_deg", snap.t_s, float(np.degrees(np.arccos(min(1.0, rotation[2, 2])))))
+        elif box is not None:
             self._column("world/box", snap.t_s, centers=box)
+        if box is not None:
             self._scalar("plots/box/height_m", snap.t_s, box[2])
         refs = {r.id: r for r in plan.refs} if plan is not None else {}
         ropes, rope_colours, rope_ids, plans, plan_ids = [], [], [], [], []
@@ -147,7 +162,7 @@ class RunLog:
             tension = float(np.linalg.norm(rope))
             if box is not None:
                 if snap.hooked[k]:
-                    ropes.append([pos, box])
+                    ropes.append([pos, box if hooks_w is None else hooks_w[snap.hooks[k]]])
                     rope_colours.append(tension_colour(tension, self.share_n))
                     rope_ids.append(i)
                 self._scalar(f"plots/tension_n/{i}", snap.t_s, tension)
