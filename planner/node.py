@@ -58,7 +58,8 @@ class PlannerNode:
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
         box = None if snap.box is None else np.array(snap.box)
         obs = Observation(snap.t_s, {i: np.array(x[POS]) for i, x in team}, {i: np.array(x[VEL]) for i, x in team},
-                          None if box is None else box[BOX_POS] - self.rest, None if box is None else box[BOX_VEL])
+                          None if box is None else box[BOX_POS] - self.rest, None if box is None else box[BOX_VEL],
+                          None if snap.box_attitude is None else np.array(snap.box_attitude))
         step = p.step(obs)
         refs = tuple(Reference(tick=snap.tick, t_s=snap.t_s, id=i, pos_m=tuple(r.tolist()),
                                vel_m_s=tuple(step.vels_m_s[i].tolist())) for i, r in step.refs_m.items())

@@ -79,6 +79,7 @@ class Observation:
     drone_vel_m_s: dict[str, np.ndarray]
     box_pos_m: np.ndarray | None  # None when there is no payload
     box_vel_m_s: np.ndarray | None
+    box_attitude: np.ndarray | None = None  # a rigid payload: quaternion (w, x, y, z) and body rates [rad/s]
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,7 @@ class Planner:
         self._hold_at: np.ndarray | None = None  # where the box reference is brought to rest while holding
         self._events: list[Event] = []
         self._queued: list[Event] = []  # reported with the next step
+        self._body_motion = (0.0, 0.0)  # a rigid payload's tilt and spin, at its farthest corner (_corner_motion)
         self._reform(loaded=set())
 
     # --- team changes ---------------------------------------------------------------------------------------
@@ -358,6 +360,7 @@ class Planner:
         self.box.speed = self._box_speed()
         self.box.step(self._box_target(), self.dt)
         box_obs, box_vel = self._observed_box(obs)
+        self._body_motion = self._corner_motion(obs)
         if self.phase == Phase.CRUISE and not holding and self.box.at_rest and self.payload is not None:
             err = self.box.pos[2] - box_obs[2]
             self._z_corr = float(np.clip(self._z_corr + HEIGHT_GAIN_1_S * err * self.dt, -HEIGHT_LIMIT_M,
@@ -519,15 +522,27 @@ class Planner:
         velocity below settle_radius_m per second, on average (so gusts that shake the team for a moment do not
         reset the count)."""
         err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
+        tilt_m, spin_m_s = self._body_motion
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
             self._window.clear()
-        self._window.append((err, box_vel))
+        self._window.append((max(err, tilt_m), box_vel, spin_m_s))
         if self._t - self._settled_since < self.plan.settle_s:
             return False
-        errors, vels = zip(*self._window, strict=True)
-        drift = float(np.linalg.norm(np.mean(vels, axis=0)))
+        errors, vels, spins = zip(*self._window, strict=True)
+        drift = float(np.linalg.norm(np.mean(vels, axis=0))) + float(np.mean(spins))
         return float(np.mean(errors)) < self.settle_radius_m and drift < self.settle_radius_m
+
+    def _corner_motion(self, obs: Observation) -> tuple[float, float]:
+        """A rigid payload's tilt and spin as its farthest corner moves with them: (how far the tilt lifts or drops
+        it [m], how fast the spin moves it [m/s]); they count in the settle rule as a drone's error and the box's
+        drift do. (0, 0) for a point payload."""
+        if obs.box_attitude is None or not self.rigid:
+            return 0.0, 0.0
+        reach = float(np.linalg.norm(self.payload.size)) / 2
+        q = np.asarray(obs.box_attitude[:4])
+        tilt = 2.0 * float(np.arctan2(np.hypot(q[1], q[2]), abs(q[0])))  # (from level, whatever the heading)
+        return tilt * reach, float(np.linalg.norm(obs.box_attitude[4:])) * reach
 
     def _advance(self, obs: Observation, box_obs: np.ndarray, settled: bool) -> None:
         if not self._box_left_ground and box_obs[2] > 0.02:

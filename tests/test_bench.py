@@ -87,3 +87,15 @@ def test_bench_realism_writes_its_rows_and_a_picture(tmp_path):
     assert {r["estimator"] for r in doc["results"]} == {"kalman", "observer"}
     assert all(r["completed"] for r in doc["results"] if r["estimator"] == "kalman"), doc["results"]
     assert path.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_payloads_measures_a_rigid_payload_against_its_targets(tmp_path):
+    """--quick flies the bar: its row says whether it met issue 22's targets, from the figures it measured."""
+    path = tmp_path / "payloads.json"
+    assert main(["bench", "payloads", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    (row,) = doc["results"]
+    assert doc["benchmark"] == "payloads" and row["payload"] == "bar-two"
+    assert row["completed"] and row["targets_met"], row
+    assert row["box_error_max_m"] <= row["tolerance_m"] and row["tilt_max_deg"] <= row["tilt_limit_deg"]
+    assert row["share_error_max"] <= 0.02

@@ -563,3 +563,15 @@ def test_ten_10_mb_payloads_leave_the_simhost_as_it_was(tmp_path):
         reap(sim)
     assert grown < 10.0, f"the simhost kept +{grown:.1f} MB"
     assert 1 <= json.loads(report.read_text())["rejected_messages"] <= small  # the big ones never reached it
+
+
+def test_a_rigid_payload_flies_distributed_to_the_local_runs_very_numbers(launched, local_report):
+    """payloads/box-join.toml as separate processes (the joiner's agent started at its time, its hook named in the
+    planner's event and tied by the simhost): every figure of the report, the box's tilt and attitude included,
+    equals the --local run's to the last bit."""
+    path = ROOT / "scenarios" / "payloads" / "box-join.toml"
+    run = launched(path)
+    code, report = run.finish()
+    assert code == 0, report["failure"]
+    assert report["box"]["tilt_max_deg"] > 0 and len(report["box"]["final_attitude"]) == 4
+    assert_same_flight(report, local_report(path), exact=True)
