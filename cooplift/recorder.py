@@ -223,11 +223,14 @@ class Recorder:
             return
         r = quat_to_rotation(q)
         tilt = float(np.degrees(np.arccos(np.clip(r[2, 2], -1.0, 1.0))))
-        heading = abs(float(np.degrees(np.arctan2(r[1, 0], r[0, 0]))))  # (held at its start: 0)
+        yaw = float(np.arctan2(r[1, 0], r[0, 0]))
         self.tilt_sq_sum += tilt * tilt
         self.tilt_n += 1
         self.tilt_max = max(self.tilt_max, tilt)
-        self.heading_max = max(self.heading_max, heading)
+        if plan.steady:  # (against the heading the planner holds it at; a turn in progress is not an error)
+            held = plan.heading_rad or 0.0
+            error = abs(float(np.degrees(np.arctan2(np.sin(yaw - held), np.cos(yaw - held)))))
+            self.heading_max = max(self.heading_max, error)
 
     def _predicted_shares(self, after: Snapshot, team: list[int]) -> dict[str, float]:
         """The statics' shares (geometry.body_shares) of the body's weight for this team's hooks."""

@@ -464,6 +464,9 @@ class Plan(_Config):
     settle_radius: Annotated[float, msgspec.Meta(gt=0, le=10.0)] | None = None
     # m: a joiner hooks its rope when this close to its slot (None: 0.1 m, or the tolerance if tighter)
     hook_radius: Annotated[float, msgspec.Meta(gt=0, le=10.0)] | None = None
+    # a rigid payload's heading: "held" as it started, or "route": turned along each leg of the route (the team
+    # turns it, 30 degrees a move, at each waypoint before the next leg)
+    heading: Annotated[str, msgspec.Meta(pattern=r"^(held|route)$")] = "held"
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -245,9 +245,11 @@ class Plan(_Msg, frozen=True):
     steady: bool = True  # no formation change is in progress
     done: bool = False
     rejected: Count = 0  # messages the planner has rejected so far
+    heading_rad: float | None = None  # a rigid payload: the heading the team holds it at now (world ENU, from +x)
 
     def check(self) -> None:
         super().check()
+        _bounded("heading_rad", (self.heading_rad,) if self.heading_rad is not None else ())
         for r in self.refs:
             r.check()
             if r.tick != self.tick:

@@ -65,7 +65,7 @@ class PlannerNode:
                                vel_m_s=tuple(step.vels_m_s[i].tolist())) for i, r in step.refs_m.items())
         return Plan(tick=snap.tick, t_s=snap.t_s, phase=step.phase, waypoint=step.waypoint,
                     waypoints_total=len(p.waypoints), refs=refs, events=tuple(step.events), steady=step.steady,
-                    done=step.done, rejected=self.rejected)
+                    done=step.done, rejected=self.rejected, heading_rad=p.heading if p.rigid else None)
 
     def missing(self, snap: Snapshot) -> list[str]:
         """Team drones the snapshot should hold (flown by agents) but does not, and that are not leaving in it."""

@@ -42,6 +42,7 @@ from cooplift.geometry import (
 )
 from cooplift.planner.formation import Shaper, assign, smoothstep
 from cooplift.scenario import COORD_LIMIT_M, Payload, Plan
+from cooplift.state import wrap_rad
 from cooplift.wire import Event, EventKind, Phase
 
 ACCEL_M_S2 = 0.1  # box-reference acceleration limit: gentle, the box is a pendulum
@@ -68,6 +69,15 @@ FAR_JOIN_M = 5.0  # a joiner farther than this (or 3 rope lengths) from the box 
 APPROACH_SPEED = 3.0  # ... at this many times plan.speed (it carries nothing)
 SWING_SHARE = 0.5  # the planner damps the box's swing once each drone's share of it is this fraction of its mass
 SWING_ZETA = 0.2  # ... to this damping ratio of the box's pendulum
+
+
+TURN_STEP_RAD = np.deg2rad(30.0)  # the payload turned this far per formation move, at most ([plan] heading "route")
+
+
+def _yaw(angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation about the vertical by angle_rad."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -145,6 +155,8 @@ class Planner:
         self._events: list[Event] = []
         self._queued: list[Event] = []  # reported with the next step
         self._body_motion = (0.0, 0.0)  # a rigid payload's tilt and spin, at its farthest corner (_corner_motion)
+        self.heading = 0.0  # [rad] a rigid payload's heading the slots hold it at (it starts at 0)
+        self._heading_goal = 0.0  # [plan] heading = "route": the next leg's, turned to TURN_STEP_RAD a move
         self._reform(loaded=set())
 
     # --- team changes ---------------------------------------------------------------------------------------
@@ -272,7 +284,7 @@ class Planner:
         """Where a drone's rope is tied, from the box point (a point payload: the point itself)."""
         if not self.rigid:
             return np.zeros(3)
-        return self._rest + self.hook_points[self.hook_of[drone_id]]
+        return self._rest + _yaw(self.heading) @ self.hook_points[self.hook_of[drone_id]]
 
     @property
     def geometry_payload(self) -> Payload:
@@ -281,8 +293,9 @@ class Planner:
     def _assign_slots(self) -> None:
         """Slots for the current team, assigned by minimum total squared travel from where the drones are going."""
         self.formation = self._formation(len(self.ids))
-        if self.rigid:  # each drone's slot is above its own hook
-            self._slot = {i: o for i, o in self.formation.offsets().items() if i in self.ids}
+        if self.rigid:  # each drone's slot is above its own hook, the body at its heading
+            turn = _yaw(self.heading)
+            self._slot = {i: turn @ o for i, o in self.formation.offsets().items() if i in self.ids}
             return
         goals = self.formation.offsets()
         now = self._current_offsets()
@@ -352,7 +365,8 @@ class Planner:
         self._approach(obs)
         self._next_move()
         self._events, self._queued = [msgspec.structs.replace(e, t=obs.t_s) for e in self._queued], []
-        holding = bool(self.pending) or self.moving or self._await_settle
+        self._turn()
+        holding = bool(self.pending) or self.moving or self._await_settle or self.turning
         if holding and self._hold_at is None:
             self._hold_at = self.box.stopping_point(self.dt)  # brake smoothly, along the way it was going
         elif not holding:
@@ -533,6 +547,32 @@ class Planner:
         drift = float(np.linalg.norm(np.mean(vels, axis=0))) + float(np.mean(spins))
         return float(np.mean(errors)) < self.settle_radius_m and drift < self.settle_radius_m
 
+    @property
+    def turning(self) -> bool:
+        """The team is turning the payload to the next leg's heading ([plan] heading = "route")."""
+        return abs(wrap_rad(self._heading_goal - self.heading)) > 1e-9
+
+    def _aim(self, wp: int) -> None:
+        """[plan] heading = "route": the leg to waypoint wp sets the heading to turn the payload to first (a leg
+        that is mostly vertical keeps the heading)."""
+        if not (self.rigid and self.plan.heading == "route") or not 0 < wp < len(self.waypoints):
+            return
+        leg = self.waypoints[wp] - self.waypoints[wp - 1]
+        if float(np.hypot(leg[0], leg[1])) > self.plan.tolerance:
+            self._heading_goal = float(np.arctan2(leg[1], leg[0]))
+
+    def _turn(self) -> None:
+        """Turn the slots about the box by at most TURN_STEP_RAD a move towards the goal heading, once the last
+        move has ended (straight-line moves of a ring turned by more would pass near its centre)."""
+        if not self.turning or self.moving:
+            return
+        self.heading += float(np.clip(wrap_rad(self._heading_goal - self.heading), -TURN_STEP_RAD, TURN_STEP_RAD))
+        if not self.turning:
+            self.heading = self._heading_goal
+        self._assign_slots()
+        self._move_to({i: self._slot[i] for i in self.ids}, min_s=self.load_s)
+        self._await_settle = True
+
     def _corner_motion(self, obs: Observation) -> tuple[float, float]:
         """A rigid payload's tilt and spin as its farthest corner moves with them: (how far the tilt lifts or drops
         it [m], how fast the spin moves it [m/s]); they count in the settle rule as a drone's error and the box's
@@ -558,6 +598,7 @@ class Planner:
             if settled and self.box.at_rest and np.allclose(self.box.pos, target) and error <= self.plan.tolerance:
                 self._events.append(Event(t=self._t, kind=EventKind.WAYPOINT, index=self.wp, error_m=error))
                 self.wp += 1
+                self._aim(self.wp)
                 if self.wp == len(self.waypoints):
                     self._set_phase(Phase.SETDOWN if self.plan.land else Phase.DONE)
                 elif self.phase == Phase.LIFTOFF:

@@ -357,3 +357,33 @@ def test_the_statics_share_a_body_by_its_hooks_and_refuse_what_cannot_hold_it_le
 
     with pytest.raises(ScenarioError, match=r"payload.attach_points: .*cannot hold the box level.*team of 2"):
         check_formations(parse_scenario(one_sided, "t.toml"), "t.toml")
+
+
+@pytest.mark.slow
+def test_a_box_is_turned_along_its_route():
+    """[plan] heading = "route" on payloads/box-four.toml, a route east then north: the team turns the box to each
+    leg's heading before flying it (30 deg a move), so it ends facing north (90 deg) to within 2 deg; held steady,
+    its heading stays within 2 deg of the planned one, level within 5 deg, every waypoint within tolerance. Held
+    (the default), it keeps facing east."""
+    import msgspec
+
+    from cooplift.app.local import run_local
+    from cooplift.scenario import SCENARIOS, load_scenario
+
+    s = load_scenario(SCENARIOS / "payloads" / "box-four.toml")
+    route = ((0.0, 0.0, 2.5), (2.0, 0.0, 2.5), (2.0, 2.0, 2.5))
+
+    def fly(heading: str):
+        plan = msgspec.structs.replace(s.plan, heading=heading, waypoints=route)
+        return run_local(msgspec.structs.replace(s, plan=plan, sim=msgspec.structs.replace(s.sim, duration=250.0)))
+
+    def yaw_deg(report) -> float:
+        r = quat_to_rotation(np.array(report.box.final_attitude))
+        return math.degrees(math.atan2(r[1, 0], r[0, 0]))
+
+    turned, held = fly("route"), fly("held")
+    for r in (turned, held):
+        assert r.ok, r.failure
+        assert max(r.box.waypoint_errors_m) <= s.plan.tolerance and r.box.tilt_max_deg <= 5.0
+        assert r.box.heading_error_max_deg <= 2.0
+    assert abs(yaw_deg(turned) - 90.0) <= 2.0 and abs(yaw_deg(held)) <= 2.0, (yaw_deg(turned), yaw_deg(held))
