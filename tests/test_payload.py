@@ -320,7 +320,7 @@ def test_a_fourth_drone_joins_a_box_in_cruise_and_takes_the_free_corner():
 @pytest.mark.slow
 def test_a_bar_carried_by_its_two_ends_completes_level():
     """payloads/bar-two.toml: a 2 m bar, one drone at each end: completed within tolerance, half the load each,
-    within 10 deg of level in cruise."""
+    within 10 deg of level in cruise, and set down flat where it rests on its corners."""
     from cooplift.app.local import LocalMission
     from cooplift.scenario import SCENARIOS, load_scenario
 
@@ -333,6 +333,8 @@ def test_a_bar_carried_by_its_two_ends_completes_level():
     assert max(report.box.waypoint_errors_m) <= s.plan.tolerance and report.box.landed
     assert all(abs(d.load_share - 0.5) <= 0.02 for d in report.drones.values())
     assert tilts and max(tilts) <= 10.0, max(tilts)
+    assert _tilt_deg(mission.host.world.body) < 0.1  # set down flat, on its corners
+    assert abs(mission.host.world.body[2] - s.payload.size[2] / 2) < 1e-3
 
 
 def test_the_statics_share_a_body_by_its_hooks_and_refuse_what_cannot_hold_it_level():
