@@ -546,6 +546,10 @@ class Scenario(_Config):
             self._check_body()
         elif self.payload is not None:
             for i, d in enumerate(self.drones):
+                if d.rope_length is not None or d.hook is not None:
+                    field = "rope_length" if d.rope_length is not None else "hook"
+                    raise ValueError(f"drones[{i}].{field}: a drone's own rope or hook needs a rigid payload "
+                                     f"([payload] shape = \"box\"); a point payload's ropes are all its own")
                 gap, rope = math.dist(d.start, self.payload.start), self.rope_length_of(d)
                 if gap > rope:
                     raise ValueError(f"drones[{i}].start: {d.id} starts {gap:.2f} m from the payload, beyond "

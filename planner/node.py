@@ -37,8 +37,6 @@ class PlannerNode:
             rigid = dict(hook_points=np.array(p.hooks(len(scenario.drones) + len(scenario.events))),
                          hook_of=initial_hooks_of(scenario),
                          rope_m={d.id: d.rope_length for d in scenario.drones if d.rope_length is not None})
-        elif p is not None:
-            rigid = dict(rope_m={d.id: d.rope_length for d in scenario.drones if d.rope_length is not None})
         self.planner = Planner(plan, p, scenario.sim.gravity, scenario.sim.control_dt,
                                box_start(scenario), {d.id: np.array(d.start) for d in scenario.drones},
                                separation_m(scenario), lift_of(scenario), scenario.position_noise_m, **rigid)

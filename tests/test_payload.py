@@ -262,6 +262,8 @@ start = [-0.5, 0.0, 0.0]'''}
      'hook = 0', "drones[1].hook: attach point 0 is taken by a"),
     ('shape = "box"\nsize = [0.6, 0.6, 0.3]\nrope_length = 0.3', "", "drones[0].start: a starts"),
     ('shape = "box"\nsize = [0.6, 0.6, 0.3]\ncontact_stiffness = 1e8', "", "ground contact"),
+    ('rope_length = 1.0', '[[drones]]\nid = "a"\nstart = [0.5, 0.0, 0.0]\nrope_length = 0.9\n[[drones]]\nid = "b"\n'
+     'start = [-0.5, 0.0, 0.0]', "drones[0].rope_length: a drone's own rope or hook needs a rigid payload"),
 ])
 def test_a_rigid_payload_that_cannot_be_built_is_refused_by_name(payload, drones, message):
     with pytest.raises(ScenarioError, match=message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
