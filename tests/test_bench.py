@@ -41,12 +41,14 @@ def test_bench_swarm_writes_contract_json(tmp_path):
     path = tmp_path / "swarm.json"
     assert main(["bench", "swarm", "--quick", "--json", str(path)]) == 0
     rows = json.loads(path.read_text())["results"]
-    assert [r["drones"] for r in rows] == [3, 8]
-    for r in rows:
+    assert [(r["variant"], r["drones"]) for r in rows] == [("cooplift", 3), ("floor", 3), ("cooplift", 8), ("floor", 8)]
+    for r in (r for r in rows if r["variant"] == "cooplift"):
         for key in ("realtime_factor", "tick_ms_p50", "physics_ms_p50", "messaging_ms_p50", "slowest_agent_ms_p50",
                     "agent_rss_mb_max"):
             assert r[key] > 0, key
         assert r["physics_ms_p50"] < r["tick_ms_p50"]
+    for ours, floor in zip(rows[::2], rows[1::2], strict=True):  # the floor: messaging alone, in the same run
+        assert floor["realtime_factor"] > 0 and ours["vs_floor"] == ours["realtime_factor"] / floor["realtime_factor"]
 
 
 def test_bench_mpc_without_its_baseline_says_what_to_install(monkeypatch, capsys):

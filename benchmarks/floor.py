@@ -1,0 +1,167 @@
+"""The floor of `cooplift bench swarm`: what the lockstep runtime's messages alone cost on this machine.
+
+The same processes (a simhost that is the Zenoh router, a planner and N agents, each its own process, one session
+each, on loopback), the same keys and the same messages byte for byte (real wire messages of N drones, encoded
+once), in the same pattern per tick: the simhost puts the world and each drone's state, the planner answers the
+world with the plan and each drone's reference, each agent answers its state and reference with its command, and the
+next tick starts once the plan and every command are in. No physics, no control, no decoding: the runtime's
+overhead is its real-time factor over this one's, measured in the same run.
+
+Run by `bench swarm` as `python -m cooplift.benchmarks.floor ROLE ...`; each role is a callback that puts on an
+express publisher, and the simhost's loop waits on one event per tick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+import msgspec
+
+from cooplift.wire import Command, DroneState, Keys, Plan, Reference, Snapshot, encode
+from cooplift.zconfig import ZenohOptions, open_session
+
+HORIZON = 25  # the controller's default: a command carries its plan (rotor forces and positions) that long
+
+
+def ids_of(n: int) -> list[str]:
+    return [f"d{k}" for k in range(n)]
+
+
+def messages(n: int) -> dict[str, bytes]:
+    """One of each message of a tick of n drones (encoded as the runtime sends them)."""
+    rest = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ids = ids_of(n)
+    world = Snapshot(tick=1, t_s=0.1, ids=tuple(ids), states=(rest,) * n, hooked=(True,) * n,
+                     failsafe=(False,) * n, rope_force_n=((0.1, 0.1, -0.1),) * n, box=(0.0,) * 6)
+    state = DroneState(tick=1, t_s=0.1, id=ids[-1], state=rest, flew_cmd_tick=0, heard_cmd=(1, 1))
+    refs = tuple(Reference(tick=1, t_s=0.1, id=i, pos_m=(1.0, 1.0, 1.0), vel_m_s=(0.1, 0.1, 0.0)) for i in ids)
+    plan = Plan(tick=1, t_s=0.1, phase="cruise", waypoint=0, waypoints_total=1, refs=refs)
+    cmd = Command(tick=1, id=ids[-1], rotor_forces_n=(0.07,) * 4, plan_u_n=((0.07,) * 4,) * (HORIZON - 1),
+                  force_estimate_n=(0.01, 0.01, -0.1), solve_ms=0.05, step_ms=0.3, status="daqp:1",
+                  plan_pos_m=((1.0, 1.0, 1.0),) * (HORIZON + 1), next_att_rad=(0.0, 0.0, 0.0),
+                  next_rate_rad_s=(0.0, 0.0, 0.0), estimate_pos_m=(1.0, 1.0, 1.0), estimate_att_rad=(0.0, 0.0, 0.0))
+    return {"world": encode(world), "state": encode(state), "plan": encode(plan), "ref": encode(refs[-1]),
+            "cmd": encode(cmd)}
+
+
+def _publisher(z, key: str):
+    import zenoh
+
+    return z.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
+    """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
+    keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
+    lock, tick_done = threading.Lock(), threading.Event()
+    got = {"count": 0, "alive": set()}
+    need = n + 1  # the plan and every command
+
+    def heard(_sample) -> None:
+        with lock:
+            got["count"] += 1
+            if got["count"] == need:
+                tick_done.set()
+
+    def alive(sample) -> None:
+        with lock:
+            got["alive"].add(str(sample.key_expr))
+
+    with open_session(opts, router=True) as z:
+        keep = [z.declare_subscriber(keys.plan, heard), z.declare_subscriber(keys.all_cmds, heard),  # noqa: F841
+                z.liveliness().declare_subscriber(keys.alive_all, alive, history=True),
+                z.liveliness().declare_token(keys.alive_sim)]
+        pub_world = _publisher(z, keys.world)
+        pub_state = [_publisher(z, keys.state(i)) for i in ids]
+        end = time.monotonic() + 60.0
+        while len(got["alive"]) < need and time.monotonic() < end:
+            time.sleep(0.01)  # (start-up only: waits for the liveliness tokens of the planner and the agents)
+        if len(got["alive"]) < need:
+            raise SystemExit(f"floor: only {len(got['alive'])} of {need} peers came up within 60 s")
+        t0 = None
+        for k in range(ticks + 5):
+            if k == 5:  # the first ticks warm the routes
+                t0 = time.perf_counter()
+            with lock:
+                got["count"] = 0
+                tick_done.clear()
+            pub_world.put(msg["world"])
+            for pub in pub_state:
+                pub.put(msg["state"])
+            if not tick_done.wait(10.0):
+                raise SystemExit(f"floor: tick {k} incomplete after 10 s ({got['count']} of {need} answers)")
+        wall = time.perf_counter() - t0
+        print(msgspec.json.encode({"ticks": ticks, "wall_s": wall, "realtime_factor": ticks * dt_s / wall}).decode(),
+              flush=True)
+
+
+def planner(opts: ZenohOptions, n: int) -> None:
+    keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
+    gone = threading.Event()
+    with open_session(opts) as z:
+        pub_plan = _publisher(z, keys.plan)
+        pub_ref = [_publisher(z, keys.ref(i)) for i in ids]
+
+        def world(_sample) -> None:
+            pub_plan.put(msg["plan"])
+            for pub in pub_ref:
+                pub.put(msg["ref"])
+
+        keep = [z.declare_subscriber(keys.world, world),  # noqa: F841
+                z.liveliness().declare_subscriber(keys.alive_sim, lambda s: gone.set() if
+                                                  str(s.kind).endswith("DELETE") else None),
+                z.liveliness().declare_token(keys.alive_planner)]
+        gone.wait(600.0)
+
+
+def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
+    """Answer each tick's state and reference (both in, in either order) with the command."""
+    keys, msg = Keys(opts.run), messages(n)
+    lock, gone = threading.Lock(), threading.Event()
+    have = {"state": False, "ref": False}
+    with open_session(opts) as z:
+        pub = _publisher(z, keys.cmd(drone_id))
+
+        def arrived(kind: str):
+            def take(_sample) -> None:
+                with lock:
+                    have[kind] = True
+                    ready = have["state"] and have["ref"]
+                    if ready:
+                        have["state"] = have["ref"] = False
+                if ready:
+                    pub.put(msg["cmd"])
+            return take
+
+        keep = [z.declare_subscriber(keys.state(drone_id), arrived("state")),  # noqa: F841
+                z.declare_subscriber(keys.ref(drone_id), arrived("ref")),
+                z.liveliness().declare_subscriber(keys.alive_sim, lambda s: gone.set() if
+                                                  str(s.kind).endswith("DELETE") else None),
+                z.liveliness().declare_token(keys.alive_agent(drone_id, "floor"))]
+        gone.wait(600.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cooplift.benchmarks.floor")
+    p.add_argument("role", choices=("sim", "planner", "agent"))
+    p.add_argument("--run", required=True)
+    p.add_argument("--endpoint", required=True)
+    p.add_argument("--drones", type=int, required=True)
+    p.add_argument("--ticks", type=int, default=300)
+    p.add_argument("--dt", type=float, default=0.1)
+    p.add_argument("--id")
+    a = p.parse_args(argv)
+    if a.role == "sim":
+        sim(ZenohOptions(run=a.run, listen=(a.endpoint,)), a.drones, a.ticks, a.dt)
+    elif a.role == "planner":
+        planner(ZenohOptions(run=a.run, connect=(a.endpoint,)), a.drones)
+    else:
+        agent(ZenohOptions(run=a.run, connect=(a.endpoint,)), a.drones, a.id)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
