@@ -8,7 +8,7 @@ next tick starts once the plan and every command are in. No physics, no control,
 overhead is its real-time factor over this one's, measured in the same run.
 
 Run by `bench swarm` as `python -m cooplift.benchmarks.floor ROLE ...`; each role is a callback that puts on an
-express publisher, and the simhost's loop waits on one event per tick.
+publisher, and the simhost's loop waits on one event per tick.
 """
 
 from __future__ import annotations
@@ -47,10 +47,15 @@ def messages(n: int) -> dict[str, bytes]:
             "cmd": encode(cmd)}
 
 
+EXPRESS = False  # the default (batched) publishers, as the runtime declares them: on loopback they beat express
+# ones (3 / 16 / 64 drones: 164 / 49 / 13x against 153 / 40 / 10x, 2026-12-21), the N state puts of a tick going
+# out together; --express measures them
+
+
 def _publisher(z, key: str):
     import zenoh
 
-    return z.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+    return z.declare_publisher(key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
@@ -153,7 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=300)
     p.add_argument("--dt", type=float, default=0.1)
     p.add_argument("--id")
+    p.add_argument("--express", action="store_true", help="express publishers instead of the default (batched) ones")
     a = p.parse_args(argv)
+    global EXPRESS
+    EXPRESS = a.express
     if a.role == "sim":
         sim(ZenohOptions(run=a.run, listen=(a.endpoint,)), a.drones, a.ticks, a.dt)
     elif a.role == "planner":

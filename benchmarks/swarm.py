@@ -61,15 +61,16 @@ def measure(n: int, duration_s: float, port: int) -> dict:
                                   "gather")}
 
 
-def measure_floor(n: int, ticks: int, port: int) -> dict:
-    """The floor (cooplift.benchmarks.floor): the same processes and messages with no physics and no control."""
+def measure_floor(n: int, ticks: int, port: int, express: bool = False) -> dict:
+    """The floor (cooplift.benchmarks.floor): the same processes and messages with no physics and no control
+    (express: with express publishers instead of the default, batched ones)."""
     import json
     import subprocess
     import sys
 
     run, endpoint = f"bench-floor-{n}-{port}", f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "cooplift.benchmarks.floor"]
-    common = ["--run", run, "--endpoint", endpoint, "--drones", str(n)]
+    common = ["--run", run, "--endpoint", endpoint, "--drones", str(n), *(["--express"] if express else [])]
     sim = subprocess.Popen([*base, "sim", *common, "--ticks", str(ticks)], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     peers = [subprocess.Popen([*base, "planner", *common], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
