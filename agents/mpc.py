@@ -109,7 +109,8 @@ class MPCProblem:
 @dataclass(frozen=True)
 class Solution:
     u_n: np.ndarray  # (N, 4) planned rotor forces [N]
-    states: np.ndarray  # (N, 12) predicted hover-model states (with rotor states: those of the rotors not kept) x_1..x_N of the plan (the solver's own, for the sparse problem)
+    states: np.ndarray  # (N, 12) predicted hover-model states x_1..x_N of the plan (the rotors' states not kept;
+    # the solver's own for the sparse problem)
     slack: np.ndarray  # (4,) violation of (roll, pitch, roll rate, pitch rate) limits [rad, rad/s]
     ok: bool
     status: str
@@ -311,7 +312,8 @@ class OsqpBackend:
         ok = res.info.status_val == 1 and res.x is not None and bool(np.all(np.isfinite(res.x)))
         self._last_x = res.x.copy() if ok else None
         x = res.x if res.x is not None else np.full(self.nx + self.nu + N_SLACK, np.nan)
-        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), x[:self.nx].reshape(-1, self.problem.n)[:, :LIN_DIM],
+        states = x[:self.nx].reshape(-1, self.problem.n)[:, :LIN_DIM]
+        return Solution(x[self.nx:self.nx + self.nu].reshape(-1, N_INPUTS), states,
                         x[self.nx + self.nu:] * self.slack_unit, ok,
                         f"osqp:{status}", int(res.info.iter), dt_ms)
 

@@ -115,8 +115,8 @@ def controller_rss_mb(horizon: int) -> float:
 
 
 def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=(10, 20)) -> dict:
-    variants = variants or ("cooplift", "cooplift_kalman", "cooplift_realistic", "cooplift_osqp", "cooplift_lqr", "cvxpy_param",
-                            "cvxpy_rebuild")
+    variants = variants or ("cooplift", "cooplift_kalman", "cooplift_realistic", "cooplift_osqp", "cooplift_lqr",
+                            "cvxpy_param", "cvxpy_rebuild")
     rows = []
     for horizon in horizons:
         ours = [v for v in variants if not v.startswith("cvxpy")]  # (a CVXPY step between two of ours evicts the

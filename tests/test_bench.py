@@ -16,7 +16,8 @@ def test_bench_sim_writes_contract_json(tmp_path, capsys):
     assert main(["bench", "sim", "--quick", "--json", str(path)]) == 0
     doc = json.loads(path.read_text())
     assert doc["benchmark"] == "sim" and doc["machine"]["cpus"] >= 1
-    assert [(r["drones"], r["payload"]) for r in doc["results"]] == [(n, p) for n in (3, 16, 64) for p in ("point", "box")]
+    shapes = [(r["drones"], r["payload"]) for r in doc["results"]]
+    assert shapes == [(n, p) for n in (3, 16, 64) for p in ("point", "box")]
     for row in doc["results"]:
         assert row["physics_dt"] == 0.001 and row["realtime_factor"] > 0 and row["us_per_substep"] > 0
         assert row["payload"] == "point" or row["vs_point"] > 0  # the rigid box's speed as a ratio, same run

@@ -244,7 +244,7 @@ def test_a_rigid_payload_is_recorded_oriented_with_its_ropes_at_the_hooks_and_it
     box/attitude."""
     import numpy as np
 
-    rrd, trace = tmp_path / "bar.rrd", tmp_path / "trace.npz"
+    rrd = tmp_path / "bar.rrd"
     scenario = tmp_path / "bar-40s.toml"
     scenario.write_text((ROOT / "scenarios" / "payloads" / "bar-two.toml").read_text()
                         .replace("duration = 200.0", "duration = 40.0"))
