@@ -170,7 +170,7 @@ class Planner:
             self._queued.append(Event(t=self._t, kind=EventKind.PARKED, id=drone_id))
             return
         if self.rigid:  # the nearest free hook, as the body rests level at its reference
-            hooks_w = self.box.pos + self._rest + self.hook_points
+            hooks_w = self.box.pos + self._rest + self.hook_points @ _yaw(self.heading).T
             self.hook_of[drone_id] = nearest_free_hook(hooks_w, set(self.hook_of.values()), np.asarray(pos_m))
         try:
             self._formation(len(self.ids) + 1 + len(self.approaching), extra=drone_id)  # raises before any change
