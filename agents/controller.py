@@ -214,36 +214,35 @@ class Controller:
         return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
                              sol.iterations, sol.status, fallback, violation, plan, x)
 
+    def _lagged(self, rotors: np.ndarray, commands) -> tuple[list[np.ndarray], np.ndarray]:
+        """(the mean rotor forces (4,) [N] over each tick of these commands, the rotors after them), from the
+        rotors at `rotors`, through the vehicle's first-order motor lag (exact, as the simulator integrates it)."""
+        decay, mean_gain = motor_lag(self.dt, self.vehicle.motor_time_constant_s)
+        felt = []
+        for u in commands:
+            felt.append(rotors + mean_gain * (u - rotors))
+            rotors = u + decay * (rotors - u)
+        return felt, rotors
+
     def _through_motors(self, flown):
-        """The mean rotor forces (4,) [N] over each tick flown, the commands seen through the vehicle's first-order
-        motor lag (exact, as the simulator integrates it); the commands themselves when its rotors have none."""
-        tau = self.vehicle.motor_time_constant_s
-        if flown is None or tau <= 0.0:
+        """The mean rotor forces over each tick flown, the rotors then moved on past them; the commands themselves
+        when the rotors have no lag."""
+        if flown is None or self.vehicle.motor_time_constant_s <= 0.0:
             return flown
-        decay, mean_gain = motor_lag(self.dt, tau)
         if self._rotors is None:
             self._rotors = np.asarray(flown[0], dtype=float).copy()
-        out = []
-        for u in flown:
-            out.append(self._rotors + mean_gain * (u - self._rotors))
-            self._rotors = u + decay * (self._rotors - u)
-        return out
+        felt, self._rotors = self._lagged(self._rotors, flown)
+        return felt
 
     def _pending_through_motors(self, pending: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(the mean rotor forces over each pending tick (d, 4) [N], the rotors after them (4,) [N]), through the
-        motor lag as _through_motors has it (nothing changed); the commands themselves and None on ideal rotors."""
-        tau = self.vehicle.motor_time_constant_s
-        if tau <= 0.0:
+        """(the mean rotor forces over each pending tick, the rotors after them (4,) [N]), nothing changed; the
+        commands themselves and None on ideal rotors."""
+        if self.vehicle.motor_time_constant_s <= 0.0:
             return pending, None
         rotors = self._hover if self._rotors is None else self._rotors  # (first step: as good a guess as any)
         if not len(pending):  # (an on-time link)
             return pending, rotors
-        decay, mean_gain = motor_lag(self.dt, tau)
-        felt = np.empty_like(pending)
-        for k, u in enumerate(pending):
-            felt[k] = rotors + mean_gain * (u - rotors)
-            rotors = u + decay * (rotors - u)
-        return felt, rotors
+        return self._lagged(rotors, pending)
 
     def _ahead_of_motors(self, u: np.ndarray) -> np.ndarray:
         """The command (4,) [N] whose first-order response flies the planned forces u as its mean over the coming

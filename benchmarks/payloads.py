@@ -27,7 +27,7 @@ def fly(name: str) -> dict:
     share_gap = max((abs(seg.shares[i] - seg.predicted[i]) for seg in r.load_share_segments or ()
                      if seg.predicted for i in seg.team), default=None)
     limit = TILT_LIMIT_DEG.get(name, 5.0)
-    row = {"payload": name, "drones": len(s.drones) + len(s.events), "mass_kg": s.payload.mass,
+    row = {"payload": name, "drones": s.largest_team, "mass_kg": s.payload.mass,
            "size_m": list(s.payload.size), "completed": r.ok and r.waypoints_reached == r.waypoints_total,
            "box_error_max_m": max(errors) if errors else None, "tolerance_m": s.plan.tolerance,
            "tilt_rms_deg": r.box.tilt_rms_deg, "tilt_max_deg": r.box.tilt_max_deg, "tilt_limit_deg": limit,

@@ -152,7 +152,7 @@ def initial_hooks(payload: Payload, hooks_b: np.ndarray, drones: dict[str, np.nd
 def initial_hooks_of(s: Scenario) -> dict[str, int]:
     """initial_hooks for a scenario with a rigid payload."""
     p = s.payload
-    points = np.array(p.hooks(len(s.drones) + len(s.events)), dtype=float)
+    points = np.array(s.hook_points(), dtype=float)
     return initial_hooks(p, points, {d.id: np.array(d.start, dtype=float) for d in s.drones},
                          {d.id: d.hook for d in s.drones if d.hook is not None})
 
@@ -288,7 +288,7 @@ def check_body_formations(s: Scenario, source: str) -> None:
     """A rigid payload: the initial team on its hooks, then each joiner on the free hook nearest its start, must
     hold the body level with every rope pulling (body_formation); ScenarioError naming the field otherwise."""
     p = s.payload
-    points = np.array(p.hooks(len(s.drones) + len(s.events)), dtype=float)
+    points = np.array(s.hook_points(), dtype=float)
     hooks = initial_hooks_of(s)
     ropes = {d.id: s.rope_length_of(d) for d in s.drones}
     rest = np.array(p.start, dtype=float) + (0.0, 0.0, p.size[2] / 2)

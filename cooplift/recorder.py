@@ -101,7 +101,6 @@ class Recorder:
     tilt_n: int = 0
     tilt_max: float = 0.0
     heading_max: float = 0.0
-    box_attitude: np.ndarray | None = None  # its quaternion now
 
     def __post_init__(self) -> None:
         self.waypoints_total = len(self.scenario.plan.waypoints)  # a goal sent at run time may change it
@@ -218,7 +217,6 @@ class Recorder:
     def _body_tick(self, after: Snapshot, plan: Plan) -> None:
         """A rigid payload's tilt and heading in the cruise, and its attitude now."""
         q = np.asarray(after.box_attitude[:4])
-        self.box_attitude = q
         if plan.phase != Phase.CRUISE:
             return
         r = quat_to_rotation(q)
@@ -235,7 +233,7 @@ class Recorder:
     def _predicted_shares(self, after: Snapshot, team: list[int]) -> dict[str, float]:
         """The statics' shares (geometry.body_shares) of the body's weight for this team's hooks."""
         p = self.scenario.payload
-        points = np.array(p.hooks(len(self.scenario.drones) + len(self.scenario.events)))
+        points = np.array(self.scenario.hook_points())
         hooks = [after.hooks[k] for k in team]
         try:
             pulls = body_shares(p, points[hooks], self.scenario.sim.gravity)

@@ -558,12 +558,20 @@ class Scenario(_Config):
     def rope_length_of(self, d: DroneSpec) -> float:
         return d.rope_length if d.rope_length is not None else self.payload.rope_length
 
+    @property
+    def largest_team(self) -> int:
+        """How many drones the team reaches: the initial ones and every scheduled joiner."""
+        return len(self.drones) + len(self.events)
+
+    def hook_points(self) -> tuple[tuple[float, float, float], ...]:
+        """A rigid payload's attach points [m; body frame]: its own, or one per drone of its largest team."""
+        return self.payload.hooks(self.largest_team)
+
     def _check_body(self) -> None:
         """A rigid payload: a hook for every drone of its largest team, each named hook one that exists and is
         nobody else's, every drone within its rope's reach of a hook at the start, and a ground contact RK4
         resolves."""
-        p, team = self.payload, len(self.drones) + len(self.events)
-        hooks = p.hooks(team)
+        p, team, hooks = self.payload, self.largest_team, self.hook_points()
         if len(hooks) < team:
             raise ValueError(f"payload.attach_points: {len(hooks)} hooks for a team of up to {team} drones (one "
                              f"each)")
@@ -714,7 +722,7 @@ def summary(s: Scenario) -> str:
         if p.rigid:
             lines.append(f"  payload body: a {p.shape} {' x '.join(f'{c:g}' for c in p.size)} m, inertia "
                          f"{', '.join(f'{j:.3g}' for j in p.principal_inertia)} kg m^2, "
-                         f"{len(p.hooks(len(s.drones) + len(s.events)))} hooks, friction {p.friction:g}")
+                         f"{len(s.hook_points())} hooks, friction {p.friction:g}")
     else:
         lines.append("  payload: none (drones only)")
     lines.append(f"  thrust margin: {s.thrust_margin:.2f}x the weight carried (needs >= {LIFT_MARGIN}x)")

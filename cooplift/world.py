@@ -78,7 +78,7 @@ class World:
     def from_scenario(cls, s: Scenario) -> World:
         """A world with the scenario's payload and initial drones on their start poses, all hooked."""
         world = cls(s.sim.control_dt, s.sim.physics_dt, s.sim.gravity, s.payload,
-                    s.wind.air_density if s.wind is not None else None, hooks=len(s.drones) + len(s.events))
+                    s.wind.air_density if s.wind is not None else None, hooks=s.largest_team)
         for d in s.drones:
             world.add_drone(d.id, d.vehicle(s.vehicle), d.start, rope_length_m=d.rope_length)
         hooks = initial_hooks_of(s) if world.rigid else {}

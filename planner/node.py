@@ -34,7 +34,7 @@ class PlannerNode:
         if p is not None and p.rigid:
             plan = msgspec.structs.replace(plan, waypoints=tuple(tuple((np.array(w) - self.rest).tolist())
                                                                  for w in plan.waypoints))
-            rigid = dict(hook_points=np.array(p.hooks(len(scenario.drones) + len(scenario.events))),
+            rigid = dict(hook_points=np.array(scenario.hook_points()),
                          hook_of=initial_hooks_of(scenario),
                          rope_m={d.id: d.rope_length for d in scenario.drones if d.rope_length is not None})
         self.planner = Planner(plan, p, scenario.sim.gravity, scenario.sim.control_dt,

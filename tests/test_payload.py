@@ -213,12 +213,12 @@ def test_a_vanishing_box_hooked_at_its_centre_flies_the_point_mass():
     tiny = world(Payload(mass=0.01, rope_length=1.0, shape="box", size=(1e-3, 1e-3, 1e-3),
                          attach_points=((0.0, 0.0, 0.0),) * 3))
     ctls = [Controller(Vehicle(), G, 0.1) for _ in range(3)]
+    slots = [np.array([0.4 * math.cos(2 * math.pi * i / 3), 0.4 * math.sin(2 * math.pi * i / 3), 1.9])
+             for i in range(3)]
     worst = 0.0
     for k in range(200):
         target = np.array([min(0.01 * k, 2.0), 0.0, 0.0])
-        u = np.array([c.step(point.states[i], point.states[i, :3] * 0 + target + [
-            0.4 * math.cos(2 * math.pi * i / 3), 0.4 * math.sin(2 * math.pi * i / 3), 1.9], 0.1 * k).rotor_forces_n
-            for i, c in enumerate(ctls)])
+        u = np.array([c.step(point.states[i], target + slots[i], 0.1 * k).rotor_forces_n for i, c in enumerate(ctls)])
         point.step(u)
         tiny.step(u)
         worst = max(worst, float(np.abs(point.body[:6] - tiny.body[:6]).max()))
@@ -289,20 +289,27 @@ def _tilt_deg(body: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, quat_to_rotation(body[BODY_QUAT])[2, 2])))
 
 
+def _fly_watching_tilt(name: str):
+    """payloads/NAME.toml flown locally, the body's tilt sampled at every cruise tick: (scenario, mission, report,
+    tilts [deg])."""
+    from cooplift.app.local import LocalMission
+    from cooplift.scenario import SCENARIOS, load_scenario
+
+    s = load_scenario(SCENARIOS / "payloads" / f"{name}.toml")
+    mission = LocalMission(s)
+    tilts: list[float] = []
+    report = mission.run(lambda m, t: tilts.append(_tilt_deg(m.host.world.body)) if m.host.phase == "cruise"
+                         else None)
+    return s, mission, report, tilts
+
+
 @pytest.mark.slow
 def test_a_fourth_drone_joins_a_box_in_cruise_and_takes_the_free_corner():
     """payloads/box-join.toml: three drones lift a box by three of its four top corners, a fourth joins in cruise.
     The statics decide the shares (three corners of a square: the middle one carries nothing, the other two half
     each; four: a quarter each, within 0.02), the joiner's rope goes to the free corner, every waypoint is reached
     within tolerance, and the box stays within 5 deg of level in cruise while the load changes hands."""
-    from cooplift.app.local import LocalMission
-    from cooplift.scenario import SCENARIOS, load_scenario
-
-    s = load_scenario(SCENARIOS / "payloads" / "box-join.toml")
-    mission = LocalMission(s)
-    tilts: list[float] = []
-    report = mission.run(lambda m, t: tilts.append(_tilt_deg(m.host.world.body)) if m.host.phase == "cruise"
-                         else None)
+    s, mission, report, tilts = _fly_watching_tilt("box-join")
     assert report.ok, report.failure
     assert max(report.box.waypoint_errors_m) <= s.plan.tolerance
     assert mission.host.world.hook_of("d4") == 3
@@ -323,14 +330,7 @@ def test_a_fourth_drone_joins_a_box_in_cruise_and_takes_the_free_corner():
 def test_a_bar_carried_by_its_two_ends_completes_level():
     """payloads/bar-two.toml: a 2 m bar, one drone at each end: completed within tolerance, half the load each,
     within 10 deg of level in cruise, and set down flat where it rests on its corners."""
-    from cooplift.app.local import LocalMission
-    from cooplift.scenario import SCENARIOS, load_scenario
-
-    s = load_scenario(SCENARIOS / "payloads" / "bar-two.toml")
-    mission = LocalMission(s)
-    tilts: list[float] = []
-    report = mission.run(lambda m, t: tilts.append(_tilt_deg(m.host.world.body)) if m.host.phase == "cruise"
-                         else None)
+    s, mission, report, tilts = _fly_watching_tilt("bar-two")
     assert report.ok, report.failure
     assert max(report.box.waypoint_errors_m) <= s.plan.tolerance and report.box.landed
     assert all(abs(d.load_share - 0.5) <= 0.02 for d in report.drones.values())

@@ -96,7 +96,7 @@ class RunLog:
                 static=True)
         self.hook_points = np.zeros((0, 3))  # a rigid payload's attach points [m; body frame]
         if p is not None and p.rigid:  # an oriented box of its size, its ropes to their hooks
-            self.hook_points = np.array(p.hooks(len(scenario.drones) + len(scenario.events)))
+            self.hook_points = np.array(scenario.hook_points())
             rec.log("world/box", rr.Boxes3D(half_sizes=[tuple(c / 2 for c in p.size)], colors=(200, 140, 60)),
                     static=True)
         else:
