@@ -573,7 +573,8 @@ def _sim(args: argparse.Namespace) -> int:
     opts = SimOptions(zenoh=_zenoh(args), clock=args.clock, speed=args.speed, deadline_s=args.deadline_ms / 1e3,
                       start_timeout_s=args.start_timeout, join_timeout_s=args.join_timeout, trace=bool(args.trace),
                       via_mavlink=args.via_mavlink, external=tuple(args.external))
-    proc = SimProcess(scenario, opts, failsafe_factory=Controller)
+    proc = SimProcess(scenario, opts, failsafe_factory=Controller,
+                      signalled=lambda: _signalled[0] if _signalled else None)
     report = proc.run()
     if not _signalled:  # from now on a signal is noted, not obeyed: it would cut the report or the trace short
         _signalled.append("the run has ended")

@@ -36,6 +36,42 @@ def _thrust_dir(q0, q1, q2, q3):
     return 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q2 * q3 - q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)
 
 
+@njit(cache=True)
+def rope_forces(drones, box, hooked, l0, k, c, out_force):
+    """Rope force on each drone [N; world ENU] into out_force (N, 3); returns the total force on the box (fx, fy, fz).
+
+    drones (N, 13) states, box (6+,) state, hooked (N,) bool; l0 (N,) [m], k [N/m], c [N s/m].
+    (body_rope_forces does this at hooks on a rigid body; called for a point payload with zero hooks it gives the
+    same numbers, but 15 % slower physics at 3-64 drones in `bench sim`: the point keeps its own loop.)
+    """
+    fb0, fb1, fb2 = 0.0, 0.0, 0.0
+    for i in range(drones.shape[0]):
+        out_force[i, 0] = 0.0
+        out_force[i, 1] = 0.0
+        out_force[i, 2] = 0.0
+        if not hooked[i]:
+            continue
+        dx = drones[i, POS0] - box[0]
+        dy = drones[i, POS0 + 1] - box[1]
+        dz = drones[i, POS0 + 2] - box[2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if length <= l0[i]:
+            continue  # slack: exactly zero
+        ex, ey, ez = dx / length, dy / length, dz / length
+        rate = ((drones[i, VEL0] - box[3]) * ex + (drones[i, VEL0 + 1] - box[4]) * ey
+                + (drones[i, VEL0 + 2] - box[5]) * ez)
+        tension = k * (length - l0[i]) + c * rate
+        if tension <= 0.0:
+            continue  # a rope cannot push
+        out_force[i, 0] = -tension * ex
+        out_force[i, 1] = -tension * ey
+        out_force[i, 2] = -tension * ez
+        fb0 += tension * ex
+        fb1 += tension * ey
+        fb2 += tension * ez
+    return fb0, fb1, fb2
+
+
 @njit(cache=True, inline="always")
 def _rotate(q0, q1, q2, q3, x, y, z):
     """R(q) (x, y, z): a body vector in the world (q unit, w first)."""
@@ -44,13 +80,11 @@ def _rotate(q0, q1, q2, q3, x, y, z):
 
 
 @njit(cache=True)
-def rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
-    """Rope force on each drone [N; world ENU] into out_force (N, 3); returns the total force on the payload and
-    its torque about its centre of mass, both world ENU: (fx, fy, fz, tx, ty, tz).
+def body_rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
+    """The ropes of a rigid payload: the force on each drone [N; world ENU] into out_force (N, 3); returns the
+    total force on the body and its torque about the centre of mass, both world ENU: (fx, fy, fz, tx, ty, tz).
 
-    drones (N, 13) states, body (13,) the payload's state (cooplift.layout), hooked (N,) bool, hooks (N, 3) each
-    drone's hook [m; body frame], l0 (N,) [m], k [N/m], c [N s/m]. A point payload: every hook at its centre (zeros)
-    and its attitude level and still, which is the point mass's arithmetic to the last bit (each offset adds 0.0)."""
+    body (13,) state (cooplift.layout), hooks (N, 3) each drone's hook [m; body frame], l0 (N,) [m]."""
     q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
     wx, wy, wz = _rotate(q0, q1, q2, q3, body[BODY_RATE0], body[BODY_RATE0 + 1], body[BODY_RATE0 + 2])
     f0, f1, f2, t0, t1, t2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
@@ -66,13 +100,13 @@ def rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
         dz = drones[i, POS0 + 2] - body[2] - rz
         length = np.sqrt(dx * dx + dy * dy + dz * dz)
         if length <= l0[i]:
-            continue  # slack: exactly zero
+            continue
         ex, ey, ez = dx / length, dy / length, dz / length
         hvx, hvy, hvz = body[3] + wy * rz - wz * ry, body[4] + wz * rx - wx * rz, body[5] + wx * ry - wy * rx
         rate = (drones[i, VEL0] - hvx) * ex + (drones[i, VEL0 + 1] - hvy) * ey + (drones[i, VEL0 + 2] - hvz) * ez
         tension = k * (length - l0[i]) + c * rate
         if tension <= 0.0:
-            continue  # a rope cannot push
+            continue
         fx, fy, fz = tension * ex, tension * ey, tension * ez
         out_force[i, 0], out_force[i, 1], out_force[i, 2] = -fx, -fy, -fz
         f0, f1, f2 = f0 + fx, f1 + fy, f2 + fz
@@ -213,13 +247,13 @@ def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, h
     fb0, fb1, fb2 = 0.0, 0.0, 0.0
     if has_box and rigid:
         inertia_b, hooks, vertices, contact, push, anchors = body
-        fb0, fb1, fb2, t0, t1, t2 = rope_forces(drones, box, hooked, hooks, l0, k, c, rope_out)
+        fb0, fb1, fb2, t0, t1, t2 = body_rope_forces(drones, box, hooked, hooks, l0, k, c, rope_out)
         g0, g1, g2, s0, s1, s2 = body_ground_forces(box, vertices, contact, anchors)
         d0, d1, d2 = _drag(box[3], box[4], box[5], air, air[4])
         _body_derivative(box, box_mass, inertia_b, fb0 + g0 + d0 + push[0], fb1 + g1 + d1 + push[1],
                          fb2 + g2 + d2 + push[2], t0 + s0, t1 + s1, t2 + s2, g, b_out)
     elif has_box:
-        fb0, fb1, fb2, _, _, _ = rope_forces(drones, box, hooked, body[1], l0, k, c, rope_out)
+        fb0, fb1, fb2 = rope_forces(drones, box, hooked, l0, k, c, rope_out)
         d0, d1, d2 = _drag(box[3], box[4], box[5], air, air[4])
         fb0, fb1, fb2 = fb0 + d0, fb1 + d1, fb2 + d2
     else:
@@ -355,7 +389,9 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
         _ground(drones, box, has_box and not rigid, k1, b1)
     rope_mean_out /= substeps
     drag_mean_out /= substeps
-    if has_box:
-        rope_forces(drones, box, hooked, body[1], l0, k, c, rope_end_out)
+    if has_box and rigid:
+        body_rope_forces(drones, box, hooked, body[1], l0, k, c, rope_end_out)
+    elif has_box:
+        rope_forces(drones, box, hooked, l0, k, c, rope_end_out)
     else:
         rope_end_out[:, :] = 0.0

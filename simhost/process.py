@@ -36,6 +36,14 @@ STALL_S = LEASE_S / 2  # the simhost's loop late by this much was itself stopped
 STALL_BLAME_S = 3 * LEASE_S  # a peer lost this soon after a stall past the lease was lost to that stall
 
 
+class Signalled(KeyboardInterrupt):
+    """A signal the process had noted, raised again in the run loop (SimProcess._heed_signal)."""
+
+    def __init__(self, signal_name: str) -> None:
+        self.signal_name = signal_name
+        super().__init__(signal_name)
+
+
 @dataclass(frozen=True)
 class SimOptions:
     zenoh: ZenohOptions
@@ -56,8 +64,11 @@ _LOG = logging.getLogger("cooplift.sim")
 
 
 class SimProcess:
-    def __init__(self, scenario: Scenario, opts: SimOptions, failsafe_factory: Callable | None = None) -> None:
+    def __init__(self, scenario: Scenario, opts: SimOptions, failsafe_factory: Callable | None = None,
+                 signalled: Callable[[], str | None] | None = None) -> None:
+        """signalled: the name of the signal that is ending the process, if one came (see _heed_signal)."""
         self.s, self.opts = scenario, opts
+        self.signalled = signalled
         self.keys = Keys(opts.zenoh.run)
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
         self.host.clock = opts.clock
@@ -163,6 +174,7 @@ class SimProcess:
     def _take(self, timeout: float) -> str | None:
         """Handle one inbox item (waiting up to timeout s); returns its kind. Commands and the plan count for a tick
         only while the barrier waits for it."""
+        self._heed_signal()
         start = time.perf_counter()
         self._stalled(start - self._awake if self._awake else 0.0)
         try:
@@ -189,6 +201,16 @@ class SimProcess:
             if msg is not None:
                 self.external_states[msg.id] = np.array(msg.state)
         return kind
+
+    def _heed_signal(self) -> None:
+        """End the run on a signal that came, even if its KeyboardInterrupt was lost: raised where Python runs a
+        signal handler inside code that swallows exceptions (a finalizer, a callback), the run flew on, ignored the
+        launcher's later SIGTERM as "already ending", and failed on the planner that SIGTERM stopped ("the planner
+        vanished at t = 29.9 s", once in ten full suites here; a 'failed' report on CI). Every wait of the run loop
+        passes here."""
+        name = self.signalled() if self.signalled is not None else None
+        if name is not None and self.host.outcome is None:
+            raise Signalled(name)
 
     def _stalled(self, late_s: float) -> None:
         """Note a stall of the simhost itself (SIGSTOP, a suspended machine, a starved CPU): this much longer than

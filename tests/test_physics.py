@@ -79,9 +79,9 @@ def test_quaternion_stays_unit_under_random_inputs(rotor, rates):
 def _rope(drone_pos, drone_vel, box_pos, box_vel, l0=1.0, k=0.11, c=0.0222):
     d = np.zeros((1, 13))
     d[0, POS], d[0, VEL], d[0, 6] = drone_pos, drone_vel, 1.0
-    box = np.r_[box_pos, box_vel, 1.0, np.zeros(6)].astype(float)  # (a point payload: level, still)
+    box = np.r_[box_pos, box_vel].astype(float)
     out = np.zeros((1, 3))
-    fb = np.array(rope_forces(d, box, np.array([True]), np.zeros((1, 3)), np.array([l0]), k, c, out))[:3]
+    fb = np.array(rope_forces(d, box, np.array([True]), np.array([l0]), k, c, out))
     return out[0], fb
 
 
