@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -16,34 +15,71 @@ import numpy as np
 from cooplift.agents.kalman import KalmanEstimator
 from cooplift.agents.linalg import solve_dare
 from cooplift.agents.model import continuous, discretize, hover_input, hover_model, with_rotor_lag
-from cooplift.agents.mpc import MPCProblem, Solution, free_response_map, make_backend, pack_w
-from cooplift.agents.observer import DisturbanceObserver, thrust_residual_n
+from cooplift.agents.mpc import MPCProblem, Solution, _hover_rows, free_response_map, make_backend
+from cooplift.agents.observer import DisturbanceObserver, residual_floats, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.airframe import motor_lag
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
-from cooplift.state import DRONE_DIM, L_ANG, LIN_DIM, N_INPUTS, QUAT, YAW, euler_to_quat, to_linear, wrap_rad
+from cooplift.state import (
+    DRONE_DIM,
+    L_ANG,
+    L_POS,
+    L_RATE,
+    L_VEL,
+    LIN_DIM,
+    N_DIST,
+    N_INPUTS,
+    PITCH,
+    POS,
+    QUAT,
+    RATE,
+    ROLL,
+    VEL,
+    YAW,
+    euler_floats,
+    euler_to_quat,
+    wrap_rad,
+)
 
 
 class ControllerInputError(ValueError):
     """A measurement or reference the controller refuses (its state is left unchanged)."""
 
 
-@dataclass(frozen=True)
 class ControlOutput:
-    rotor_forces_n: np.ndarray  # (4,) to apply now [N], always finite and within [0, max_rotor_force]
-    predicted_states: np.ndarray  # (N+1, 12) linear-model prediction x_0..x_N of the plan in use
-    force_estimate_n: np.ndarray  # (3,) external force estimate [N; world ENU]
-    target_state: np.ndarray  # (12,) steady-state target x_inf
-    target_input: np.ndarray  # (4,) steady-state target u_inf [N]
-    solve_ms: float  # QP solver time
-    step_ms: float  # the whole step: observer + target + QP + bookkeeping
-    iterations: int
-    status: str
-    fallback: bool  # the QP failed and the previous plan (or hover) was used
-    soft_violation: float  # largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
-    planned_u_n: np.ndarray | None = None  # (N, 4) the plan's rotor forces u_0..u_{N-1} [N] (u_0 = rotor_forces_n):
-    # the simhost flies the rest of it while no newer command comes
-    estimate: np.ndarray | None = None  # (12,) the state it planned from (the measurement, or the Kalman estimate)
+    """One step's answer: the rotor forces to apply now and what they came from.
+
+    rotor_forces_n (4,) to apply now [N], always finite and within [0, max_rotor_force]
+    predicted_states (N+1, 12) linear-model prediction x_0..x_N of the plan in use (a zero-argument callable is
+    taken too: it is called, once, when the states are first asked for; the step leaves them to be computed so)
+    force_estimate_n (3,) external force estimate [N; world ENU]
+    target_state (12,), target_input (4,) [N]: the steady-state target x_inf, u_inf
+    solve_ms: the QP solver's time; step_ms: the whole step (observer + target + QP + bookkeeping)
+    iterations, status: the solver's; fallback: the QP failed and the previous plan (or hover) was used
+    soft_violation: largest slack of the softened state limits [rad or rad/s]; 0 when none is violated
+    planned_u_n (N, 4): the plan's rotor forces u_0..u_{N-1} [N] (u_0 = rotor_forces_n), which the simhost flies
+    while no newer command comes; estimate (12,): the state it planned from (the measurement, or the Kalman estimate)
+    """
+
+    __slots__ = ("rotor_forces_n", "_predicted", "force_estimate_n", "target_state", "target_input", "solve_ms",
+                 "step_ms", "iterations", "status", "fallback", "soft_violation", "planned_u_n", "estimate")
+
+    def __init__(self, rotor_forces_n: np.ndarray, predicted_states, force_estimate_n: np.ndarray,
+                 target_state: np.ndarray, target_input: np.ndarray, solve_ms: float, step_ms: float,
+                 iterations: int, status: str, fallback: bool, soft_violation: float,
+                 planned_u_n: np.ndarray | None = None, estimate: np.ndarray | None = None) -> None:
+        # (a plain slotted class: a frozen dataclass's __init__ alone took 5 % of the step)
+        self.rotor_forces_n, self._predicted = rotor_forces_n, predicted_states
+        self.force_estimate_n, self.target_state, self.target_input = force_estimate_n, target_state, target_input
+        self.solve_ms, self.step_ms, self.iterations, self.status = solve_ms, step_ms, iterations, status
+        self.fallback, self.soft_violation = fallback, soft_violation
+        self.planned_u_n, self.estimate = planned_u_n, estimate
+
+    @property
+    def predicted_states(self) -> np.ndarray:
+        if callable(self._predicted):
+            self._predicted = self._predicted()
+        return self._predicted
 
 
 class DroneController(Protocol):
@@ -77,6 +113,46 @@ def weights(cfg: ControllerConfig, vehicle: Vehicle, gravity: float) -> tuple[np
     force unless absolute)."""
     q = np.repeat([cfg.q_pos, cfg.q_vel, cfg.q_angle, cfg.q_rate], 3)
     return np.diag(q), cfg.input_weight(vehicle, gravity) * np.eye(N_INPUTS)
+
+
+_NO_INPUTS = np.zeros((0, N_INPUTS))
+_ONE = (1.0,)
+
+
+def _checked(state, ref_pos_m, ref_vel_m_s, t_s, ref_yaw_rad) -> tuple[list, list, list, float, float]:
+    """(state (13), ref_pos_m (3), ref_vel_m_s (3) as lists of floats, t_s, ref_yaw_rad), checked: one sum tells
+    that all are finite (a NaN or an infinity makes it so); only a refused input is looked at part by part, to name
+    what is wrong."""
+    try:
+        x13, ref = _floats(state), _floats(ref_pos_m)
+        vel = [0.0, 0.0, 0.0] if ref_vel_m_s is None else _floats(ref_vel_m_s)
+        t, yaw = float(t_s), float(ref_yaw_rad)
+        fine = len(x13) == DRONE_DIM and len(ref) == len(vel) == 3 and \
+            math.isfinite(sum(x13) + sum(ref) + sum(vel) + t + yaw)
+    except (TypeError, ValueError, OverflowError):
+        fine = False
+    if not fine:  # (raises, naming the first input that is wrong; a finite sum that overflowed passes)
+        x13, ref = _vector("state", state, DRONE_DIM).tolist(), _vector("ref_pos_m", ref_pos_m, 3).tolist()
+        vel = [0.0, 0.0, 0.0] if ref_vel_m_s is None else _vector("ref_vel_m_s", ref_vel_m_s, 3).tolist()
+        t, yaw = float(_vector("t_s", [t_s], 1)[0]), float(_vector("ref_yaw_rad", [ref_yaw_rad], 1)[0])
+    return x13, ref, vel, t, yaw
+
+
+def _floats(value) -> list:
+    return value.tolist() if isinstance(value, np.ndarray) else [float(c) for c in value]
+
+
+def _linear(p: list, ref_yaw: float) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """(the linear-model state (12,) with its yaw taken next to the reference's, the attitude quaternion as floats)
+    of a drone's state (13 floats), whose quaternion must have unit norm."""
+    quat = qw, qx, qy, qz = tuple(p[QUAT])
+    if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > 1e-6:
+        raise ControllerInputError("state: quaternion must have unit norm")
+    roll, pitch, yaw = euler_floats(qw, qx, qy, qz)
+    lin = [0.0] * LIN_DIM
+    lin[L_POS], lin[L_VEL], lin[L_RATE] = p[POS], p[VEL], p[RATE]
+    lin[L_ANG] = roll, pitch, ref_yaw + wrap_rad(yaw - ref_yaw)
+    return np.array(lin), quat
 
 
 def _inputs(name: str, value) -> np.ndarray:
@@ -119,14 +195,16 @@ class Controller:
         self._z: np.ndarray | None = None  # the Kalman estimate now
         self._rotors: np.ndarray | None = None  # with a motor lag: the rotor forces now, as the lag has them [N]
         self.target = SteadyStateTarget(self.model, R)
-        self._gamma, self._free = free_response_map(self.problem)  # (the fallback plan's states: all n of them)
         self._hover = hover_input(vehicle, gravity)
+        self._weight_n = vehicle.mass * gravity
+        self.fused = True  # an on-time tick on the observer as one mat-vec (False: the same numbers, step by step)
+        self._fold_data()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
         self._plan: np.ndarray | None = None  # (N, 4) last successful plan
         self._plan_age = 0
         self._t_s = -np.inf
         self._ref_vel: tuple[float, np.ndarray] | None = None  # (t_s, reference velocity) of the last step
-        self.last_w: np.ndarray | None = None
+        self._raw = None  # the last step's raw vector (see _fold_data), or its parts
         self.ticks = 0
         self.fallbacks = 0  # ticks on which the QP failed
         self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
@@ -146,73 +224,181 @@ class Controller:
         measured_t_s: when the state was measured (its latency; default t_s); the Kalman estimator uses it, the
         observer takes the state as it comes."""
         t0 = time.perf_counter()
-        x13 = _vector("state", state, DRONE_DIM)
-        ref = _vector("ref_pos_m", ref_pos_m, 3)
-        ref_vel = np.zeros(3) if ref_vel_m_s is None else _vector("ref_vel_m_s", ref_vel_m_s, 3)
+        x13, ref, ref_vel, t_s, ref_yaw = _checked(state, ref_pos_m, ref_vel_m_s, t_s, ref_yaw_rad)
         flown = None if flown_u_n is None else _inputs("flown_u_n", flown_u_n)
-        pending = np.zeros((0, 4)) if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
-        t_s, ref_yaw = _vector("t_s", [t_s], 1)[0], _vector("ref_yaw_rad", [ref_yaw_rad], 1)[0]
+        pending = _NO_INPUTS if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
         if t_s < self._t_s:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
-        quat = x13[QUAT]
-        if abs(math.hypot(*quat.tolist()) - 1.0) > 1e-6:
-            raise ControllerInputError("state: quaternion must have unit norm")
-
-        x = to_linear(x13)
-        x[YAW] = ref_yaw + wrap_rad(float(x[YAW] - ref_yaw))  # yaw measured next to its reference
-        m, g = self.vehicle.mass, self.gravity
+        x, quat = _linear(x13, ref_yaw)  # yaw measured next to its reference
         if self._last is not None:
             flown = [self._last[2]] if flown is None or not len(flown) else flown
         felt = self._through_motors(flown)  # what the rotors gave (their lag known from the vehicle)
+        force = None
         if self.kalman is not None:
             x, quat, force = self._kalman(x, quat, t_s, t_s if measured_t_s is None else float(measured_t_s), felt)
-        elif self._last is None:
-            self.observer.reset(x)
-        else:
-            x_prev, q_prev, _ = self._last
-            self.observer.update(x_prev, felt[0], thrust_residual_n(x_prev, q_prev, felt[0].sum(), m, g))
-            for u_gap in felt[1:]:  # ticks whose state never reached us: predicted, not corrected
-                self.observer.coast(u_gap, thrust_residual_n(x_prev, q_prev, u_gap.sum(), m, g))
-        if self.kalman is None:
-            force = self.observer.force_n
         u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
-        d_model = force + thrust_residual_n(x, quat, u_last.sum(), m, g)  # what the hover model must be told
+        r = self._residual(x, quat, u_last)
         x0 = x
         pending_felt, rotors_ahead = self._pending_through_motors(pending)
+        if self._folded_for is not self.backend:  # (a backend swapped in after construction: benchmarks, tests)
+            self._fold_data()
+        if self.fused and self.kalman is None and self._last is not None and len(felt) == 1 and not len(pending):
+            data, force = self._fused_tick(x, felt[0], r, rotors_ahead, ref, ref_yaw, ref_vel)
+            self._raw = (x, rotors_ahead, force, r, ref, ref_yaw, ref_vel)  # (raw's parts: w only when asked)
+        else:
+            data, force, x0, self._raw = self._tick_data(x, quat, felt, r, pending, pending_felt, rotors_ahead,
+                                                         ref, ref_yaw, ref_vel, t_s, force)
+        if self._n_data:
+            targets, sol = data[self._n_data:], self.backend.solve_data(data[:self._n_data])
+        else:
+            targets, sol = data[self._targets], self.backend.solve(data)
+        x_inf, u_inf = targets[:LIN_DIM], targets[-N_INPUTS:]
+        u, plan, fallback = self._choose(sol, u_inf)
+        if not self.rotor_states:
+            u = self._ahead_of_motors(u)
+        plan[0] = u
+        predicted = self._prediction(x0, sol, plan, fallback, self._raw)
+
+        self._last = (x, quat, pending[0].copy() if len(pending) else u)
+        self._t_s = t_s
+        self._ref_vel = (t_s, ref_vel)
+        self.ticks += 1
+        violation = max(0.0, *sol.slack.tolist()) if sol.ok else 0.0
+        self.soft_active_ticks += violation > 1e-6
+        return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
+                             sol.iterations, sol.status, fallback, violation, plan, x)
+
+    def _fold_data(self) -> None:
+        """Fold the target and the per-tick data w into one map of raw = (x0 (n), d (3), p_ref (3), yaw_ref,
+        v_ref (3), 1) (x0 with the rotors' forces after the hover model's 12 when the MPC models their lag),
+        w = _W raw; a tick's data = _data raw is w, or a backend's own vectors of w (DaqpBackend.data_map) and the
+        targets x_inf, u_inf."""
+        lay, n = self.problem.w, self.problem.n
+        d, ref, yaw, vel, one = n, n + 3, n + 6, n + 7, n + 10
+        target = np.zeros((LIN_DIM + N_INPUTS, n + 11))  # raw -> (x_inf, u_inf)
+        target[:, [*range(ref, ref + 3), yaw, *range(d, d + 3), one]] = self.target.map  # (its inputs' order)
+        W = np.zeros((lay.dim, n + 11))
+        W[lay.x0, :n] = np.eye(n)
+        W[lay.d, d:d + 3] = np.eye(N_DIST)
+        W[lay.x_inf] = target[:n]  # with the rotors' states: (x_inf, u_inf), the rotors heading for the target's
+        W[lay.u_inf] = target[LIN_DIM:]  # forces
+        W[lay.v_ref, vel:vel + 3] = np.eye(3)
+        W[-1, one] = 1.0
+        self._W, self._targets = W, slice(lay.x_inf.start, lay.u_inf.stop)  # (x_inf (n), u_inf (4)) in w
+        if hasattr(self.backend, "solve_data"):  # its own vectors, and the targets: w itself only when asked
+            own = self.backend.data_map()
+            self._data, self._n_data = np.vstack([own @ W, W[self._targets]]), len(own)
+        else:
+            self._data, self._n_data = W, 0
+        self._predict = np.hstack([_hover_rows(self.problem, a) for a in free_response_map(self.problem)])
+        # ((u_0..u_{N-1}, w) -> the hover model's x_1..x_N)
+        self._fuse_observer()
+        self._folded_for = self.backend
+
+    def _fuse_observer(self) -> None:
+        """_fused: v = (z, x_prev (12), u felt (4), r_prev (3), x0 (n), r (3), p_ref, yaw_ref, v_ref, 1) -> (the
+        observer's next z, data): its update z+ = K (z, x_prev, u, r_prev, 1), and the tick's data with the force
+        d = z+[force] + r folded in."""
+        K = self.observer.update_map  # (na, na + 20): columns z, x, u, r, 1
+        na, n = len(K), self.problem.n
+        obs = na + LIN_DIM + N_INPUTS + N_DIST  # the observer's columns before its 1
+        D = self._data
+        D_d = D[:, n:n + N_DIST]  # (data of the force d)
+        K_f = K[LIN_DIM:LIN_DIM + N_DIST]
+        data = np.hstack([D_d @ K_f[:, :-1], D[:, :n], D_d, D[:, n + N_DIST:]])
+        data[:, -1] += D_d @ K_f[:, -1]
+        z_rows = np.zeros((na, data.shape[1]))
+        z_rows[:, :obs], z_rows[:, -1] = K[:, :-1], K[:, -1]
+        self._fused = np.vstack([z_rows, data])
+        self._v_yaw = na + YAW
+        self._v = np.zeros(self._fused.shape[1])
+
+    def _tick_data(self, x, quat, felt, r, pending, pending_felt, rotors_ahead, ref, ref_yaw, ref_vel, t_s,
+                   force) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(data, force estimate, the state planned from, raw) of any tick: the observer (or the Kalman estimate, force
+        given) told of the ticks flown, and with a late link the state, force and reference carried on over the
+        pending ticks."""
+        if self.kalman is None:
+            force = self._observe(x, felt)
+        d_model = (force + r).tolist()  # what the hover model must be told
+        x0 = x
         if len(pending):  # what flies before this command does: plan from the state and force predicted after it
-            residuals = [thrust_residual_n(x, quat, u.sum(), m, g) for u in pending_felt]
+            residuals = [thrust_residual_n(x, quat, u.sum(), self.vehicle.mass, self.gravity) for u in pending_felt]
             if self.kalman is not None:
                 z = self.kalman.predict(self._z, pending_felt, residuals)
                 x0, force_ahead = self.kalman.state(z), self.kalman.force_n(z)
             else:
                 x0, force_ahead = self.observer.predict(x, pending_felt, residuals)
-            d_model = force_ahead + thrust_residual_n(x, quat, u_last.sum(), m, g)
-        lead_s, ref_acc = self.dt * len(pending), self._ref_acc(ref_vel, t_s)  # the reference when it flies
-        ref_ahead = ref + ref_vel * lead_s + 0.5 * ref_acc * lead_s**2  # (with its velocity alone it lags a
-        vel_ahead = ref_vel + ref_acc * lead_s  # speeding reference by the lead: 1.74x the tracking error at 2 ticks)
-        x_inf, u_inf = self.target.solve(ref_ahead, ref_yaw, d_model)
-        if self.rotor_states:  # the rotors as they will be, heading for the target's forces
-            w = pack_w(np.concatenate((x0, rotors_ahead)), d_model, np.concatenate((x_inf, u_inf)), u_inf, vel_ahead)
-        else:
-            w = pack_w(x0, d_model, x_inf, u_inf, vel_ahead)
-        self.last_w = w  # the QP data of this tick (for checks against a reference solver)
-        sol = self.backend.solve(w)
-        u, plan, fallback = self._choose(sol, u_inf)
-        if not self.rotor_states:
-            u = self._ahead_of_motors(u)
-        plan[0] = u
-        states = sol.states if not fallback else (self._gamma @ plan.reshape(-1) + self._free @ w).reshape(
-            -1, self.problem.n)[:, :LIN_DIM]
-        predicted = np.vstack([x0, states])
+            d_model = (force_ahead + r).tolist()
+            ref, ref_vel = np.array(ref), np.array(ref_vel)
+            lead_s, ref_acc = self.dt * len(pending), self._ref_acc(ref_vel, t_s)  # the reference when it flies
+            ref = ref + ref_vel * lead_s + 0.5 * ref_acc * lead_s**2  # (with its velocity alone it lags a speeding
+            ref_vel = ref_vel + ref_acc * lead_s  # reference by the lead: 1.74x the tracking error at 2 ticks)
+        rotors = (rotors_ahead,) if self.rotor_states else ()  # the rotors as they will be
+        raw = np.concatenate((x0, *rotors, d_model, ref, (ref_yaw,), ref_vel, _ONE))
+        return self._data @ raw, force, x0, raw
 
-        self._last = (x, quat.copy(), pending[0].copy() if len(pending) else u)
-        self._t_s = t_s
-        self._ref_vel = (t_s, ref_vel)
-        self.ticks += 1
-        violation = float(np.max(sol.slack, initial=0.0)) if sol.ok else 0.0
-        self.soft_active_ticks += violation > 1e-6
-        return ControlOutput(u, predicted, force, x_inf, u_inf, sol.solve_ms, (time.perf_counter() - t0) * 1e3,
-                             sol.iterations, sol.status, fallback, violation, plan, x)
+    def _fused_tick(self, x, felt, r, rotors_ahead, ref, ref_yaw, ref_vel) -> tuple[np.ndarray, np.ndarray]:
+        """_tick_data of an on-time tick on the observer, as one mat-vec (_fold_data's _fused): the observer's
+        update, the target and the solver's vectors together."""
+        x_prev, q_prev, _ = self._last
+        z = self.observer.z
+        v, na, yaw_at = self._v, len(z), self._v_yaw  # (filled in place: concatenating its 10 parts cost twice this)
+        v[:na], v[na:na + LIN_DIM] = z, x_prev
+        yaw_hat = float(z[YAW])  # the observer's yaw error wrapped: the measured yaw taken next to the estimate
+        v[yaw_at] = yaw_hat - wrap_rad(yaw_hat - float(x_prev[YAW]))
+        v[na + LIN_DIM:na + LIN_DIM + N_INPUTS] = felt
+        at = na + LIN_DIM + N_INPUTS + N_DIST
+        v[at - N_DIST:at], v[at:at + LIN_DIM] = self._residual(x_prev, q_prev, felt), x
+        if self.rotor_states:
+            v[at + LIN_DIM:at + LIN_DIM + N_INPUTS] = rotors_ahead
+        v[-11:] = [*r, *ref, ref_yaw, *ref_vel, 1.0]
+        out = self._fused @ v
+        self.observer.z = out[:na]
+        return out[na:], out[LIN_DIM:LIN_DIM + N_DIST]
+
+    def _observe(self, x: np.ndarray, felt) -> np.ndarray:
+        """The observer told of this tick's measurement x (12,) and the rotor forces felt since the last: its force
+        estimate (3,) [N; world ENU]."""
+        if self._last is None:
+            self.observer.reset(x)
+            return self.observer.force_n
+        x_prev, q_prev, _ = self._last
+        self.observer.update(x_prev, felt[0], self._residual(x_prev, q_prev, felt[0]))
+        for u_gap in felt[1:]:  # ticks whose state never reached us: predicted, not corrected
+            self.observer.coast(u_gap, np.array(self._residual(x_prev, q_prev, u_gap)))
+        return self.observer.force_n
+
+    def _residual(self, x_lin: np.ndarray, quat: tuple, u_n: np.ndarray) -> tuple[float, float, float]:
+        """thrust_residual_n of these rotor forces at this attitude, as floats."""
+        f0, f1, f2, f3 = u_n.tolist()
+        return residual_floats(*quat, float(x_lin[ROLL]), float(x_lin[PITCH]), f0 + f1 + f2 + f3, self._weight_n)
+
+    @property
+    def last_w(self) -> np.ndarray | None:
+        """The QP data w of the last step (for checks against a reference solver)."""
+        return None if self._raw is None else self._w(self._raw)
+
+    def _w(self, raw) -> np.ndarray:
+        """w of a step's raw vector, or of its parts (x, rotors, force, r, p_ref, yaw_ref, v_ref): d = force + r."""
+        if isinstance(raw, tuple):
+            x, rotors, force, r, ref, yaw, vel = raw
+            raw = np.concatenate((x, *((rotors,) if self.rotor_states else ()), force + r, ref, (yaw,), vel, _ONE))
+        return self._W @ raw
+
+    def _prediction(self, x0: np.ndarray, sol: Solution, plan: np.ndarray, fallback: bool, raw):
+        """The plan's predicted states x_0..x_N (N+1, 12): the solver's own, or a callable that computes them from
+        the inputs it planned (a failed solve: the plan flown instead) when they are first asked for."""
+        if sol.states is not None and not fallback:
+            return np.vstack([x0, sol.states])
+        u = plan if fallback else sol.u_n
+
+        def states() -> np.ndarray:
+            out = np.empty((len(u) + 1, LIN_DIM))
+            out[0] = x0
+            out[1:] = (self._predict @ np.concatenate((u.reshape(-1), self._w(raw)))).reshape(-1, LIN_DIM)
+            return out
+        return states
 
     def _lagged(self, rotors: np.ndarray, commands) -> tuple[list[np.ndarray], np.ndarray]:
         """(the mean rotor forces (4,) [N] over each tick of these commands, the rotors after them), from the
@@ -270,22 +456,23 @@ class Controller:
         self._z = kf.now(t_s)
         x = kf.state(self._z)
         x[YAW] = y[YAW] + wrap_rad(float(x[YAW] - y[YAW]))
-        return x, euler_to_quat(x[L_ANG]), kf.force_n(self._z)  # (the estimated attitude for the thrust's
-        # direction: the measured one, 0.3 deg off on rtk, fed 0.5 % of the thrust as sideways noise to the plan)
+        quat = tuple(euler_to_quat(x[L_ANG]).tolist())  # (the estimated attitude for the thrust's direction: the
+        return x, quat, kf.force_n(self._z)  # measured one, 0.3 deg off on rtk, fed 0.5 % of the thrust as sideways
+        # noise to the plan)
 
     def _ref_acc(self, ref_vel: np.ndarray, t_s: float) -> np.ndarray:
         """The reference's acceleration [m/s^2; world ENU], from its velocity now and at the last step; none when
         its velocity jumped (a planner's phase change is not a motion to extrapolate)."""
         if self._ref_vel is None or t_s <= self._ref_vel[0]:
             return np.zeros(3)
-        acc = (ref_vel - self._ref_vel[1]) / (t_s - self._ref_vel[0])
+        acc = (ref_vel - np.asarray(self._ref_vel[1])) / (t_s - self._ref_vel[0])
         return acc if math.hypot(*acc.tolist()) <= MAX_REF_ACC_M_S2 else np.zeros(3)
 
     def _choose(self, sol: Solution, u_inf: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""
         fmax = self.vehicle.max_rotor_force
         if sol.ok:
-            plan = np.minimum(np.maximum(sol.u_n, 0.0), fmax)
+            plan = np.clip(sol.u_n, 0.0, fmax)
             self._plan, self._plan_age = plan, 0
             return plan[0].copy(), plan, False
         self.fallbacks += 1

@@ -22,6 +22,7 @@ OSQP (the general path, any horizon). Both return the same `Solution`.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -106,11 +107,10 @@ class MPCProblem:
         return out
 
 
-@dataclass(frozen=True)
-class Solution:
+class Solution(NamedTuple):  # (a tuple: a frozen dataclass took 4 us to build, a tenth of the solve)
     u_n: np.ndarray  # (N, 4) planned rotor forces [N]
-    states: np.ndarray  # (N, 12) predicted hover-model states x_1..x_N of the plan (the rotors' states not kept;
-    # the solver's own for the sparse problem)
+    states: np.ndarray | None  # (N, 12) predicted hover-model states x_1..x_N of the plan (the rotors' states not
+    # kept; the solver's own for the sparse problem); None from DaqpBackend.solve_data
     slack: np.ndarray  # (4,) violation of (roll, pitch, roll rate, pitch rate) limits [rad, rad/s]
     ok: bool
     status: str
@@ -187,6 +187,9 @@ def condensed_cost(problem: MPCProblem) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (H + H.T), F
 
 
+_DAQP_STATUS = {flag: f"daqp:{flag}" for flag in range(-8, 3)}
+
+
 class DaqpBackend:
     """Condensed QP in z = (U, s), solved by DAQP; H and A built once, f and bounds updated per tick."""
 
@@ -212,15 +215,34 @@ class DaqpBackend:
         self.lim = np.r_[lim, lim]
         self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
+        # a tick's data = (f, y) = data_map w, y = M[idx] w the limited quantities' free response, so that the
+        # bounds are (upper_bounds, lim - y, lim + y): half the rows of offset, and the constant bounds kept apart
+        self._data_map = np.vstack([self.F, M[idx]])
+        self._lim = lim
+        self._upper = np.concatenate((self.upper_bounds, self.lim))  # every tick's bounds, written in place
         self.Gamma, self.M = _hover_rows(problem, Gamma), _hover_rows(problem, M)
         self.model = daqp.Model()
         self.model.settings = {"iter_limit": DAQP_ITER_LIMIT}
         self._set_up = False
         self.nu = nu
 
+    def data_map(self) -> np.ndarray:
+        """(nf + limits, w.dim): w -> (f, y), what a tick gives DAQP as one mat-vec of w (the controller folds it
+        into its own: Controller._data)."""
+        return self._data_map
+
     def solve(self, w: np.ndarray) -> Solution:
-        f = self.F @ w
-        upper = np.concatenate((self.upper_bounds, self.lim + self.offset @ w))
+        sol = self.solve_data(self._data_map @ w)
+        states = (self.Gamma @ sol.u_n.reshape(-1) + self.M @ w).reshape(-1, LIN_DIM)
+        return Solution(sol.u_n, states, sol.slack, sol.ok, sol.status, sol.iterations, sol.solve_ms)
+
+    def solve_data(self, data: np.ndarray) -> Solution:
+        """Solve for data = data_map() @ w; the plan's states are left to the caller (Solution.states None: the
+        controller computes them when asked)."""
+        nf, nb, k = len(self.F), len(self.upper_bounds), len(self._lim)
+        f, y, upper = data[:nf], data[nf:], self._upper
+        np.subtract(self._lim, y, out=upper[nb:nb + k])  # (the -M[idx] rows of offset)
+        np.add(self._lim, y, out=upper[nb + k:])
         t0 = time.perf_counter()
         if not self._set_up:
             self.model.setup(self.H, f, self.A, upper, self.lower)
@@ -229,10 +251,9 @@ class DaqpBackend:
             self.model.update(f=f, bupper=upper)
         z, _, flag, info = self.model.solve()
         dt_ms = (time.perf_counter() - t0) * 1e3
-        z = np.asarray(z)
-        ok = flag >= 1 and bool(np.isfinite(z).all())
-        states = (self.Gamma @ z[:self.nu] + self.M @ w).reshape(-1, LIN_DIM)
-        return Solution(z[:self.nu].reshape(-1, N_INPUTS), states, z[self.nu:], ok, f"daqp:{flag}",
+        ok = flag >= 1 and math.isfinite(sum(z.tolist()))  # (a NaN or an infinity in z makes the sum one)
+        status = _DAQP_STATUS.get(flag) or f"daqp:{flag}"
+        return Solution(z[:self.nu].reshape(-1, N_INPUTS), None, z[self.nu:], ok, status,
                         int(info.get("iterations", -1)) if isinstance(info, dict) else -1, dt_ms)
 
 

@@ -14,7 +14,6 @@ import numpy as np
 
 from cooplift.agents.model import LinearModel
 from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL, wrap_rad
-from cooplift.state import quat_to_rotation as _rot
 
 AUG_DIM = LIN_DIM + N_DIST  # the constant-force model; the ramp model adds the force's rate (3 more states)
 
@@ -74,8 +73,18 @@ def _ackermann(A: np.ndarray, poles: np.ndarray) -> np.ndarray:
 def thrust_residual_n(x_lin: np.ndarray, quat: np.ndarray, thrust_n: float, mass_kg: float,
                       gravity: float) -> np.ndarray:
     """(3,) [N; world ENU] true thrust force minus what the hover model credits it with, at the measured attitude."""
-    model_force = np.array([mass_kg * gravity * x_lin[PITCH], -mass_kg * gravity * x_lin[ROLL], thrust_n])
-    return thrust_n * _rot(quat)[:, 2] - model_force
+    qw, qx, qy, qz = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    return np.array(residual_floats(qw, qx, qy, qz, float(x_lin[ROLL]), float(x_lin[PITCH]), float(thrust_n),
+                                    mass_kg * gravity))
+
+
+def residual_floats(qw: float, qx: float, qy: float, qz: float, roll_rad: float, pitch_rad: float, thrust_n: float,
+                    weight_n: float) -> tuple[float, float, float]:
+    """thrust_residual_n on Python floats (the controller's step: a third of the numpy version's cost): the thrust
+    along the body z axis, R(q) e_z, less the hover model's (m g pitch, -m g roll, T)."""
+    return (thrust_n * (2 * (qx * qz + qw * qy)) - weight_n * pitch_rad,
+            thrust_n * (2 * (qy * qz - qw * qx)) + weight_n * roll_rad,
+            thrust_n * (1.0 - 2.0 * (qx * qx + qy * qy)) - thrust_n)
 
 
 class DisturbanceObserver:
@@ -85,6 +94,10 @@ class DisturbanceObserver:
         self.Aa, self.Ba, self.ba, self.Bda = augmented(model, ramp=len(poles) > AUG_DIM)
         self.L = observer_gain(model, poles)
         self.z: np.ndarray | None = None  # (15,) [x_hat; d_hat] or, ramp, (18,) [x_hat; d_hat; d_rate_hat]
+        # the update as one mat-vec of (z, x, u, r, 1): z+ = (Aa - L C) z + L x + Ba u + Bda r + ba
+        C = np.eye(LIN_DIM, len(self.Aa))
+        self.update_map = np.hstack([self.Aa - self.L @ C, self.L, self.Ba, self.Bda, self.ba[:, None]])
+        self.yaw_in_update = len(self.Aa) + L_ANG.stop - 1  # where the measured yaw sits in that vector
 
     @property
     def force_n(self) -> np.ndarray:
@@ -100,9 +113,10 @@ class DisturbanceObserver:
         residual force (3,)."""
         if self.z is None:
             self.reset(x_lin)
-        innovation = self.z[:LIN_DIM] - x_lin
-        innovation[L_ANG.stop - 1] = wrap_rad(float(innovation[L_ANG.stop - 1]))  # yaw error wrapped
-        self.z = self.Aa @ self.z + self.Ba @ u_n + self.ba + self.Bda @ residual_n - self.L @ innovation
+        v = self.z.tolist() + x_lin.tolist() + u_n.tolist() + list(residual_n) + [1.0]  # (a list: one conversion)
+        yaw_hat = v[L_ANG.stop - 1]  # the yaw error wrapped: the measured yaw taken next to the estimate
+        v[self.yaw_in_update] = yaw_hat - wrap_rad(yaw_hat - v[self.yaw_in_update])
+        self.z = self.update_map @ np.array(v)
 
     def predict(self, x_lin: np.ndarray, inputs_n, residuals_n) -> tuple[np.ndarray, np.ndarray]:
         """The state (12,) and force (3,) after flying inputs_n (d, 4) [N] with these residual forces (d, 3) from

@@ -61,11 +61,15 @@ def wrap_rad(angle_rad: float) -> float:
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """(w, x, y, z) unit quaternion -> (roll, pitch, yaw) [rad], Z-Y-X convention."""
-    w, x, y, z = _floats(q)
+    return np.array(euler_floats(*_floats(q)))
+
+
+def euler_floats(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """quat_to_euler on Python floats."""
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0))
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.array([roll, pitch, yaw])
+    return roll, pitch, yaw
 
 
 def euler_to_quat(rpy: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ from cooplift.agents.observer import augmented, observer_gain
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.benchmarks import cvxpy_mpc
 from cooplift.physics import drone_derivative
-from cooplift.scenario import ControllerConfig
+from cooplift.scenario import ControllerConfig, Vehicle
 from cooplift.state import (
     LIN_DIM,
     N_INPUTS,
@@ -345,6 +345,35 @@ def test_time_must_not_go_backwards():
     ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 1.0)
     with pytest.raises(ControllerInputError, match="backwards"):
         ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 0.5)
+
+
+@pytest.mark.parametrize("backend", ["daqp", "lqr"])
+@pytest.mark.parametrize("tau_s", [0.0, 0.05])
+def test_the_fused_tick_gives_the_answers_of_the_tick_step_by_step(backend, tau_s):
+    """An on-time tick on the observer is one mat-vec (Controller._fused_tick: the observer, the target and the
+    solver's vectors together); step by step (fused = False) it gives the same answers to 1e-9, on a moving
+    reference under a pull, with ideal rotors and with the MPC's rotor states (the predicted states, 25 ticks of the
+    model on, to 1e-8; the observer's own state to 1e-7: its body rates, 1e-8 rad/s apart at most, are where L
+    cancels A's couplings, and the plan never reads them)."""
+    vehicle = Vehicle(motor_time_constant_s=tau_s)
+    cfg = ControllerConfig(backend=backend)
+    fused, plain = Controller(vehicle, G, DT, cfg), Controller(vehicle, G, DT, cfg)
+    plain.fused = False
+    world = World(DT, 0.001, G)
+    world.add_drone("a", vehicle, (0.0, 0.0, 0.0))
+    for k in range(150):
+        t, x = k * DT, world.state("a")
+        ref, vel = (0.1 * t, 0.05 * t, 1.0), (0.1, 0.05, 0.0)
+        a, b = fused.step(x, ref, t, ref_vel_m_s=vel), plain.step(x, ref, t, ref_vel_m_s=vel)
+        for name in ("rotor_forces_n", "force_estimate_n", "target_state", "target_input", "predicted_states",
+                     "planned_u_n", "estimate"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0,
+                                       atol=1e-8 if name == "predicted_states" else 1e-9, err_msg=f"{name}, {k}")
+        np.testing.assert_allclose(fused.last_w, plain.last_w, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fused.observer.z, plain.observer.z, rtol=0, atol=1e-7)
+        world.step(a.rotor_forces_n[None, :], np.array([[0.02, -0.01, -0.05]]))
+    assert isinstance(fused._raw, tuple) and not isinstance(plain._raw, tuple)  # (each took its own way)
+    assert np.abs(fused.observer.force_n - (0.02, -0.01, -0.05)).max() < 5e-3  # (and the pull was found)
 
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp", "lqr"])
