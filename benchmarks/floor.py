@@ -47,6 +47,9 @@ def messages(n: int) -> dict[str, bytes]:
             "cmd": encode(cmd)}
 
 
+WARM_TICKS = 5  # unmeasured first ticks, each sent again each second until answered: a peer's liveliness token can
+# reach the simhost before the planner's session has heard of that agent's subscription to its reference (the put
+# then goes nowhere; once in one run of the suite here). The runtime's deadline covers the same race.
 EXPRESS = False  # the default (batched) publishers, as the runtime declares them: on loopback they beat express
 # ones (3 / 16 / 64 drones: 164 / 49 / 13x against 153 / 40 / 10x, 2026-12-21), the N state puts of a tick going
 # out together; --express measures them
@@ -62,13 +65,13 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
     """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
     keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
     lock, tick_done = threading.Lock(), threading.Event()
-    got = {"count": 0, "alive": set()}
+    got = {"answered": set(), "alive": set()}
     need = n + 1  # the plan and every command
 
-    def heard(_sample) -> None:
+    def heard(sample) -> None:
         with lock:
-            got["count"] += 1
-            if got["count"] == need:
+            got["answered"].add(str(sample.key_expr))
+            if len(got["answered"]) == need:
                 tick_done.set()
 
     def alive(sample) -> None:
@@ -87,17 +90,21 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
         if len(got["alive"]) < need:
             raise SystemExit(f"floor: only {len(got['alive'])} of {need} peers came up within 60 s")
         t0 = None
-        for k in range(ticks + 5):
-            if k == 5:  # the first ticks warm the routes
+        for k in range(ticks + WARM_TICKS):
+            if k == WARM_TICKS:
                 t0 = time.perf_counter()
             with lock:
-                got["count"] = 0
+                got["answered"] = set()
                 tick_done.clear()
-            pub_world.put(msg["world"])
-            for pub in pub_state:
-                pub.put(msg["state"])
-            if not tick_done.wait(10.0):
-                raise SystemExit(f"floor: tick {k} incomplete after 10 s ({got['count']} of {need} answers)")
+            for _ in range(10 if k < WARM_TICKS else 1):  # (a warm-up tick is sent again: see WARM_TICKS)
+                pub_world.put(msg["world"])
+                for pub in pub_state:
+                    pub.put(msg["state"])
+                if tick_done.wait(1.0 if k < WARM_TICKS else 10.0):
+                    break
+            else:
+                raise SystemExit(f"floor: tick {k} incomplete after 10 s ({len(got['answered'])} of {need} "
+                                 f"answers)")
         wall = time.perf_counter() - t0
         print(msgspec.json.encode({"ticks": ticks, "wall_s": wall, "realtime_factor": ticks * dt_s / wall}).decode(),
               flush=True)
