@@ -48,15 +48,19 @@ RUN_PATTERN = r"^[a-z0-9_-]{1,32}$"
 
 Clock = Literal["lockstep", "realtime"]  # lockstep: each tick waits for every command; realtime: the wall clock's
 Mode = Literal["local", "distributed"]  # one process, or one per role over Zenoh
-Vec3 = tuple[float, float, float]
-State13 = Annotated[tuple[float, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
-Box6 = Annotated[tuple[float, ...], msgspec.Meta(min_length=6, max_length=6)]
-Attitude7 = Annotated[tuple[float, ...], msgspec.Meta(min_length=7, max_length=7)]  # quat (w, x, y, z), body rates
-Rotors4 = Annotated[tuple[float, ...], msgspec.Meta(min_length=4, max_length=4)]
+# a physical quantity: finite and within MAX_ABS, checked by the decoder itself (NaN and infinities fail its bounds;
+# in C, where checking them in Python after decoding cost more than the decoding: 29 against 12 us a command)
+Num = Annotated[float, msgspec.Meta(ge=-MAX_ABS, le=MAX_ABS)]
+Vec3 = tuple[Num, Num, Num]
+State13 = Annotated[tuple[Num, ...], msgspec.Meta(min_length=13, max_length=13)]  # layout in cooplift.state
+Box6 = Annotated[tuple[Num, ...], msgspec.Meta(min_length=6, max_length=6)]
+Attitude7 = Annotated[tuple[Num, ...], msgspec.Meta(min_length=7, max_length=7)]  # quat (w, x, y, z), body rates
+Rotors4 = Annotated[tuple[Num, ...], msgspec.Meta(min_length=4, max_length=4)]
 Tick = Annotated[int, msgspec.Meta(ge=0, le=2**40)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=2**31)]
 SimTime = Annotated[float, msgspec.Meta(ge=0.0, le=1e7)]  # s; NaN fails the bound too
-Millis = Annotated[float, msgspec.Meta(ge=0)]
+Magnitude = Annotated[float, msgspec.Meta(ge=0, le=MAX_ABS)]
+Millis = Magnitude
 
 
 class Phase(StrEnum):
@@ -80,18 +84,6 @@ class EventKind(StrEnum):
     LANDED = "landed"
 
 
-def _bounded(name: str, values) -> None:
-    """Every number within MAX_ABS (NaN fails the comparison too)."""
-    for v in values:
-        if not -MAX_ABS <= v <= MAX_ABS:
-            raise ValueError(f"{name}: {v} is not a finite number within {MAX_ABS:g}")
-
-
-def _flat(rows):
-    for row in rows:
-        yield from row
-
-
 class _Msg(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     version: int = VERSION
 
@@ -110,7 +102,7 @@ class Event(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True, forbi
     id: str | None = None
     phase: Phase | None = None
     index: int | None = None  # waypoint index
-    error_m: float | None = None  # box distance to the waypoint when it was reached
+    error_m: Num | None = None  # box distance to the waypoint when it was reached
     reason: str | None = None  # why a drone left
     hook: int | None = None  # hooked: the rigid payload's attach point its rope ties to
 
@@ -131,7 +123,6 @@ class DroneState(_Msg, frozen=True):
 
     def check(self) -> None:
         super().check()
-        _bounded("state", self.state)
         if abs(math.fsum(q * q for q in self.state[QUAT]) - 1.0) > 1e-6:
             raise ValueError("state: quaternion must have unit norm")
 
@@ -144,11 +135,7 @@ class Reference(_Msg, frozen=True):
     id: DroneId
     pos_m: Vec3  # world ENU
     vel_m_s: Vec3 = (0.0, 0.0, 0.0)  # the reference's own velocity (feed-forward)
-    yaw_rad: float = 0.0
-
-    def check(self) -> None:
-        super().check()
-        _bounded("pos_m", self.pos_m + self.vel_m_s + (self.yaw_rad,))
+    yaw_rad: Num = 0.0
 
 
 class Command(_Msg, frozen=True):
@@ -164,7 +151,7 @@ class Command(_Msg, frozen=True):
     solve_ms: Millis = 0.0
     step_ms: Millis = 0.0
     fallback: bool = False
-    soft_violation: Annotated[float, msgspec.Meta(ge=0)] = 0.0  # largest softened-limit slack [rad or rad/s]
+    soft_violation: Magnitude = 0.0  # largest softened-limit slack [rad or rad/s]
     status: Annotated[str, msgspec.Meta(max_length=64)] = ""
     plan_pos_m: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)] = ()  # predicted positions x_0..x_N
     next_att_rad: Vec3 | None = None  # the plan's (roll, pitch, yaw) at the next tick [rad; ENU/FLU, Z-Y-X]: what
@@ -172,15 +159,6 @@ class Command(_Msg, frozen=True):
     rejected: Count = 0  # messages this agent has rejected so far (the report sums every process's count)
     estimate_pos_m: Vec3 | None = None  # the state its controller planned from: position [m; world ENU] and
     estimate_att_rad: Vec3 | None = None  # (roll, pitch, yaw) [rad] (the report's estimation error)
-
-    def check(self) -> None:
-        super().check()
-        _bounded("estimate_pos_m", (self.estimate_pos_m or ()) + (self.estimate_att_rad or ()))
-        _bounded("rotor_forces_n", self.rotor_forces_n + self.force_estimate_n + (self.solve_ms, self.step_ms,
-                                                                                  self.soft_violation))
-        _bounded("plan_pos_m", _flat(self.plan_pos_m))
-        _bounded("plan_u_n", _flat(self.plan_u_n))
-        _bounded("next_att_rad", (self.next_att_rad or ()) + (self.next_rate_rad_s or ()))
 
 
 class Snapshot(_Msg, frozen=True):
@@ -210,21 +188,15 @@ class Snapshot(_Msg, frozen=True):
         n = len(self.ids)
         if self.hooks and len(self.hooks) != n:
             raise ValueError(f"hooks: {len(self.hooks)} rows for {n} drones")
-        _bounded("box_attitude", self.box_attitude or ())
         if self.box_attitude is not None and abs(math.hypot(*self.box_attitude[:4]) - 1.0) > 1e-6:
             raise ValueError("box_attitude: its quaternion must have unit norm")
         if len(set(self.ids)) != n:
             raise ValueError("ids: duplicate drone ids")
         if self.wind_force_n and len(self.wind_force_n) != n:
             raise ValueError(f"wind_force_n: {len(self.wind_force_n)} rows for {n} drones")
-        _bounded("wind_force_n", _flat(self.wind_force_n))
-        _bounded("wind_m_s", self.wind_m_s or ())
         for name in ("states", "hooked", "failsafe", "rope_force_n"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"{name}: {len(getattr(self, name))} rows for {n} drones")
-        _bounded("states", _flat(self.states))
-        _bounded("rope_force_n", _flat(self.rope_force_n))
-        _bounded("box", self.box or ())
 
     @property
     def team(self) -> list[str]:
@@ -245,18 +217,16 @@ class Plan(_Msg, frozen=True):
     steady: bool = True  # no formation change is in progress
     done: bool = False
     rejected: Count = 0  # messages the planner has rejected so far
-    heading_rad: float | None = None  # a rigid payload: the heading the team holds it at now (world ENU, from +x)
+    heading_rad: Num | None = None  # a rigid payload: the heading the team holds it at now (world ENU, from +x)
 
     def check(self) -> None:
         super().check()
-        _bounded("heading_rad", (self.heading_rad,) if self.heading_rad is not None else ())
         for r in self.refs:
             r.check()
             if r.tick != self.tick:
                 raise ValueError(f"refs: the reference of {r.id!r} is for tick {r.tick}, not {self.tick}")
         if len({r.id for r in self.refs}) != len(self.refs):
             raise ValueError("refs: two references for one drone")
-        _bounded("events", (e.error_m for e in self.events if e.error_m is not None))
         if any(e.kind == EventKind.WAYPOINT and (e.error_m is None or e.index is None) for e in self.events):
             raise ValueError("events: a waypoint event needs its index and error_m")
 
@@ -271,10 +241,6 @@ class JoinRequest(_Msg, frozen=True):
     host: Annotated[str, msgspec.Meta(max_length=255)] = ""
     token: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{0,64}$")] = ""  # its alive/agent/<id>/<token>
 
-    def check(self) -> None:
-        super().check()
-        _bounded("start", self.start or ())
-
 
 class JoinReply(_Msg, frozen=True):
     ok: bool
@@ -282,7 +248,7 @@ class JoinReply(_Msg, frozen=True):
     run: str = ""
     id: str = ""
     tick: Tick = 0  # the first tick the drone is in the world
-    t_s: float = 0.0
+    t_s: SimTime = 0.0
     vehicle: Vehicle | None = None  # what the agent needs to build its controller
     controller: ControllerConfig | None = None
     sensors: SensorSpec | None = None  # the drone's own sensors, as its estimator must know them (None: ideal)
@@ -301,7 +267,6 @@ class JoinReply(_Msg, frozen=True):
             return
         if not self.id or self.vehicle is None or self.controller is None:
             raise ValueError("an accepted join must name the drone, its vehicle and its controller")
-        _bounded("t_s", (self.t_s,))
         for name, value in (("gravity", self.gravity), ("control_dt", self.control_dt)):
             if not 0.0 < value <= MAX_ABS:  # (NaN fails the comparison too)
                 raise ValueError(f"{name}: {value} is not a positive finite number")
@@ -311,10 +276,6 @@ class Goal(_Msg, frozen=True):
     """New box waypoints [m; world ENU]: they replace the ones not reached yet."""
 
     waypoints: Annotated[tuple[Vec3, ...], msgspec.Meta(max_length=1000)]
-
-    def check(self) -> None:
-        super().check()
-        _bounded("waypoints", _flat(self.waypoints))
 
 
 class GoalReply(_Msg, frozen=True):
@@ -361,9 +322,18 @@ def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
             msg.check()
         return msg, None
     except (msgspec.ValidationError, msgspec.DecodeError, ValueError) as exc:
-        return None, f"{kind.__name__}: {exc}"[:300]
+        return None, f"{kind.__name__}: {_said(exc)}"[:300]
     except Exception as exc:  # a hostile payload must not reach the caller as an exception
         return None, f"{kind.__name__}: {type(exc).__name__}: {exc}"[:300]
+
+
+_OUT_OF_BOUNDS = re.compile(r"Expected `float` [<>]= -?1000000\.0 - at `\$\.?(.*)`")
+
+
+def _said(exc: Exception) -> str:
+    """The decoder's reason, a bound of Num said as what it means (NaN, too, fails it)."""
+    m = _OUT_OF_BOUNDS.fullmatch(str(exc))
+    return f"{m.group(1) or 'value'}: not a finite number within {MAX_ABS:g}" if m else str(exc)
 
 
 class Gate:
