@@ -103,6 +103,8 @@ class SimHost:
         self._fallbacks: dict[str, int] = {}  # solver failures in a row, per drone
         self.sensors: dict[str, SensorModel] = {}  # each drone's, where they are not ideal
         self.thrust_gain: dict[str, float] = {}  # the true rotors' force per commanded force, where not 1
+        self.defer_record = False  # step() leaves its tick to record() (see there)
+        self._unrecorded: tuple | None = None
         for i in self.world.ids:
             self._fit(i)
 
@@ -258,6 +260,7 @@ class SimHost:
     def plan(self, plan: Plan) -> bool:
         """Take the planner's answer for this tick: record its events, hook the ropes it hooks. True if the plan
         is done (the run has then ended)."""
+        self.record()  # (the last tick's first)
         self._plan = plan
         self.phase, self.waypoint = plan.phase, plan.waypoint
         self.rec.snapshot(self.snapshot())
@@ -321,14 +324,25 @@ class SimHost:
                 model.advance(w.t_s, w.state(i))
         failure = self._check() or self._failed_controller(commands)
         after = self.snapshot()
-        self.rec.tick(before, self._plan, commands, after)
-        if self.trace is not None:
-            self.trace.tick(self._plan, commands, after)
+        self._unrecorded = (before, self._plan, commands, after)
+        if not self.defer_record:
+            self.record()
         if failure:
             self.outcome = Outcome.failed(failure)
         elif w.tick >= self.n_ticks:
             self.outcome = Outcome.failed(self._timeout())
         return after
+
+    def record(self) -> None:
+        """Record the tick that step() flew, if not yet done (with defer_record, the simhost process does it once
+        the next tick is out, while the planner and the agents work on it: the order of what is recorded stays)."""
+        if self._unrecorded is None:
+            return
+        before, plan, commands, after = self._unrecorded
+        self._unrecorded = None
+        self.rec.tick(before, plan, commands, after)
+        if self.trace is not None:
+            self.trace.tick(plan, commands, after)
 
     def hold_late(self, drone_id: str, cmd: Command) -> None:
         """A command that came after its tick: the drone flies its plan from the next tick on, if it is newer than
@@ -436,6 +450,7 @@ class SimHost:
         return float(np.linalg.norm(w.state(drone_id)[POS] - centre))
 
     def report(self, wall_s: float, *, mode: Mode, clock: Clock) -> Report:
+        self.record()
         outcome = self.outcome if self.outcome is not None else Outcome.failed("the run did not end")
         self._snap = None  # the counts as they are now
         final = self.snapshot()

@@ -72,6 +72,7 @@ class SimProcess:
         self.keys = Keys(opts.zenoh.run)
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
         self.host.clock = opts.clock
+        self.host.defer_record = True  # recorded while the planner and the agents work on the next tick
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.gate = wire.Gate(_LOG.warning)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
@@ -428,6 +429,7 @@ class SimProcess:
         self._mirror_external()
         snap = self._publish()
         b.open(snap.tick, h.team, h.joined, set(h.world.ids) & self.vehicles_ready if self.opts.via_mavlink else ())
+        h.record()  # the last tick, now that this one is out
         self._gather(self.pacer.deadline(snap.tick, tick_start, planned=h.last_plan is not None))
         if self._planner_gone():
             return
