@@ -81,6 +81,34 @@ class ControlOutput:
             self._predicted = self._predicted()
         return self._predicted
 
+    def plan_outline(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the plan's positions x_0..x_N (N+1, 3) [m; world ENU], its next state x_1 (12,)): what a command
+        carries of it, computed alone (a quarter of the states' rows) while the states are still to be."""
+        if isinstance(self._predicted, _Prediction):
+            return self._predicted.outline()
+        states = self.predicted_states
+        return states[:, L_POS], states[1]
+
+
+class _Prediction:
+    """A plan's predicted states, computed when first asked for: (u_0..u_{N-1}, w) -> x_1..x_N is one mat-vec."""
+
+    def __init__(self, ctl: Controller, x0: np.ndarray, u_n: np.ndarray, raw) -> None:
+        self.ctl, self.x0, self.u_n, self.raw = ctl, x0, u_n, raw
+
+    def _data(self) -> np.ndarray:
+        return np.concatenate((self.u_n.reshape(-1), self.ctl._w(self.raw)))
+
+    def __call__(self) -> np.ndarray:
+        out = np.empty((len(self.u_n) + 1, LIN_DIM))
+        out[0] = self.x0
+        out[1:] = (self.ctl._predict @ self._data()).reshape(-1, LIN_DIM)
+        return out
+
+    def outline(self) -> tuple[np.ndarray, np.ndarray]:
+        rows = self.ctl._outline @ self._data()
+        return np.vstack([self.x0[L_POS], rows[:-LIN_DIM].reshape(-1, 3)]), rows[-LIN_DIM:]
+
 
 class DroneController(Protocol):
     """What the mission needs of a drone's controller; implement it to fly your own (see README)."""
@@ -291,7 +319,10 @@ class Controller:
         else:
             self._data, self._n_data = W, 0
         self._predict = np.hstack([_hover_rows(self.problem, a) for a in free_response_map(self.problem)])
-        # ((u_0..u_{N-1}, w) -> the hover model's x_1..x_N)
+        # ((u_0..u_{N-1}, w) -> the hover model's x_1..x_N), and its rows of every position and of all of x_1
+        steps = np.arange(self.problem.horizon)[:, None] * LIN_DIM
+        self._outline = self._predict[np.r_[(steps + np.arange(L_POS.start, L_POS.stop)).reshape(-1),
+                                            np.arange(LIN_DIM)]]
         self._fuse_observer()
         self._folded_for = self.backend
 
@@ -387,18 +418,11 @@ class Controller:
         return self._W @ raw
 
     def _prediction(self, x0: np.ndarray, sol: Solution, plan: np.ndarray, fallback: bool, raw):
-        """The plan's predicted states x_0..x_N (N+1, 12): the solver's own, or a callable that computes them from
-        the inputs it planned (a failed solve: the plan flown instead) when they are first asked for."""
+        """The plan's predicted states x_0..x_N (N+1, 12): the solver's own, or a _Prediction that computes them
+        from the inputs it planned (a failed solve: the plan flown instead) when they are first asked for."""
         if sol.states is not None and not fallback:
             return np.vstack([x0, sol.states])
-        u = plan if fallback else sol.u_n
-
-        def states() -> np.ndarray:
-            out = np.empty((len(u) + 1, LIN_DIM))
-            out[0] = x0
-            out[1:] = (self._predict @ np.concatenate((u.reshape(-1), self._w(raw)))).reshape(-1, LIN_DIM)
-            return out
-        return states
+        return _Prediction(self, x0, plan if fallback else sol.u_n, raw)
 
     def _lagged(self, rotors: np.ndarray, commands) -> tuple[list[np.ndarray], np.ndarray]:
         """(the mean rotor forces (4,) [N] over each tick of these commands, the rotors after them), from the

@@ -108,16 +108,20 @@ class AgentNode:
         self.sent[k + self.lead] = (k, u_plan.copy())
         for old in sorted(self.sent)[:-KEEP_SENT]:
             del self.sent[old]
-        plan = getattr(out, "predicted_states", None)
+        if hasattr(out, "plan_outline"):
+            positions, nxt = out.plan_outline()
+        else:  # (a controller of a user's: its states, if it gives them)
+            plan = getattr(out, "predicted_states", None)
+            positions, nxt = (None, None) if plan is None else (plan[:, L_POS], plan[1])
         est = getattr(out, "estimate", None)
         return Command(tick=k + self.lead, id=self.id, rotor_forces_n=tuple(out.rotor_forces_n.tolist()),
                        plan_u_n=tuple(map(tuple, u_plan[1:].tolist())),
                        force_estimate_n=tuple(out.force_estimate_n.tolist()), solve_ms=out.solve_ms,
                        step_ms=out.step_ms, fallback=bool(out.fallback), soft_violation=float(out.soft_violation),
                        status=str(out.status)[:64],
-                       plan_pos_m=() if plan is None else tuple(map(tuple, plan[:, 0:3].tolist())),
-                       next_att_rad=None if plan is None else tuple(plan[1, L_ANG].tolist()),
-                       next_rate_rad_s=None if plan is None else tuple(plan[1, L_RATE].tolist()),
+                       plan_pos_m=() if positions is None else tuple(map(tuple, positions.tolist())),
+                       next_att_rad=None if nxt is None else tuple(nxt[L_ANG].tolist()),
+                       next_rate_rad_s=None if nxt is None else tuple(nxt[L_RATE].tolist()),
                        rejected=self.rejected,
                        estimate_pos_m=None if est is None else tuple(est[L_POS].tolist()),
                        estimate_att_rad=None if est is None else tuple(est[L_ANG].tolist()))
@@ -162,6 +166,9 @@ class AgentNode:
         k, prev = state.tick, self.last_tick
         if prev is None or k <= prev:
             return {}
+        if k == prev + 1 and not self.lead and state.flew_cmd_tick in (None, prev) and \
+                self.sent.get(prev, (None,))[0] == prev:
+            return {}  # an on-time link (below, on_time and no pending), known without the bookkeeping
         flown = [self._flies(t) for t in range(prev, k)]
         flew = state.flew_cmd_tick  # the command whose plan the simhost says the drone flew over the last tick
         if flew is not None and flew in self.sent and flew <= k - 1:

@@ -96,7 +96,7 @@ class SimHost:
         self._drag: dict[str, tuple] = {}  # the wind's drag on each drone, mean over the last tick [N; world ENU]
         self.wind = Gusts(scenario.wind, scenario.sim.control_dt, scenario.sim.seed) if scenario.wind else None
         self._plan: Plan | None = None
-        self._held: dict[str, np.ndarray] = {}  # each drone's last command: its plan's rotor forces (n, 4) [N],
+        self._held: dict[str, tuple] = {}  # each drone's last command: its plan's rotor forces, n rows of 4 [N],
         self._held_tick: dict[str, int] = {}  # row 0 for the tick it is for (this), the rest for the ticks after
         self._heard: dict[str, tuple[int, int]] = {}  # (tick it is for, first tick that could fly it) of the newest
                                                        # command from each drone's agent (see heard)
@@ -297,7 +297,7 @@ class SimHost:
         actuators = actuators or {}
         for k, i in enumerate(w.ids):
             if i in actuators:
-                self._held[i] = np.asarray(actuators[i].rotor_forces_n)[None, :]
+                self._held[i] = (actuators[i].rotor_forces_n,)
                 forces[k] = self._held[i][0]
                 if i in commands:
                     self._fallbacks[i] = self._fallbacks.get(i, 0) + 1 if commands[i].fallback else 0
@@ -351,7 +351,7 @@ class SimHost:
             self._hold(drone_id, cmd)
 
     def _hold(self, drone_id: str, cmd: Command) -> None:
-        self._held[drone_id] = np.array((cmd.rotor_forces_n, *cmd.plan_u_n))
+        self._held[drone_id] = (cmd.rotor_forces_n, *cmd.plan_u_n)  # (as decoded: an array of them cost 30 us)
         self._held_tick[drone_id] = cmd.tick
 
     def _flies(self, drone_id: str, tick: int) -> np.ndarray:
@@ -360,7 +360,7 @@ class SimHost:
         plan = self._held.get(drone_id)
         if plan is None:
             return np.zeros(4)
-        return plan[min(max(tick - self._held_tick.get(drone_id, tick), 0), len(plan) - 1)]
+        return np.array(plan[min(max(tick - self._held_tick.get(drone_id, tick), 0), len(plan) - 1)])
 
     def end(self, outcome: Outcome) -> None:
         """End the run this way, unless it has already ended."""

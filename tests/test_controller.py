@@ -381,7 +381,10 @@ def test_controller_output_is_complete_for_every_backend(backend):
     """Conformance of every backend through the Controller: shapes, finiteness, diagnostics."""
     ctl = Controller(V, G, DT, ControllerConfig(backend=backend, horizon=12))
     out = ctl.step(drone_at_rest((0, 0, 1)), (0.3, 0, 1), 0.0)
+    positions, nxt = out.plan_outline()  # (alone, before the states: what a command carries of them)
     assert out.rotor_forces_n.shape == (4,) and out.predicted_states.shape == (13, 12)
+    np.testing.assert_allclose(positions, out.predicted_states[:, :3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(nxt, out.predicted_states[1], rtol=0, atol=1e-12)
     assert out.force_estimate_n.shape == (3,) and out.target_state.shape == (12,) and out.target_input.shape == (4,)
     assert out.solve_ms >= 0 and out.step_ms >= out.solve_ms and out.status.startswith(backend) and not out.fallback
     assert np.all(np.isfinite(out.predicted_states))
