@@ -262,6 +262,8 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--fault", action="append", metavar="KIND",
                        help="faults: only this fault (repeatable), --trials trials of it")
     bench.add_argument("--minutes", type=_positive, help="soak: how long to fly (30; --quick: 1)")
+    bench.add_argument("--hosts", type=int, metavar="K", help="swarm: 16 K agents in K network namespaces, joined "
+                       "through the simhost's router (root, iproute2)")
     return p
 
 

@@ -90,9 +90,60 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False) -> dict:
             "tick_ms_mean": 1e3 * got["wall_s"] / got["ticks"]}
 
 
-def run(json_path: str | None = None, quick: bool = False) -> dict:
+PER_HOST = 16  # --hosts K: agents per network namespace
+
+
+def measure_hosts(k: int, duration_s: float) -> dict:
+    """16 K drones, their agents 16 to a network namespace ("host"), each namespace joined to the simhost's by a veth
+    pair of its own (cooplift.benchmarks.netns), the simhost and the planner in theirs: every message between two
+    hosts crosses the simhost's router, as on K machines (on this one's cores)."""
+    import json
+
+    from cooplift.benchmarks.netns import Hosts
+
+    n, port = PER_HOST * k, 7447  # (each namespace its own network: the port cannot collide)
+    names = [f"h{j}" for j in range(1, k + 1)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path, report = Path(tmp) / f"swarm-{n}.toml", Path(tmp) / "report.json"
+        path.write_text(scenario_text(n, duration_s))
+        check_formations(parse_scenario(path.read_text(), str(path)), str(path))
+        hosts = Hosts(names)
+        try:
+            run, sim_for = f"bench-hosts-{k}", {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in names}
+            zenoh = ["--run", run]
+            sim = hosts.start("sim", "-m", "cooplift", "sim", str(path), *zenoh, "--listen", f"tcp/127.0.0.1:{port}",
+                              *[a for h in names for a in ("--listen", sim_for[h])], "--report", str(report),
+                              "--quiet", log=Path(tmp) / "sim.log")
+            hosts.start("sim", "-m", "cooplift", "planner", *zenoh, "--connect", f"tcp/127.0.0.1:{port}",
+                        log=Path(tmp) / "planner.log")
+            for j, h in enumerate(names):
+                for d in range(PER_HOST):
+                    hosts.start(h, "-m", "cooplift", "agent", "--id", f"d{PER_HOST * j + d}", *zenoh, "--connect",
+                                sim_for[h], log=Path(tmp) / f"agent-{j}-{d}.log")
+            code = sim.wait(timeout=600)
+            if not report.exists():
+                raise RuntimeError(f"--hosts {k}: the simhost exited {code} without a report: "
+                                   f"{(Path(tmp) / 'sim.log').read_text()[-300:]}")
+            doc = json.loads(report.read_text())
+        finally:
+            hosts.close()
+    if "timing" not in doc or doc.get("realtime_factor") is None:
+        raise RuntimeError(f"--hosts {k}: {doc.get('failure')}")
+    return {"variant": "hosts", "drones": n, "hosts": k, "agents_per_host": PER_HOST,
+            "realtime_factor": doc["realtime_factor"], "tick_ms_p50": doc["timing"]["tick_ms"],
+            "deadline_misses": doc["deadline_misses"], "status": doc["status"]}
+
+
+def run(json_path: str | None = None, quick: bool = False, hosts: int | None = None) -> dict:
     teams = (3, 8) if quick else TEAMS
     rows = []
+    if hosts is not None:  # the same team on loopback, then across the namespaces
+        n = PER_HOST * hosts
+        ours = {"variant": "cooplift", **measure(n, 2.0 if quick else 30.0, free_port())}
+        across = measure_hosts(hosts, 2.0 if quick else 30.0)
+        across["vs_loopback"] = across["realtime_factor"] / ours["realtime_factor"]
+        rows += [ours, across]
+        teams = ()
     for n in teams:  # the runtime, then its floor right after it: their ratio holds across machines
         ours = {"variant": "cooplift", **measure(n, 2.0 if quick else 30.0, free_port())}
         floor = measure_floor(n, 20 if quick else 300, free_port())
@@ -109,5 +160,14 @@ def run(json_path: str | None = None, quick: bool = False) -> dict:
 
 def main(args: argparse.Namespace) -> str | None:
     """`cooplift bench swarm` (the `cooplift.bench` entry point): returns why the input is wrong, or None once run."""
-    run(args.json_path, quick=args.quick)
+    hosts = getattr(args, "hosts", None)
+    if hosts is not None:
+        from cooplift.benchmarks.netns import cannot_make_namespaces
+
+        if not 1 <= hosts <= 16:
+            return f"--hosts: {hosts} is not 1 to 16 namespaces"
+        why = cannot_make_namespaces()
+        if why is not None:
+            return f"--hosts: {why}"
+    run(args.json_path, quick=args.quick, hosts=hosts)
     return None

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from cooplift.app.cli import main
+from cooplift.benchmarks.netns import cannot_make_namespaces, ip
 
 pytestmark = [pytest.mark.network, pytest.mark.slow]
 
@@ -50,6 +51,27 @@ def test_bench_swarm_writes_contract_json(tmp_path):
         assert r["physics_ms_p50"] < r["tick_ms_p50"]
     for ours, floor in zip(rows[::2], rows[1::2], strict=True):  # the floor: messaging alone, in the same run
         assert floor["realtime_factor"] > 0 and ours["vs_floor"] == ours["realtime_factor"] / floor["realtime_factor"]
+
+
+@pytest.mark.skipif(cannot_make_namespaces() is not None, reason=str(cannot_make_namespaces()))
+def test_bench_swarm_across_network_namespaces(tmp_path):
+    """--hosts 1: 16 agents in a namespace of their own, reachable only through the simhost's router; the same team on
+    loopback beside it, and every namespace removed after."""
+    path = tmp_path / "hosts.json"
+    assert main(["bench", "swarm", "--hosts", "1", "--quick", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())["results"]
+    assert [(r["variant"], r["drones"]) for r in rows] == [("cooplift", 16), ("hosts", 16)]
+    across = rows[1]
+    assert across["hosts"] == 1 and across["agents_per_host"] == 16 and across["realtime_factor"] > 0
+    assert across["vs_loopback"] == across["realtime_factor"] / rows[0]["realtime_factor"]
+    assert not [n for n in ip("netns", "list").stdout.split() if n.startswith("cl")]
+
+
+@pytest.mark.parametrize("k", ["0", "17"])
+def test_bench_swarm_refuses_a_number_of_hosts_it_cannot_make(k, capsys):
+    assert main(["bench", "swarm", "--hosts", k]) == 2
+    err = capsys.readouterr().err
+    assert "--hosts" in err and len(err.strip().splitlines()) == 1
 
 
 def test_bench_mpc_without_its_baseline_says_what_to_install(monkeypatch, capsys):

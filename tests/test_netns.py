@@ -9,86 +9,25 @@ from __future__ import annotations
 import json
 import os
 import queue
-import shutil
 import subprocess
 import sys
 import threading
-from pathlib import Path
 
 import pytest
 
+from cooplift.benchmarks.netns import Hosts, cannot_make_namespaces, ip
 from cooplift.security import make_certs
 from tests.conftest import ROOT
 from tests.goldens import assert_same_flight
-from tests.helpers import reap
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.timeout(300)]
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True)
-
-
-def _can_make_namespaces() -> str | None:
-    if shutil.which("ip") is None:
-        return "iproute2's ip is not installed"
-    if os.geteuid() != 0:
-        return "making network namespaces needs root"
-    probe = f"clprobe{os.getpid()}"
-    made = _ip("netns", "add", probe)
-    _ip("netns", "del", probe)
-    return None if made.returncode == 0 else f"ip netns add failed: {made.stderr.strip()}"
-
-
-class Hosts:
-    """A 'sim' namespace wired to each other namespace by its own veth pair: 10.77.<k>.1 (sim side) <->
-    10.77.<k>.2; no other route exists between them."""
-
-    def __init__(self, names: list[str]) -> None:
-        tag = f"{os.getpid() % 100000}"
-        self.ns = {n: f"cl{tag}{n}" for n in ["sim", *names]}
-        self.addr: dict[str, tuple[str, str]] = {}
-        self.procs: list[subprocess.Popen] = []
-        self.logs: list = []  # the files the processes write their output to
-        for ns in self.ns.values():
-            self._check(_ip("netns", "add", ns))
-            self._check(_ip("-n", ns, "link", "set", "lo", "up"))
-        for k, name in enumerate(names, start=1):
-            a, b = f"v{tag}s{k}", f"v{tag}h{k}"
-            self._check(_ip("link", "add", a, "netns", self.ns["sim"], "type", "veth", "peer", "name", b, "netns",
-                            self.ns[name]))
-            sim_ip, host_ip = f"10.77.{k}.1", f"10.77.{k}.2"
-            for ns, dev, ip in ((self.ns["sim"], a, sim_ip), (self.ns[name], b, host_ip)):
-                self._check(_ip("-n", ns, "addr", "add", f"{ip}/24", "dev", dev))
-                self._check(_ip("-n", ns, "link", "set", dev, "up"))
-            self.addr[name] = (sim_ip, host_ip)
-
-    @staticmethod
-    def _check(done: subprocess.CompletedProcess) -> None:
-        assert done.returncode == 0, done.stderr
-
-    def start(self, host: str, *args: str, log: Path) -> subprocess.Popen:
-        out = open(log, "wb")  # noqa: SIM115 (closed in close(), once the process is gone)
-        self.logs.append(out)
-        proc = subprocess.Popen(["ip", "netns", "exec", self.ns[host], sys.executable, *args], stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
-        self.procs.append(proc)
-        return proc
-
-    def close(self) -> None:
-        for p in self.procs:
-            reap(p)
-        for out in self.logs:
-            out.close()
-        for ns in self.ns.values():
-            _ip("netns", "del", ns)
-
-
-@pytest.mark.skipif(_can_make_namespaces() is not None, reason=str(_can_make_namespaces()))
+@pytest.mark.skipif(cannot_make_namespaces() is not None, reason=str(cannot_make_namespaces()))
 def test_the_mission_flies_across_network_namespaces_through_a_secured_router_with_its_hot_join(tmp_path,
                                                                                                   local_report,
                                                                                                   short_paper):
-    hosts = Hosts(["planner", "agents"])
+    hosts = Hosts(["planner", "agents"], cwd=ROOT)
     port, run = 7447, f"ns{os.getpid()}"
     sim_for = {h: f"tcp/{hosts.addr[h][0]}:{port}" for h in ("planner", "agents")}
     certs = tmp_path / "certs"
@@ -100,7 +39,7 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
                           "--listen", sim_for["planner"], "--listen", sim_for["agents"], "--report", str(report),
                           "--quiet", log=tmp_path / "sim.log")
         # nothing else crosses: the agents' namespace has no route to the planner's
-        assert _ip("-n", hosts.ns["agents"], "route", "get", hosts.addr["planner"][1]).returncode != 0
+        assert ip("-n", hosts.ns["agents"], "route", "get", hosts.addr["planner"][1]).returncode != 0
         watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns["agents"], sys.executable, "-m",
                                   "tests.netns_watch", run, sim_for["agents"], str(certs)], stdout=subprocess.PIPE,
                                  text=True, start_new_session=True, cwd=ROOT)
@@ -132,4 +71,4 @@ def test_the_mission_flies_across_network_namespaces_through_a_secured_router_wi
     want = local_report(short_paper)  # lockstep, on this machine: the very numbers of a local run
     fields = ("waypoints_reached", "box", "events", "final_state")
     assert_same_flight({f: doc[f] for f in fields}, {f: want[f] for f in fields}, exact=True)
-    assert not [n for n in _ip("netns", "list").stdout.split() if n.startswith(f"cl{os.getpid() % 100000}")]
+    assert not hosts.left()
