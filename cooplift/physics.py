@@ -30,13 +30,13 @@ from cooplift.state import BODY_DIM, BODY_QUAT0, BODY_RATE0, DRONE_DIM, POS0, QU
 _GROUND_EPS_M = 1e-12  # a body this close to z = 0 counts as touching
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _thrust_dir(q0, q1, q2, q3):
     """Third column of R(q): the body z axis in world ENU."""
     return 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q2 * q3 - q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def rope_forces(drones, box, hooked, l0, k, c, out_force):
     """Rope force on each drone [N; world ENU] into out_force (N, 3); returns the total force on the box (fx, fy, fz).
 
@@ -72,14 +72,14 @@ def rope_forces(drones, box, hooked, l0, k, c, out_force):
     return fb0, fb1, fb2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rotate(q0, q1, q2, q3, x, y, z):
     """R(q) (x, y, z): a body vector in the world (q unit, w first)."""
     tx, ty, tz = 2.0 * (q2 * z - q3 * y), 2.0 * (q3 * x - q1 * z), 2.0 * (q1 * y - q2 * x)
     return x + q0 * tx + (q2 * tz - q3 * ty), y + q0 * ty + (q3 * tx - q1 * tz), z + q0 * tz + (q1 * ty - q2 * tx)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def body_rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
     """The ropes of a rigid payload: the force on each drone [N; world ENU] into out_force (N, 3); returns the
     total force on the body and its torque about the centre of mass, both world ENU: (fx, fy, fz, tx, ty, tz).
@@ -114,7 +114,7 @@ def body_rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
     return f0, f1, f2, t0, t1, t2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _corner(body, q0, q1, q2, q3, wx, wy, wz, vertex):
     """A corner of the body: its offset from the centre (world ENU), its position and its velocity."""
     rx, ry, rz = _rotate(q0, q1, q2, q3, vertex[0], vertex[1], vertex[2])
@@ -122,7 +122,7 @@ def _corner(body, q0, q1, q2, q3, wx, wy, wz, vertex):
     return rx, ry, rz, body[0] + rx, body[1] + ry, body[2] + rz, vx, vy, vz
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def body_ground_forces(body, vertices, contact, anchors):
     """The ground's push and friction on a rigid payload's corners: (fx, fy, fz, tx, ty, tz), world ENU, the
     torque about the centre of mass. vertices (V, 3) [m; body frame]; contact (k [N/m], c [N s/m], mu) per corner;
@@ -154,7 +154,7 @@ def body_ground_forces(body, vertices, contact, anchors):
     return f0, f1, f2, t0, t1, t2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def update_anchors(body, vertices, contact, anchors):
     """After a substep: a corner that touches the ground sticks where it is (if it did not), one whose spring
     pulls harder than mu k d lets its anchor slide to that limit, and one in the air lets go."""
@@ -176,7 +176,7 @@ def update_anchors(body, vertices, contact, anchors):
             anchors[j, 0], anchors[j, 1] = px - dx * reach / stretch, py - dy * reach / stretch
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _body_derivative(body, mass, inertia, f0, f1, f2, t0, t1, t2, g, out):
     """d/dt of a rigid payload's state (13,) under a force and a torque about its centre (world ENU)."""
     q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
@@ -197,13 +197,13 @@ def _body_derivative(body, mass, inertia, f0, f1, f2, t0, t1, t2, g, out):
     out[BODY_RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n, g, out):
     """Time derivative (13,) of one drone state x (13,) under rotor forces (4,) and an external force (3,) [N]."""
     _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n[0], force_n[1], force_n[2], g, out)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, fx, fy, fz, g, out):
     q0, q1, q2, q3 = x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3]
     wx, wy, wz = x[RATE0], x[RATE0 + 1], x[RATE0 + 2]
@@ -228,15 +228,17 @@ def _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, fx, fy, fz, g, out)
     out[RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _drag(v0, v1, v2, air, cd_area):
     """Aerodynamic drag 0.5 rho CdA |w - v| (w - v) of a body moving at v in the wind air[0:3] [N; world ENU]."""
+    if air[3] == 0.0 or cd_area == 0.0:  # (no air, or nothing for it to act on: no square root per body)
+        return 0.0, 0.0, 0.0
     r0, r1, r2 = air[0] - v0, air[1] - v1, air[2] - v2
     q = 0.5 * air[3] * cd_area * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
     return q * r0, q * r1, q * r2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                        l0, k, c, g, air, cd_area, rigid, body, d_out, b_out, rope_out, drag_out):
     """Derivative of every body; ground contact holds resting bodies. rope_out (N, 3) receives the rope forces,
@@ -276,7 +278,7 @@ def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, h
             b_out[:] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _ground(drones, box, has_box, d_dot, b_dot):  # (has_box: a point box; a rigid one has its corners' contact)
     """Project onto z >= 0: no penetration, no sinking velocity; bodies that rest are held still."""
     for i in range(drones.shape[0]):
@@ -298,7 +300,7 @@ def _ground(drones, box, has_box, d_dot, b_dot):  # (has_box: a point box; a rig
             box[5] = 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _axpy(x, a, d, out):
     """out = x + a d, elementwise over arrays of the same shape, without temporaries."""
     xf, df, of = x.reshape(-1), d.reshape(-1), out.reshape(-1)
@@ -306,7 +308,7 @@ def _axpy(x, a, d, out):
         of[j] = xf[j] + a * df[j]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rk4_combine(x, h, k1, k2, k3, k4):
     """x += h/6 (k1 + 2 k2 + 2 k3 + k4) in place."""
     xf, f1, f2, f3, f4 = x.reshape(-1), k1.reshape(-1), k2.reshape(-1), k3.reshape(-1), k4.reshape(-1)
@@ -314,7 +316,7 @@ def _rk4_combine(x, h, k1, k2, k3, k4):
         xf[j] += (h / 6.0) * (f1[j] + 2.0 * f2[j] + 2.0 * f3[j] + f4[j])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
                 l0, k, c, g, air, cd_area, dt, substeps, rope_mean_out, rope_end_out, drag_mean_out,
                 has_lag, lag_decay, lag_mean, rotor_state, rigid, body):
