@@ -37,7 +37,7 @@ from cooplift.state import (
     VEL,
     YAW,
     euler_floats,
-    euler_to_quat,
+    quat_floats,
     wrap_rad,
 )
 
@@ -225,6 +225,7 @@ class Controller:
         self.target = SteadyStateTarget(self.model, R)
         self._hover = hover_input(vehicle, gravity)
         self._weight_n = vehicle.mass * gravity
+        self._lag = motor_lag(dt, tau) if tau > 0.0 else (0.0, 1.0)  # (decay, mean gain) of the rotors over a tick
         self.fused = True  # an on-time tick on the observer as one mat-vec (False: the same numbers, step by step)
         self._fold_data()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
@@ -427,11 +428,12 @@ class Controller:
     def _lagged(self, rotors: np.ndarray, commands) -> tuple[list[np.ndarray], np.ndarray]:
         """(the mean rotor forces (4,) [N] over each tick of these commands, the rotors after them), from the
         rotors at `rotors`, through the vehicle's first-order motor lag (exact, as the simulator integrates it)."""
-        decay, mean_gain = motor_lag(self.dt, self.vehicle.motor_time_constant_s)
+        decay, mean_gain = self._lag
         felt = []
         for u in commands:
-            felt.append(rotors + mean_gain * (u - rotors))
-            rotors = u + decay * (rotors - u)
+            gap = rotors - u
+            felt.append(rotors - mean_gain * gap)
+            rotors = u + decay * gap
         return felt, rotors
 
     def _through_motors(self, flown):
@@ -470,17 +472,17 @@ class Controller:
                 flown) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(state (12,), attitude quaternion, force (3,)) estimated now from the measurement y (12,) (attitude
         quat) of t_m_s, the ticks flown since the last step told to the filter first."""
-        kf, m, g = self.kalman, self.vehicle.mass, self.gravity
+        kf = self.kalman
         if self._last is not None:
             x_prev, q_prev, _ = self._last
             t_prev = self._t_s
             for k, u in enumerate(flown):
-                kf.fly(t_prev + k * self.dt, u, thrust_residual_n(x_prev, q_prev, u.sum(), m, g))
+                kf.fly(t_prev + k * self.dt, u, self._residual(x_prev, q_prev, u))
         kf.measure(y, t_m_s)
         self._z = kf.now(t_s)
         x = kf.state(self._z)
         x[YAW] = y[YAW] + wrap_rad(float(x[YAW] - y[YAW]))
-        quat = tuple(euler_to_quat(x[L_ANG]).tolist())  # (the estimated attitude for the thrust's direction: the
+        quat = quat_floats(*x[L_ANG].tolist())  # (the estimated attitude for the thrust's direction: the
         return x, quat, kf.force_n(self._z)  # measured one, 0.3 deg off on rtk, fed 0.5 % of the thrust as sideways
         # noise to the plan)
 

@@ -113,6 +113,8 @@ class KalmanEstimator:
         interval = dt * sensors.every_ticks(dt)
         self.K, self.P = self.model.gain(interval)
         self._whole = self.model.fused(dt)  # [F G] over a whole tick, the common piece
+        n = self.model.n
+        self._tick_map = np.hstack([(np.eye(n) - self.K @ self.model.C) @ self._whole, self.K])  # (_measure_tick)
         self.z: np.ndarray | None = None  # the estimate at t_measured_s, the newest measured instant
         self.t_measured_s = -math.inf
         self.flown: list[tuple[float, np.ndarray]] = []  # (start [s], [u; 1; r] (8,)) of each tick since then
@@ -133,6 +135,10 @@ class KalmanEstimator:
             return
         if t_m_s <= self.t_measured_s + 1e-9:  # the same measurement again (none came since)
             return
+        if len(self.flown) == 1 and abs(self.flown[0][0] - self.t_measured_s) < 1e-12 and \
+                abs(t_m_s - self.t_measured_s - self.dt) < 1e-12:  # (the common case: a tick flown, measured after)
+            self._measure_tick(y, t_m_s)
+            return
         z = self._propagate(self.z, self.t_measured_s, t_m_s)
         innovation = y - z[:LIN_DIM]  # (C z: the state, the gyro's bias on the rates)
         innovation[L_RATE] -= z[self.model.i_bias]
@@ -140,6 +146,16 @@ class KalmanEstimator:
         self.z, self.t_measured_s = z + self.K @ innovation, t_m_s
         while self.flown and self.flown[0][0] + self.dt <= t_m_s + 1e-9:  # what no longer lies ahead of it
             self.flown.pop(0)
+
+    def _measure_tick(self, y: np.ndarray, t_m_s: float) -> None:
+        """measure() after one whole tick, as one mat-vec of (z, [u; 1; r], y): the prediction z- = [F G] (z, v)
+        and the update z- + K (y - C z-) are z+ = [(I - K C) [F G], K] (z, v, y), y's yaw taken next to z-'s."""
+        v = np.concatenate((self.z, self.flown[0][1], y))
+        n8 = len(v) - LIN_DIM
+        yaw_ahead = float(self._whole[YAW] @ v[:n8])
+        v[n8 + YAW] = yaw_ahead + wrap_rad(float(y[YAW]) - yaw_ahead)
+        self.z, self.t_measured_s = self._tick_map @ v, t_m_s
+        self.flown.pop(0)
 
     def now(self, t_s: float) -> np.ndarray:
         """(n,) the estimate at t_s, predicted from the newest measured instant through what was flown since."""

@@ -5,7 +5,10 @@ each, on loopback), the same keys and the same messages byte for byte (real wire
 once), in the same pattern per tick: the simhost puts the world and each drone's state, the planner answers the
 world with the plan and each drone's reference, each agent answers its state and reference with its command, and the
 next tick starts once the plan and every command are in. No physics, no control, no decoding: the runtime's
-overhead is its real-time factor over this one's, measured in the same run.
+overhead is its real-time factor over this one's, measured in the same run. With --work (the `floor_work` rows) the
+simhost also steps the physics of its N drones and box and each agent a real controller once a tick: what the
+runtime cannot do without, so that the rest of its cost (decoding, the planner, the recorder, the bookkeeping, the
+hops) is the gap between the two.
 
 Run by `bench swarm` as `python -m cooplift.benchmarks.floor ROLE ...`; each role is a callback that puts on an
 publisher, and the simhost's loop waits on one event per tick.
@@ -61,9 +64,45 @@ def _publisher(z, key: str):
     return z.declare_publisher(key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
+WORK = False  # --work: each tick the simhost also steps the physics of its N drones and box, and each agent a real
+# controller: the messages and the work the runtime cannot do without, and nothing else of it
+
+
+def _physics(n: int):
+    """A tick of the physics of n drones holding a box (bench sim's world), or nothing without --work."""
+    if not WORK:
+        return lambda: None
+    from cooplift.benchmarks.sim import hanging_world
+
+    world, forces = hanging_world(n, 0.001)
+    world.step(forces)  # (compiled, or loaded from the cache, before the clock starts)
+    return lambda: world.step(forces)
+
+
+def _control():
+    """A real controller step each tick (the paper drone hovering under a reference that circles, so that its QP
+    is not a trivial one), or nothing without --work."""
+    if not WORK:
+        return lambda: None
+    import math
+
+    from cooplift.agents.controller import Controller
+    from cooplift.scenario import Vehicle
+    from cooplift.state import drone_at_rest
+
+    ctl, state, tick = Controller(Vehicle(), 9.81, 0.1), drone_at_rest((0.0, 0.0, 1.0)), [0]
+
+    def step() -> None:
+        k = tick[0] = tick[0] + 1
+        ctl.step(state, (0.3 * math.cos(0.1 * k), 0.3 * math.sin(0.1 * k), 1.0), 0.1 * k)
+    step()
+    return step
+
+
 def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
     """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
     keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
+    physics = _physics(n)
     lock, tick_done = threading.Lock(), threading.Event()
     got = {"answered": set(), "alive": set()}
     need = n + 1  # the plan and every command
@@ -105,6 +144,7 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
             else:
                 raise SystemExit(f"floor: tick {k} incomplete after 10 s ({len(got['answered'])} of {need} "
                                  f"answers)")
+            physics()
         wall = time.perf_counter() - t0
         print(msgspec.json.encode({"ticks": ticks, "wall_s": wall, "realtime_factor": ticks * dt_s / wall}).decode(),
               flush=True)
@@ -134,6 +174,7 @@ def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
     keys, msg = Keys(opts.run), messages(n)
     lock, gone = threading.Lock(), threading.Event()
     have = {"state": False, "ref": False}
+    control = _control()
     with open_session(opts) as z:
         pub = _publisher(z, keys.cmd(drone_id))
 
@@ -145,6 +186,7 @@ def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
                     if ready:
                         have["state"] = have["ref"] = False
                 if ready:
+                    control()
                     pub.put(msg["cmd"])
             return take
 
@@ -166,9 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dt", type=float, default=0.1)
     p.add_argument("--id")
     p.add_argument("--express", action="store_true", help="express publishers instead of the default (batched) ones")
+    p.add_argument("--work", action="store_true", help="and the physics and a controller step each tick")
     a = p.parse_args(argv)
-    global EXPRESS
-    EXPRESS = a.express
+    global EXPRESS, WORK
+    EXPRESS, WORK = a.express, a.work
     if a.role == "sim":
         sim(ZenohOptions(run=a.run, listen=(a.endpoint,)), a.drones, a.ticks, a.dt)
     elif a.role == "planner":

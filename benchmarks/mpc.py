@@ -78,7 +78,10 @@ class ClosedLoop:
         return {"variant": self.variant, "horizon": self.horizon, "ticks": self.ticks, "p50_ms": float(np.median(s)),
                 "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max()),
                 "solver_p50_ms": float(np.median(self.solve_ms[1:])), "fallbacks": self.ctl.fallbacks,
-                "soft_limit_ticks": self.ctl.soft_active_ticks}
+                "soft_limit_ticks": self.ctl.soft_active_ticks,
+                # the step over its solver's own time, and its p99 over its p50 (issue 23: at most 2 and 3)
+                "p50_vs_solver": float(np.median(s) / np.median(self.solve_ms[1:])),
+                "p99_vs_p50": float(np.percentile(s, 99) / np.median(s))}
 
 
 def closed_loops(variants, horizon: int, ticks: int) -> list[dict]:
@@ -133,7 +136,8 @@ def run(json_path: str | None = None, ticks: int = 300, variants=None, horizons=
         rows += group
     rows.append({"variant": "memory", "horizon": max(horizons), "rss_mb": controller_rss_mb(max(horizons))})
     notes = {"targets": "horizon 20, cooplift: p50 <= 0.5 ms, p99 <= 1.5 ms, >= 200x faster than cvxpy_rebuild "
-                        "at p50; rss <= 150 MB; cooplift_kalman and cooplift_realistic p50_vs_observer <= 1.2",
+                        "at p50; rss <= 150 MB; cooplift_kalman and cooplift_realistic p50_vs_observer <= 1.2; "
+                        "issue 23: cooplift p50_vs_solver <= 2, p99_vs_p50 <= 3",
              "loop": "one drone, ground -> (1, 1, 1.5), then (-1, 0, 1); whole Controller.step timed"}
     return emit("mpc", rows, json_path, notes)
 

@@ -61,16 +61,18 @@ def measure(n: int, duration_s: float, port: int) -> dict:
                                   "gather")}
 
 
-def measure_floor(n: int, ticks: int, port: int, express: bool = False) -> dict:
+def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bool = False) -> dict:
     """The floor (cooplift.benchmarks.floor): the same processes and messages with no physics and no control
-    (express: with express publishers instead of the default, batched ones)."""
+    (express: with express publishers instead of the default, batched ones; work: and the physics and a controller
+    step a tick, variant floor_work)."""
     import json
     import subprocess
     import sys
 
     run, endpoint = f"bench-floor-{n}-{port}", f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "cooplift.benchmarks.floor"]
-    common = ["--run", run, "--endpoint", endpoint, "--drones", str(n), *(["--express"] if express else [])]
+    common = ["--run", run, "--endpoint", endpoint, "--drones", str(n), *(["--express"] if express else []),
+              *(["--work"] if work else [])]
     sim = subprocess.Popen([*base, "sim", *common, "--ticks", str(ticks)], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     peers = [subprocess.Popen([*base, "planner", *common], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -86,7 +88,7 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False) -> dict:
     if sim.returncode != 0:
         raise RuntimeError(f"floor of {n}: {err.strip().splitlines()[-1] if err.strip() else sim.returncode}")
     got = json.loads(out.strip().splitlines()[-1])
-    return {"variant": "floor", "drones": n, "realtime_factor": got["realtime_factor"],
+    return {"variant": "floor_work" if work else "floor", "drones": n, "realtime_factor": got["realtime_factor"],
             "tick_ms_mean": 1e3 * got["wall_s"] / got["ticks"]}
 
 
@@ -147,14 +149,17 @@ def run(json_path: str | None = None, quick: bool = False, hosts: int | None = N
     for n in teams:  # the runtime, then its floor right after it: their ratio holds across machines
         ours = {"variant": "cooplift", **measure(n, 2.0 if quick else 30.0, free_port())}
         floor = measure_floor(n, 20 if quick else 300, free_port())
+        work = measure_floor(n, 20 if quick else 300, free_port(), work=True)
         ours["vs_floor"] = ours["realtime_factor"] / floor["realtime_factor"]
-        rows += [ours, floor]
+        ours["vs_floor_work"] = ours["realtime_factor"] / work["realtime_factor"]
+        rows += [ours, floor, work]
     return emit("swarm", rows, json_path, notes={
         "setup": "lockstep, control_dt 0.1 s, physics_dt 1 ms, each agent its own process, simhost a Zenoh router "
                  "on loopback, every other role a client; realtime_factor over the ticking only",
         "targets": "3 drones >= 20x, 16 >= 4x, 32 >= 2x real time; agent RSS <= 100 MB; vs_floor >= 0.8 (issue 23)",
         "floor": "variant floor: the same processes, keys and message bytes in the same pattern per tick, no physics, "
-                 "no control, no decoding (cooplift.benchmarks.floor)",
+                 "no control, no decoding (cooplift.benchmarks.floor); floor_work: and the physics of the N drones "
+                 "in the simhost and a real controller step in each agent, every tick",
         "peers": "crazyswarm2 simulator 0.05x at 16 drones; gym-pybullet-drones 2.1x at 10 (REFERENCE.md)"})
 
 

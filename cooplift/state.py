@@ -85,6 +85,15 @@ def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
     ])
 
 
+def quat_floats(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """euler_to_quat on Python floats (w, x, y, z)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
 def quat_to_rotation(q: np.ndarray) -> np.ndarray:
     """(3, 3) rotation body FLU -> world ENU of a (w, x, y, z) unit quaternion."""
     w, x, y, z = _floats(q)

@@ -43,14 +43,17 @@ def test_bench_swarm_writes_contract_json(tmp_path):
     path = tmp_path / "swarm.json"
     assert main(["bench", "swarm", "--quick", "--json", str(path)]) == 0
     rows = json.loads(path.read_text())["results"]
-    assert [(r["variant"], r["drones"]) for r in rows] == [("cooplift", 3), ("floor", 3), ("cooplift", 8), ("floor", 8)]
+    assert [(r["variant"], r["drones"]) for r in rows] == [(v, n) for n in (3, 8) for v in ("cooplift", "floor",
+                                                                                          "floor_work")]
     for r in (r for r in rows if r["variant"] == "cooplift"):
         for key in ("realtime_factor", "tick_ms_p50", "physics_ms_p50", "messaging_ms_p50", "slowest_agent_ms_p50",
                     "agent_rss_mb_max"):
             assert r[key] > 0, key
         assert r["physics_ms_p50"] < r["tick_ms_p50"]
-    for ours, floor in zip(rows[::2], rows[1::2], strict=True):  # the floor: messaging alone, in the same run
+    for ours, floor, work in zip(rows[::3], rows[1::3], rows[2::3], strict=True):  # the floors, in the same run:
         assert floor["realtime_factor"] > 0 and ours["vs_floor"] == ours["realtime_factor"] / floor["realtime_factor"]
+        assert ours["vs_floor_work"] == ours["realtime_factor"] / work["realtime_factor"]  # messaging alone, and
+        assert work["realtime_factor"] < floor["realtime_factor"]  # with the physics and the control: slower
 
 
 @pytest.mark.skipif(cannot_make_namespaces() is not None, reason=str(cannot_make_namespaces()))
