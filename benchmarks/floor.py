@@ -102,7 +102,6 @@ def _control():
 def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
     """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
     keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
-    physics = _physics(n)
     lock, tick_done = threading.Lock(), threading.Event()
     got = {"answered": set(), "alive": set()}
     need = n + 1  # the plan and every command
@@ -114,20 +113,23 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
                 tick_done.set()
 
     def alive(sample) -> None:
+        key = str(sample.key_expr)
         with lock:
-            got["alive"].add(str(sample.key_expr))
+            if key != keys.alive_sim:  # (its own token: not a peer)
+                got["alive"].add(key)
 
     with open_session(opts, router=True) as z:
+        physics = _physics(n)  # (with the router up: its peers connect meanwhile, and time out otherwise)
         keep = [z.declare_subscriber(keys.plan, heard), z.declare_subscriber(keys.all_cmds, heard),  # noqa: F841
                 z.liveliness().declare_subscriber(keys.alive_all, alive, history=True),
                 z.liveliness().declare_token(keys.alive_sim)]
         pub_world = _publisher(z, keys.world)
         pub_state = [_publisher(z, keys.state(i)) for i in ids]
-        end = time.monotonic() + 60.0
+        end = time.monotonic() + 180.0  # (64 agents with --work take a minute to start on 2 cores)
         while len(got["alive"]) < need and time.monotonic() < end:
             time.sleep(0.01)  # (start-up only: waits for the liveliness tokens of the planner and the agents)
         if len(got["alive"]) < need:
-            raise SystemExit(f"floor: only {len(got['alive'])} of {need} peers came up within 60 s")
+            raise SystemExit(f"floor: only {len(got['alive'])} of {need} peers came up within 180 s")
         t0 = None
         for k in range(ticks + WARM_TICKS):
             if k == WARM_TICKS:
