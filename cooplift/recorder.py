@@ -8,6 +8,7 @@ time series when asked.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import msgspec
@@ -17,7 +18,7 @@ from cooplift.airframe import motor_lag
 from cooplift.geometry import body_shares
 from cooplift.report import BoxReport, DroneReport, Outcome, Percentiles, Report, ShareSegment
 from cooplift.scenario import Scenario
-from cooplift.state import POS, QUAT, euler_to_quat, quat_to_rotation
+from cooplift.state import POS, QUAT, quat_floats, quat_to_rotation
 from cooplift.wire import Clock, Command, Event, EventKind, Mode, Phase, Plan, Snapshot
 
 AIRBORNE_Z_M = 0.02
@@ -59,8 +60,9 @@ def tilts_deg(quats: np.ndarray) -> np.ndarray:
 
 def attitude_error_deg(rpy_rad, quat) -> float:
     """[deg] the angle of the rotation from the truth (w, x, y, z) to the estimate (roll, pitch, yaw)."""
-    dot = abs(float(np.dot(euler_to_quat(np.asarray(rpy_rad, dtype=float)), quat)))
-    return float(np.rad2deg(2.0 * np.arccos(min(dot, 1.0))))
+    w, x, y, z = quat_floats(*map(float, rpy_rad))  # (on floats: a tick records it for every drone)
+    qw, qx, qy, qz = map(float, quat)
+    return math.degrees(2.0 * math.acos(min(abs(w * qw + x * qx + y * qy + z * qz), 1.0)))
 
 
 def _percentiles(values: list[float]) -> Percentiles:
@@ -140,6 +142,7 @@ class Recorder:
         refs = {r.id: np.array(r.pos_m) for r in plan.refs}
         states = np.array(after.states).reshape(-1, 13)
         pos_at_ref = {i: np.array(x[POS]) for i, x in zip(before.ids, before.states, strict=True)}
+        truth_of = dict(zip(before.ids, before.states, strict=True))  # (ids.index per drone: N^2 at 64 drones)
         pos = states[:, POS]
         airborne = pos[:, 2] > AIRBORNE_Z_M
         rope = np.array(after.rope_force_n).reshape(-1, 3)
@@ -160,9 +163,9 @@ class Recorder:
             log.max_tilt_deg = max(log.max_tilt_deg, tilts[k])
             c = commands.get(i)
             if c is not None and c.estimate_pos_m is not None and c.estimate_att_rad is not None:
-                truth = before.states[before.ids.index(i)]
+                truth = truth_of[i]
                 log.sq_est_pos += float(np.sum((np.array(c.estimate_pos_m) - pos_at_ref[i]) ** 2))
-                log.sq_est_att += attitude_error_deg(c.estimate_att_rad, np.array(truth)[QUAT]) ** 2
+                log.sq_est_att += attitude_error_deg(c.estimate_att_rad, truth[QUAT]) ** 2
                 log.n_est += 1
             if payload:  # judged from ESTIMATE_GRACE_S after hooking (CONTRACT.md)
                 start = None if log.hooked_at_s is None else log.hooked_at_s + ESTIMATE_GRACE_S
@@ -174,7 +177,7 @@ class Recorder:
                 log.n_dist += 1
                 log.tension_sum_n += float(tension[k])
                 if self._model_error(i) is not None:
-                    missed = self._missed_n(i, commands[i], before.states[before.ids.index(i)],
+                    missed = self._missed_n(i, commands[i], truth_of[i],
                                             rope[k] + (drag[k] if drag is not None else 0.0))
                     log.sq_model += float(np.sum((estimate - missed) ** 2))
                 if drag is not None:
