@@ -211,7 +211,6 @@ class DaqpBackend:
         T = np.zeros((len(idx), N_SLACK))
         T[np.arange(len(idx)), slack] = 1.0
         self.A = np.vstack([np.hstack([G, -T]), np.hstack([-G, -T])])
-        self.offset = np.vstack([-M[idx], M[idx]])  # upper = lim + offset w
         self.lim = np.r_[lim, lim]
         self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]

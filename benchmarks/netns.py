@@ -12,6 +12,19 @@ import sys
 from pathlib import Path
 
 
+def reap(proc: subprocess.Popen) -> None:
+    """A child process gone, with its process group, and its pipes closed (no ResourceWarning)."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait()
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
+
+
 def ip(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True)
 
@@ -77,15 +90,7 @@ class Hosts:
 
     def close(self) -> None:
         for p in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            p.wait()
-            for pipe in (p.stdin, p.stdout, p.stderr):
-                if pipe is not None:
-                    pipe.close()
+            reap(p)
         for out in self.logs:
             out.close()
         for ns in self.ns.values():

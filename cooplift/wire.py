@@ -327,7 +327,7 @@ def decode(kind: type[M], payload: bytes) -> tuple[M | None, str | None]:
         return None, f"{kind.__name__}: {type(exc).__name__}: {exc}"[:300]
 
 
-_OUT_OF_BOUNDS = re.compile(r"Expected `float` [<>]= -?1000000\.0 - at `\$\.?(.*)`")
+_OUT_OF_BOUNDS = re.compile(rf"Expected `float` [<>]= -?{re.escape(repr(float(MAX_ABS)))} - at `\$\.?(.*)`")
 
 
 def _said(exc: Exception) -> str:

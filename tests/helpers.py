@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from cooplift.agents.controller import Controller
-from cooplift.ports import free_port  # noqa: F401  (the tests take it from here)
+from cooplift.benchmarks.netns import reap  # noqa: F401  (the tests take these from here)
+from cooplift.ports import free_port  # noqa: F401
 from cooplift.scenario import ControllerConfig, Vehicle
 from cooplift.state import quat_to_euler
 from cooplift.world import World
@@ -41,22 +42,6 @@ def fly(target, seconds, start=(0.0, 0.0, 0.0), force_n=None, onset_s=0.0, cfg=N
     if record_w:
         result["ws"] = ws
     return result
-
-
-def reap(proc) -> None:
-    """A test's child process gone, with its process group, and its pipes closed (no ResourceWarning)."""
-    import os
-    import signal
-
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    proc.wait()
-    for pipe in (proc.stdin, proc.stdout, proc.stderr):
-        if pipe is not None:
-            pipe.close()
 
 
 def run_story(done, logs) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -67,7 +68,8 @@ def test_bench_swarm_across_network_namespaces(tmp_path):
     across = rows[1]
     assert across["hosts"] == 1 and across["agents_per_host"] == 16 and across["realtime_factor"] > 0
     assert across["vs_loopback"] == across["realtime_factor"] / rows[0]["realtime_factor"]
-    assert not [n for n in ip("netns", "list").stdout.split() if n.startswith("cl")]
+    mine = f"cl{os.getpid() % 100000}"  # (this process's: the netns test may be making its own meanwhile)
+    assert not [n for n in ip("netns", "list").stdout.split() if n.startswith(mine)]
 
 
 @pytest.mark.parametrize("k", ["0", "17"])
