@@ -17,7 +17,8 @@ Bodies
         weight. A rigid box's corners: each below the ground pushes up with a spring-damper N = k d - c v_z (d its
         depth, N >= 0), and sticks to where it touched with a tangential one, up to Coulomb's mu N (then slides).
 Integrator: classical RK4 on the smooth dynamics per substep, quaternion renormalised, then the ground projection.
-The kernels loop over substeps inside one compiled call so that per-call overhead is paid once per control tick.
+The kernels loop over substeps inside one compiled call so that per-call overhead is paid once per control tick, and
+over drones in SIMD blocks (see the substep loop's notes).
 """
 
 from __future__ import annotations
@@ -30,114 +31,88 @@ from cooplift.state import BODY_DIM, BODY_QUAT0, BODY_RATE0, DRONE_DIM, POS0, QU
 _GROUND_EPS_M = 1e-12  # a body this close to z = 0 counts as touching
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _thrust_dir(q0, q1, q2, q3):
     """Third column of R(q): the body z axis in world ENU."""
     return 2.0 * (q1 * q3 + q0 * q2), 2.0 * (q2 * q3 - q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2)
 
 
 @njit(cache=True, error_model="numpy")
+def _pull(dx, dy, dz, dvx, dvy, dvz, l0, k, c, tied):
+    """A rope's pull on its hook, +T e [N; world ENU], from the drone's offset from the hook d [m] and its velocity
+    relative to it dv [m/s]: exactly zero when the rope is slack, would push, or is not tied. (Selects, not
+    branches: the loop over drones stays one straight path.)"""
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    inverse = 1.0 / length  # (one division, not three: the divider is what a drone's substep waits on)
+    ex, ey, ez = dx * inverse, dy * inverse, dz * inverse
+    tension = k * (length - l0) + c * (dvx * ex + dvy * ey + dvz * ez)
+    taut = tied & (length > l0) & (tension > 0.0)
+    return (tension * ex if taut else 0.0), (tension * ey if taut else 0.0), (tension * ez if taut else 0.0)
+
+
+@njit(cache=True, error_model="numpy")
 def rope_forces(drones, box, hooked, l0, k, c, out_force):
     """Rope force on each drone [N; world ENU] into out_force (N, 3); returns the total force on the box (fx, fy, fz).
 
-    drones (N, 13) states, box (6+,) state, hooked (N,) bool; l0 (N,) [m], k [N/m], c [N s/m].
-    (body_rope_forces does this at hooks on a rigid body; called for a point payload with zero hooks it gives the
-    same numbers, but 15 % slower physics at 3-64 drones in `bench sim`: the point keeps its own loop.)
-    """
+    drones (N, 13) states, box (6+,) state, hooked (N,) bool; l0 (N,) [m], k [N/m], c [N s/m]."""
     fb0, fb1, fb2 = 0.0, 0.0, 0.0
     for i in range(drones.shape[0]):
-        out_force[i, 0] = 0.0
-        out_force[i, 1] = 0.0
-        out_force[i, 2] = 0.0
-        if not hooked[i]:
-            continue
-        dx = drones[i, POS0] - box[0]
-        dy = drones[i, POS0 + 1] - box[1]
-        dz = drones[i, POS0 + 2] - box[2]
-        length = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if length <= l0[i]:
-            continue  # slack: exactly zero
-        ex, ey, ez = dx / length, dy / length, dz / length
-        rate = ((drones[i, VEL0] - box[3]) * ex + (drones[i, VEL0 + 1] - box[4]) * ey
-                + (drones[i, VEL0 + 2] - box[5]) * ez)
-        tension = k * (length - l0[i]) + c * rate
-        if tension <= 0.0:
-            continue  # a rope cannot push
-        out_force[i, 0] = -tension * ex
-        out_force[i, 1] = -tension * ey
-        out_force[i, 2] = -tension * ez
-        fb0 += tension * ex
-        fb1 += tension * ey
-        fb2 += tension * ez
+        px, py, pz = _pull(drones[i, POS0] - box[0], drones[i, POS0 + 1] - box[1], drones[i, POS0 + 2] - box[2],
+                           drones[i, VEL0] - box[3], drones[i, VEL0 + 1] - box[4], drones[i, VEL0 + 2] - box[5],
+                           l0[i], k, c, hooked[i])
+        out_force[i, 0], out_force[i, 1], out_force[i, 2] = -px, -py, -pz
+        fb0, fb1, fb2 = fb0 + px, fb1 + py, fb2 + pz
     return fb0, fb1, fb2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _rotate(q0, q1, q2, q3, x, y, z):
     """R(q) (x, y, z): a body vector in the world (q unit, w first)."""
     tx, ty, tz = 2.0 * (q2 * z - q3 * y), 2.0 * (q3 * x - q1 * z), 2.0 * (q1 * y - q2 * x)
     return x + q0 * tx + (q2 * tz - q3 * ty), y + q0 * ty + (q3 * tx - q1 * tz), z + q0 * tz + (q1 * ty - q2 * tx)
 
 
-@njit(cache=True, error_model="numpy")
-def body_rope_forces(drones, body, hooked, hooks, l0, k, c, out_force):
-    """The ropes of a rigid payload: the force on each drone [N; world ENU] into out_force (N, 3); returns the
-    total force on the body and its torque about the centre of mass, both world ENU: (fx, fy, fz, tx, ty, tz).
+# --- the payload: row r of B (rows, 13) is one of its states (cooplift.layout's body layout) -----------------------
+# (Rows of one array, indexed, rather than arrays passed around: an array handed from function to function or put in
+# a tuple costs two atomic reference counts in numba, and those were half a substep at 3 drones.)
 
-    body (13,) state (cooplift.layout), hooks (N, 3) each drone's hook [m; body frame], l0 (N,) [m]."""
-    q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
-    wx, wy, wz = _rotate(q0, q1, q2, q3, body[BODY_RATE0], body[BODY_RATE0 + 1], body[BODY_RATE0 + 2])
-    f0, f1, f2, t0, t1, t2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    for i in range(drones.shape[0]):
-        out_force[i, 0] = 0.0
-        out_force[i, 1] = 0.0
-        out_force[i, 2] = 0.0
-        if not hooked[i]:
-            continue
-        rx, ry, rz = _rotate(q0, q1, q2, q3, hooks[i, 0], hooks[i, 1], hooks[i, 2])
-        dx = drones[i, POS0] - body[0] - rx
-        dy = drones[i, POS0 + 1] - body[1] - ry
-        dz = drones[i, POS0 + 2] - body[2] - rz
-        length = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if length <= l0[i]:
-            continue
-        ex, ey, ez = dx / length, dy / length, dz / length
-        hvx, hvy, hvz = body[3] + wy * rz - wz * ry, body[4] + wz * rx - wx * rz, body[5] + wx * ry - wy * rx
-        rate = (drones[i, VEL0] - hvx) * ex + (drones[i, VEL0 + 1] - hvy) * ey + (drones[i, VEL0 + 2] - hvz) * ez
-        tension = k * (length - l0[i]) + c * rate
-        if tension <= 0.0:
-            continue
-        fx, fy, fz = tension * ex, tension * ey, tension * ez
-        out_force[i, 0], out_force[i, 1], out_force[i, 2] = -fx, -fy, -fz
-        f0, f1, f2 = f0 + fx, f1 + fy, f2 + fz
-        t0, t1, t2 = t0 + ry * fz - rz * fy, t1 + rz * fx - rx * fz, t2 + rx * fy - ry * fx
-    return f0, f1, f2, t0, t1, t2
+@njit(cache=True, error_model="numpy", inline="always")
+def _body_frame(B, r):
+    """The payload's attitude quaternion and its body rates turned into the world."""
+    q0, q1, q2, q3 = B[r, BODY_QUAT0], B[r, BODY_QUAT0 + 1], B[r, BODY_QUAT0 + 2], B[r, BODY_QUAT0 + 3]
+    wx, wy, wz = _rotate(q0, q1, q2, q3, B[r, BODY_RATE0], B[r, BODY_RATE0 + 1], B[r, BODY_RATE0 + 2])
+    return q0, q1, q2, q3, wx, wy, wz
+
+
+@njit(cache=True, error_model="numpy")
+def _point_velocity(v0, v1, v2, wx, wy, wz, rx, ry, rz):
+    """The velocity of a rigid body's point at the offset r from its centre of mass, which moves at v (world ENU)."""
+    return v0 + wy * rz - wz * ry, v1 + wz * rx - wx * rz, v2 + wx * ry - wy * rx
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _corner(body, q0, q1, q2, q3, wx, wy, wz, vertex):
-    """A corner of the body: its offset from the centre (world ENU), its position and its velocity."""
-    rx, ry, rz = _rotate(q0, q1, q2, q3, vertex[0], vertex[1], vertex[2])
-    vx, vy, vz = body[3] + wy * rz - wz * ry, body[4] + wz * rx - wx * rz, body[5] + wx * ry - wy * rx
-    return rx, ry, rz, body[0] + rx, body[1] + ry, body[2] + rz, vx, vy, vz
+def _corner(B, r, q0, q1, q2, q3, wx, wy, wz, vertices, j):
+    """Corner j of the payload: its offset from the centre (world ENU), its position and its velocity."""
+    rx, ry, rz = _rotate(q0, q1, q2, q3, vertices[j, 0], vertices[j, 1], vertices[j, 2])
+    vx, vy, vz = _point_velocity(B[r, 3], B[r, 4], B[r, 5], wx, wy, wz, rx, ry, rz)
+    return rx, ry, rz, B[r, 0] + rx, B[r, 1] + ry, B[r, 2] + rz, vx, vy, vz
 
 
 @njit(cache=True, error_model="numpy")
-def body_ground_forces(body, vertices, contact, anchors):
+def _ground_forces(B, r, vertices, contact, anchors):
     """The ground's push and friction on a rigid payload's corners: (fx, fy, fz, tx, ty, tz), world ENU, the
     torque about the centre of mass. vertices (V, 3) [m; body frame]; contact (k [N/m], c [N s/m], mu) per corner;
     anchors (V, 3): where each corner in contact sticks to the ground (x, y [m], and 1 when it does).
 
     Each corner below the ground: a normal spring-damper N = k d - c v_z (N >= 0); and friction as a tangential
-    spring-damper to its anchor, -k (p - a) - c v, at most mu N (beyond, it slides: update_anchors moves the anchor).
-    A stuck corner does not creep; regularised Coulomb friction (-mu N v / sqrt(v^2 + eps^2)) did, and at 1 ms
-    its stiffness at rest (mu N / eps) made RK4 unstable for any eps that kept the creep small."""
-    q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
-    wx, wy, wz = _rotate(q0, q1, q2, q3, body[BODY_RATE0], body[BODY_RATE0 + 1], body[BODY_RATE0 + 2])
+    spring-damper to its anchor, -k (p - a) - c v, at most mu N (beyond, it slides: _update_anchors moves the
+    anchor). A stuck corner does not creep; regularised Coulomb friction (-mu N v / sqrt(v^2 + eps^2)) did, and at
+    1 ms its stiffness at rest (mu N / eps) made RK4 unstable for any eps that kept the creep small."""
+    q0, q1, q2, q3, wx, wy, wz = _body_frame(B, r)
     k, c, mu = contact[0], contact[1], contact[2]
     f0, f1, f2, t0, t1, t2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for j in range(vertices.shape[0]):
-        rx, ry, rz, px, py, pz, vx, vy, vz = _corner(body, q0, q1, q2, q3, wx, wy, wz, vertices[j])
+        rx, ry, rz, px, py, pz, vx, vy, vz = _corner(B, r, q0, q1, q2, q3, wx, wy, wz, vertices, j)
         if pz >= 0.0:
             continue
         normal = -k * pz - c * vz
@@ -155,14 +130,13 @@ def body_ground_forces(body, vertices, contact, anchors):
 
 
 @njit(cache=True, error_model="numpy")
-def update_anchors(body, vertices, contact, anchors):
+def _update_anchors(B, r, vertices, contact, anchors):
     """After a substep: a corner that touches the ground sticks where it is (if it did not), one whose spring
     pulls harder than mu k d lets its anchor slide to that limit, and one in the air lets go."""
-    q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
-    wx, wy, wz = _rotate(q0, q1, q2, q3, body[BODY_RATE0], body[BODY_RATE0 + 1], body[BODY_RATE0 + 2])
+    q0, q1, q2, q3, wx, wy, wz = _body_frame(B, r)
     k, c, mu = contact[0], contact[1], contact[2]
     for j in range(vertices.shape[0]):
-        _, _, _, px, py, pz, _, _, vz = _corner(body, q0, q1, q2, q3, wx, wy, wz, vertices[j])
+        _, _, _, px, py, pz, _, _, vz = _corner(B, r, q0, q1, q2, q3, wx, wy, wz, vertices, j)
         normal = -k * pz - c * vz
         if pz >= 0.0 or normal <= 0.0:
             anchors[j, 2] = 0.0
@@ -177,143 +151,367 @@ def update_anchors(body, vertices, contact, anchors):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _body_derivative(body, mass, inertia, f0, f1, f2, t0, t1, t2, g, out):
-    """d/dt of a rigid payload's state (13,) under a force and a torque about its centre (world ENU)."""
-    q0, q1, q2, q3 = body[BODY_QUAT0], body[BODY_QUAT0 + 1], body[BODY_QUAT0 + 2], body[BODY_QUAT0 + 3]
-    wx, wy, wz = body[BODY_RATE0], body[BODY_RATE0 + 1], body[BODY_RATE0 + 2]
+def _body_derivative(B, r, mass, inertia, f0, f1, f2, t0, t1, t2, g, out):
+    """d/dt of the rigid payload's state B[r] into B[out] under a force and a torque about its centre (world ENU)."""
+    q0, q1, q2, q3 = B[r, BODY_QUAT0], B[r, BODY_QUAT0 + 1], B[r, BODY_QUAT0 + 2], B[r, BODY_QUAT0 + 3]
+    wx, wy, wz = B[r, BODY_RATE0], B[r, BODY_RATE0 + 1], B[r, BODY_RATE0 + 2]
     for j in range(3):
-        out[j] = body[3 + j]
-    out[3] = f0 / mass
-    out[4] = f1 / mass
-    out[5] = f2 / mass - g
-    out[BODY_QUAT0] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
-    out[BODY_QUAT0 + 1] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
-    out[BODY_QUAT0 + 2] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
-    out[BODY_QUAT0 + 3] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
+        B[out, j] = B[r, 3 + j]
+    B[out, 3] = f0 / mass
+    B[out, 4] = f1 / mass
+    B[out, 5] = f2 / mass - g
+    B[out, BODY_QUAT0] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
+    B[out, BODY_QUAT0 + 1] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
+    B[out, BODY_QUAT0 + 2] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
+    B[out, BODY_QUAT0 + 3] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
     mx, my, mz = _rotate(q0, -q1, -q2, -q3, t0, t1, t2)  # the torque in body axes
     jx, jy, jz = inertia[0], inertia[1], inertia[2]
-    out[BODY_RATE0] = (mx - (wy * jz * wz - wz * jy * wy)) / jx
-    out[BODY_RATE0 + 1] = (my - (wz * jx * wx - wx * jz * wz)) / jy
-    out[BODY_RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
+    B[out, BODY_RATE0] = (mx - (wy * jz * wz - wz * jy * wy)) / jx
+    B[out, BODY_RATE0 + 1] = (my - (wz * jx * wx - wx * jz * wz)) / jy
+    B[out, BODY_RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
+
+
+@njit(cache=True, error_model="numpy")
+def _drone_rates(q0, q1, q2, q3, wx, wy, wz, f1, f2, f3, f4, fx, fy, fz, inv_mass, jx, jy, jz, inv_jx, inv_jy,
+                 inv_jz, arm, kappa, g):
+    """A drone's acceleration [m/s^2; world ENU], quaternion rate and body angular acceleration [rad/s^2] under its
+    rotor forces f1..f4 and an external force (fx, fy, fz) [N; world ENU]: (ax, ay, az, dq0..dq3, dwx, dwy, dwz).
+    (1 / mass and 1 / J given: a multiplication where a division would make every drone wait on the divider.)"""
+    thrust = f1 + f2 + f3 + f4
+    bx, by, bz = _thrust_dir(q0, q1, q2, q3)
+    mx = arm * (f1 - f2 - f3 + f4)
+    my = arm * (-f1 - f2 + f3 + f4)
+    mz = kappa * (f1 - f2 + f3 - f4)
+    return ((thrust * bx + fx) * inv_mass, (thrust * by + fy) * inv_mass, (thrust * bz + fz) * inv_mass - g,
+            0.5 * (-q1 * wx - q2 * wy - q3 * wz), 0.5 * (q0 * wx + q2 * wz - q3 * wy),
+            0.5 * (q0 * wy - q1 * wz + q3 * wx), 0.5 * (q0 * wz + q1 * wy - q2 * wx),
+            (mx - (wy * jz * wz - wz * jy * wy)) * inv_jx, (my - (wz * jx * wx - wx * jz * wz)) * inv_jy,
+            (mz - (wx * jy * wy - wy * jx * wx)) * inv_jz)
 
 
 @njit(cache=True, error_model="numpy")
 def drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n, g, out):
     """Time derivative (13,) of one drone state x (13,) under rotor forces (4,) and an external force (3,) [N]."""
-    _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n[0], force_n[1], force_n[2], g, out)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _drone_derivative(x, rotor_n, mass, inertia, arm, kappa, fx, fy, fz, g, out):
-    q0, q1, q2, q3 = x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3]
-    wx, wy, wz = x[RATE0], x[RATE0 + 1], x[RATE0 + 2]
-    f1, f2, f3, f4 = rotor_n[0], rotor_n[1], rotor_n[2], rotor_n[3]
-    thrust = f1 + f2 + f3 + f4
-    bx, by, bz = _thrust_dir(q0, q1, q2, q3)
     for j in range(3):
         out[POS0 + j] = x[VEL0 + j]
-    out[VEL0] = (thrust * bx + fx) / mass
-    out[VEL0 + 1] = (thrust * by + fy) / mass
-    out[VEL0 + 2] = (thrust * bz + fz) / mass - g
-    out[QUAT0] = 0.5 * (-q1 * wx - q2 * wy - q3 * wz)
-    out[QUAT0 + 1] = 0.5 * (q0 * wx + q2 * wz - q3 * wy)
-    out[QUAT0 + 2] = 0.5 * (q0 * wy - q1 * wz + q3 * wx)
-    out[QUAT0 + 3] = 0.5 * (q0 * wz + q1 * wy - q2 * wx)
-    mx = arm * (f1 - f2 - f3 + f4)
-    my = arm * (-f1 - f2 + f3 + f4)
-    mz = kappa * (f1 - f2 + f3 - f4)
-    jx, jy, jz = inertia[0], inertia[1], inertia[2]
-    out[RATE0] = (mx - (wy * jz * wz - wz * jy * wy)) / jx
-    out[RATE0 + 1] = (my - (wz * jx * wx - wx * jz * wz)) / jy
-    out[RATE0 + 2] = (mz - (wx * jy * wy - wy * jx * wx)) / jz
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _drag(v0, v1, v2, air, cd_area):
-    """Aerodynamic drag 0.5 rho CdA |w - v| (w - v) of a body moving at v in the wind air[0:3] [N; world ENU]."""
-    if air[3] == 0.0 or cd_area == 0.0:  # (no air, or nothing for it to act on: no square root per body)
-        return 0.0, 0.0, 0.0
-    r0, r1, r2 = air[0] - v0, air[1] - v1, air[2] - v2
-    q = 0.5 * air[3] * cd_area * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-    return q * r0, q * r1, q * r2
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _system_derivative(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                       l0, k, c, g, air, cd_area, rigid, body, d_out, b_out, rope_out, drag_out):
-    """Derivative of every body; ground contact holds resting bodies. rope_out (N, 3) receives the rope forces,
-    drag_out (N, 3) the wind's drag on each drone. air: wind velocity (3) [m/s], air density [kg/m^3], the box's
-    drag area [m^2]; cd_area (N,) the drones' drag areas [m^2]. rigid: the box is a rigid body, `body` its
-    parameters (see step_system)."""
-    n = drones.shape[0]
-    fb0, fb1, fb2 = 0.0, 0.0, 0.0
-    if has_box and rigid:
-        inertia_b, hooks, vertices, contact, push, anchors = body
-        fb0, fb1, fb2, t0, t1, t2 = body_rope_forces(drones, box, hooked, hooks, l0, k, c, rope_out)
-        g0, g1, g2, s0, s1, s2 = body_ground_forces(box, vertices, contact, anchors)
-        d0, d1, d2 = _drag(box[3], box[4], box[5], air, air[4])
-        _body_derivative(box, box_mass, inertia_b, fb0 + g0 + d0 + push[0], fb1 + g1 + d1 + push[1],
-                         fb2 + g2 + d2 + push[2], t0 + s0, t1 + s1, t2 + s2, g, b_out)
-    elif has_box:
-        fb0, fb1, fb2 = rope_forces(drones, box, hooked, l0, k, c, rope_out)
-        d0, d1, d2 = _drag(box[3], box[4], box[5], air, air[4])
-        fb0, fb1, fb2 = fb0 + d0, fb1 + d1, fb2 + d2
-    else:
-        rope_out[:, :] = 0.0
-    for i in range(n):
-        drag_out[i, 0], drag_out[i, 1], drag_out[i, 2] = _drag(drones[i, VEL0], drones[i, VEL0 + 1],
-                                                               drones[i, VEL0 + 2], air, cd_area[i])
-        _drone_derivative(drones[i], rotor_n[i], mass[i], inertia[i], arm[i], kappa[i],
-                          rope_out[i, 0] + ext_n[i, 0] + drag_out[i, 0], rope_out[i, 1] + ext_n[i, 1] + drag_out[i, 1],
-                          rope_out[i, 2] + ext_n[i, 2] + drag_out[i, 2], g, d_out[i])
-        if drones[i, POS0 + 2] <= _GROUND_EPS_M and d_out[i, VEL0 + 2] <= 0.0 and drones[i, VEL0 + 2] <= 0.0:
-            d_out[i, :] = 0.0  # resting on the ground: the normal force and friction hold the drone
-    if has_box and not rigid:
-        for j in range(3):
-            b_out[j] = box[3 + j]
-        b_out[3] = fb0 / box_mass
-        b_out[4] = fb1 / box_mass
-        b_out[5] = fb2 / box_mass - g
-        if box[2] <= _GROUND_EPS_M and b_out[5] <= 0.0 and box[5] <= 0.0:
-            b_out[:] = 0.0
+    (out[VEL0], out[VEL0 + 1], out[VEL0 + 2], out[QUAT0], out[QUAT0 + 1], out[QUAT0 + 2], out[QUAT0 + 3], out[RATE0],
+     out[RATE0 + 1], out[RATE0 + 2]) = _drone_rates(
+        x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3], x[RATE0], x[RATE0 + 1], x[RATE0 + 2], rotor_n[0],
+        rotor_n[1], rotor_n[2], rotor_n[3], force_n[0], force_n[1], force_n[2], 1.0 / mass, inertia[0], inertia[1],
+        inertia[2], 1.0 / inertia[0], 1.0 / inertia[1], 1.0 / inertia[2], arm, kappa, g)
 
 
 @njit(cache=True, error_model="numpy")
-def _ground(drones, box, has_box, d_dot, b_dot):  # (has_box: a point box; a rigid one has its corners' contact)
-    """Project onto z >= 0: no penetration, no sinking velocity; bodies that rest are held still."""
-    for i in range(drones.shape[0]):
-        if drones[i, POS0 + 2] <= _GROUND_EPS_M:
-            drones[i, POS0 + 2] = 0.0
-            if drones[i, VEL0 + 2] < 0.0:
-                drones[i, VEL0 + 2] = 0.0
-            if d_dot[i, VEL0 + 2] <= 0.0:  # not lifting off: at rest on the ground
-                for j in range(3):
-                    drones[i, VEL0 + j] = 0.0
-                    drones[i, RATE0 + j] = 0.0
-    if has_box and box[2] <= _GROUND_EPS_M:
-        box[2] = 0.0
-        if box[5] < 0.0:
-            box[5] = 0.0
-        if b_dot[5] <= 0.0:
-            box[3] = 0.0
-            box[4] = 0.0
-            box[5] = 0.0
+def _drag(v0, v1, v2, wind0, wind1, wind2, rho, cd_area):
+    """Aerodynamic drag 0.5 rho CdA |w - v| (w - v) of a body moving at v in the wind w [N; world ENU] (zero
+    without air: no branch, so that a loop over drones stays one straight path)."""
+    r0, r1, r2 = wind0 - v0, wind1 - v1, wind2 - v2
+    q = 0.5 * rho * cd_area * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    return q * r0, q * r1, q * r2
+
+
+# --- the substep loop: the drones in blocks of _LANES, each quantity a row of the block ---------------------------
+# step_system copies the drones' states and parameters once a call into one flat array w: block b of _LANES drones
+# holds _ROWS rows of _LANES numbers, row r of lane i at w[b * _BLOCK + r * _LANES + i]. A loop over a block's lanes
+# then reads and writes rows at distances the compiler knows (the rows of a stage are constants in the function that
+# runs it), so that it runs the lanes in SIMD registers; the arithmetic is selects, not branches, for the same
+# reason, and no helper that takes an array is called inside a loop over drones (an array handed to a function costs
+# two atomic reference counts in numba: per drone, and per stage, they were half a substep at 3 drones). Each RK4
+# stage is one pass over the drones (the derivative, the sum of the k's and the next stage's state together). Lanes
+# beyond the last drone fly a still, untied unit body whose results are dropped. `cooplift bench sim` against the
+# per-drone AoS loop this replaced (interleaved in one process): 1.6x at 3 drones, 2.1x at 16, 2.4x at 64; 8 lanes
+# beat 4 (1.3x at 64) and 16 or 32 (the spare lanes at 3 drones). The arithmetic is that of
+# x + h/6 (k1 + 2 k2 + 2 k3 + k4), each k at its stage's state; 1 / mass and 1 / length multiply instead of dividing.
+_LANES = 8
+_X, _S1, _S2, _ACC = 0, DRONE_DIM, 2 * DRONE_DIM, 3 * DRONE_DIM  # the states, two stage states, sum of the k's
+_CMD, _ROTOR, _FLOWN = 52, 56, 60  # (4 rows each) rotor forces [N]: commanded, the lagging rotors', flown this substep
+_EXT, _PULL, _HOOK_AT, _DRAG, _ROPE_SUM, _DRAG_SUM = 64, 67, 70, 73, 76, 79  # (3 rows each) [N; world ENU] / [m]
+_INV_MASS, _INERTIA, _INV_INERTIA, _ARM, _KAPPA, _CD_AREA = 82, 83, 86, 89, 90, 91  # parameters (3 rows: inertias)
+_TIED, _HOOK, _L0, _DECAY, _MEAN = 92, 93, 96, 97, 98  # the ropes (3 rows: the hook), the rotors' lag factors
+_K1_VZ, _ROWS = 99, 100  # k1's vertical acceleration (the ground projection's)
+_BLOCK = _ROWS * _LANES
+_B_X, _B_S1, _B_S2, _B_ACC, _B_DOT = 0, 1, 2, 3, 4  # the payload's rows in B: its state, stage states, sums, d/dt
+
+
+@njit(cache=True, error_model="numpy")
+def _ix(o, r, i):
+    """Where row r of lane i of the block at o is in w."""
+    return o + r * _LANES + i
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _axpy(x, a, d, out):
-    """out = x + a d, elementwise over arrays of the same shape, without temporaries."""
-    xf, df, of = x.reshape(-1), d.reshape(-1), out.reshape(-1)
-    for j in range(xf.size):
-        of[j] = xf[j] + a * df[j]
+def _pulls(w, nb, s, B, bs, rigid, k, c):
+    """Each rope's pull on the payload into the _PULL rows [N; world ENU] (its drone feels the opposite), from the
+    drones' states at rows s and the payload's at B[bs]; a rigid payload's hook offsets into the _HOOK_AT rows.
+    Returns the total force and the torque about a rigid payload's centre of mass (world ENU), in drone order."""
+    f0, f1, f2, t0, t1, t2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    b0, b1, b2, b3, b4, b5 = B[bs, 0], B[bs, 1], B[bs, 2], B[bs, 3], B[bs, 4], B[bs, 5]
+    if rigid:
+        q0, q1, q2, q3, wx, wy, wz = _body_frame(B, bs)
+        for b in range(nb):
+            o = b * _BLOCK
+            for i in range(_LANES):
+                rx, ry, rz = _rotate(q0, q1, q2, q3, w[_ix(o, _HOOK, i)], w[_ix(o, _HOOK + 1, i)],
+                                     w[_ix(o, _HOOK + 2, i)])
+                hvx, hvy, hvz = _point_velocity(b3, b4, b5, wx, wy, wz, rx, ry, rz)
+                w[_ix(o, _PULL, i)], w[_ix(o, _PULL + 1, i)], w[_ix(o, _PULL + 2, i)] = _pull(
+                    w[_ix(o, s + POS0, i)] - b0 - rx, w[_ix(o, s + POS0 + 1, i)] - b1 - ry,
+                    w[_ix(o, s + POS0 + 2, i)] - b2 - rz, w[_ix(o, s + VEL0, i)] - hvx,
+                    w[_ix(o, s + VEL0 + 1, i)] - hvy, w[_ix(o, s + VEL0 + 2, i)] - hvz, w[_ix(o, _L0, i)], k, c,
+                    w[_ix(o, _TIED, i)] > 0.0)
+                w[_ix(o, _HOOK_AT, i)], w[_ix(o, _HOOK_AT + 1, i)], w[_ix(o, _HOOK_AT + 2, i)] = rx, ry, rz
+        for b in range(nb):  # (the sums in drone order; a spare lane adds zeros)
+            o = b * _BLOCK
+            for i in range(_LANES):
+                fx, fy, fz = w[_ix(o, _PULL, i)], w[_ix(o, _PULL + 1, i)], w[_ix(o, _PULL + 2, i)]
+                rx, ry, rz = w[_ix(o, _HOOK_AT, i)], w[_ix(o, _HOOK_AT + 1, i)], w[_ix(o, _HOOK_AT + 2, i)]
+                f0, f1, f2 = f0 + fx, f1 + fy, f2 + fz
+                t0, t1, t2 = t0 + ry * fz - rz * fy, t1 + rz * fx - rx * fz, t2 + rx * fy - ry * fx
+        return f0, f1, f2, t0, t1, t2
+    for b in range(nb):
+        o = b * _BLOCK
+        for i in range(_LANES):
+            w[_ix(o, _PULL, i)], w[_ix(o, _PULL + 1, i)], w[_ix(o, _PULL + 2, i)] = _pull(
+                w[_ix(o, s + POS0, i)] - b0, w[_ix(o, s + POS0 + 1, i)] - b1, w[_ix(o, s + POS0 + 2, i)] - b2,
+                w[_ix(o, s + VEL0, i)] - b3, w[_ix(o, s + VEL0 + 1, i)] - b4, w[_ix(o, s + VEL0 + 2, i)] - b5,
+                w[_ix(o, _L0, i)], k, c, w[_ix(o, _TIED, i)] > 0.0)
+    for b in range(nb):
+        o = b * _BLOCK
+        for i in range(_LANES):
+            f0, f1, f2 = f0 + w[_ix(o, _PULL, i)], f1 + w[_ix(o, _PULL + 1, i)], f2 + w[_ix(o, _PULL + 2, i)]
+    return f0, f1, f2, t0, t1, t2
+
+
+@njit(cache=True, error_model="numpy")
+def _box_rates(B, bs, rigid, box_mass, f0, f1, f2, t0, t1, t2, g, air, body):
+    """The payload's derivative into B[_B_DOT] at its state B[bs] under the ropes' pull and torque and the drag: a
+    rigid one's with its corners' contact and a push on it; a point one held at rest on the ground as a drone is."""
+    d0, d1, d2 = _drag(B[bs, 3], B[bs, 4], B[bs, 5], air[0], air[1], air[2], air[3], air[4])
+    if rigid:
+        inertia_b, _, vertices, contact, push, anchors = body
+        g0, g1, g2, s0, s1, s2 = _ground_forces(B, bs, vertices, contact, anchors)
+        _body_derivative(B, bs, box_mass, inertia_b, f0 + g0 + d0 + push[0], f1 + g1 + d1 + push[1],
+                         f2 + g2 + d2 + push[2], t0 + s0, t1 + s1, t2 + s2, g, _B_DOT)
+        return
+    for j in range(3):
+        B[_B_DOT, j] = B[bs, 3 + j]
+    B[_B_DOT, 3] = (f0 + d0) / box_mass
+    B[_B_DOT, 4] = (f1 + d1) / box_mass
+    B[_B_DOT, 5] = (f2 + d2) / box_mass - g
+    if B[bs, 2] <= _GROUND_EPS_M and B[_B_DOT, 5] <= 0.0 and B[bs, 5] <= 0.0:
+        for j in range(BODY_DIM):
+            B[_B_DOT, j] = 0.0
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _rk4_combine(x, h, k1, k2, k3, k4):
-    """x += h/6 (k1 + 2 k2 + 2 k3 + k4) in place."""
-    xf, f1, f2, f3, f4 = x.reshape(-1), k1.reshape(-1), k2.reshape(-1), k3.reshape(-1), k4.reshape(-1)
-    for j in range(xf.size):
-        xf[j] += (h / 6.0) * (f1[j] + 2.0 * f2[j] + 2.0 * f3[j] + f4[j])
+def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
+    """One RK4 stage of every drone: the derivative d at the states in rows s under the flown rotor forces, the
+    external forces, the ropes' pulls and the wind's drag (into the _DRAG rows), folded into the sum of the k's
+    (keep sum + wk d; keep = 0 in the first stage) and into the next stage's states X + a d (rows s_next; unused
+    after the last stage). A drone at rest on the ground whose free vertical acceleration is not upward is held: its
+    derivative is zero (the normal force and friction). (Each component written out: a loop over a tuple of the
+    thirteen took the SIMD away, 2.4x slower at 64 drones.)"""
+    wind0, wind1, wind2, rho = air[0], air[1], air[2], air[3]
+    for b in range(nb):
+        o = b * _BLOCK
+        for i in range(_LANES):
+            vx, vy, vz = w[_ix(o, s + VEL0, i)], w[_ix(o, s + VEL0 + 1, i)], w[_ix(o, s + VEL0 + 2, i)]
+            dx, dy, dz = _drag(vx, vy, vz, wind0, wind1, wind2, rho, w[_ix(o, _CD_AREA, i)])
+            w[_ix(o, _DRAG, i)], w[_ix(o, _DRAG + 1, i)], w[_ix(o, _DRAG + 2, i)] = dx, dy, dz
+            ax, ay, az, dq0, dq1, dq2, dq3, dwx, dwy, dwz = _drone_rates(
+                w[_ix(o, s + QUAT0, i)], w[_ix(o, s + QUAT0 + 1, i)], w[_ix(o, s + QUAT0 + 2, i)],
+                w[_ix(o, s + QUAT0 + 3, i)], w[_ix(o, s + RATE0, i)], w[_ix(o, s + RATE0 + 1, i)],
+                w[_ix(o, s + RATE0 + 2, i)], w[_ix(o, _FLOWN, i)], w[_ix(o, _FLOWN + 1, i)],
+                w[_ix(o, _FLOWN + 2, i)], w[_ix(o, _FLOWN + 3, i)], -w[_ix(o, _PULL, i)] + w[_ix(o, _EXT, i)] + dx,
+                -w[_ix(o, _PULL + 1, i)] + w[_ix(o, _EXT + 1, i)] + dy,
+                -w[_ix(o, _PULL + 2, i)] + w[_ix(o, _EXT + 2, i)] + dz, w[_ix(o, _INV_MASS, i)],
+                w[_ix(o, _INERTIA, i)], w[_ix(o, _INERTIA + 1, i)], w[_ix(o, _INERTIA + 2, i)],
+                w[_ix(o, _INV_INERTIA, i)], w[_ix(o, _INV_INERTIA + 1, i)], w[_ix(o, _INV_INERTIA + 2, i)],
+                w[_ix(o, _ARM, i)], w[_ix(o, _KAPPA, i)], g)
+            held = (w[_ix(o, s + POS0 + 2, i)] <= _GROUND_EPS_M) & (az <= 0.0) & (vz <= 0.0)
+            d = 0.0 if held else vx
+            w[_ix(o, _ACC + POS0, i)] = keep * w[_ix(o, _ACC + POS0, i)] + wk * d
+            w[_ix(o, s_next + POS0, i)] = w[_ix(o, _X + POS0, i)] + a * d
+            d = 0.0 if held else vy
+            w[_ix(o, _ACC + POS0 + 1, i)] = keep * w[_ix(o, _ACC + POS0 + 1, i)] + wk * d
+            w[_ix(o, s_next + POS0 + 1, i)] = w[_ix(o, _X + POS0 + 1, i)] + a * d
+            d = 0.0 if held else vz
+            w[_ix(o, _ACC + POS0 + 2, i)] = keep * w[_ix(o, _ACC + POS0 + 2, i)] + wk * d
+            w[_ix(o, s_next + POS0 + 2, i)] = w[_ix(o, _X + POS0 + 2, i)] + a * d
+            d = 0.0 if held else ax
+            w[_ix(o, _ACC + VEL0, i)] = keep * w[_ix(o, _ACC + VEL0, i)] + wk * d
+            w[_ix(o, s_next + VEL0, i)] = w[_ix(o, _X + VEL0, i)] + a * d
+            d = 0.0 if held else ay
+            w[_ix(o, _ACC + VEL0 + 1, i)] = keep * w[_ix(o, _ACC + VEL0 + 1, i)] + wk * d
+            w[_ix(o, s_next + VEL0 + 1, i)] = w[_ix(o, _X + VEL0 + 1, i)] + a * d
+            d = 0.0 if held else az
+            w[_ix(o, _ACC + VEL0 + 2, i)] = keep * w[_ix(o, _ACC + VEL0 + 2, i)] + wk * d
+            w[_ix(o, s_next + VEL0 + 2, i)] = w[_ix(o, _X + VEL0 + 2, i)] + a * d
+            d = 0.0 if held else dq0
+            w[_ix(o, _ACC + QUAT0, i)] = keep * w[_ix(o, _ACC + QUAT0, i)] + wk * d
+            w[_ix(o, s_next + QUAT0, i)] = w[_ix(o, _X + QUAT0, i)] + a * d
+            d = 0.0 if held else dq1
+            w[_ix(o, _ACC + QUAT0 + 1, i)] = keep * w[_ix(o, _ACC + QUAT0 + 1, i)] + wk * d
+            w[_ix(o, s_next + QUAT0 + 1, i)] = w[_ix(o, _X + QUAT0 + 1, i)] + a * d
+            d = 0.0 if held else dq2
+            w[_ix(o, _ACC + QUAT0 + 2, i)] = keep * w[_ix(o, _ACC + QUAT0 + 2, i)] + wk * d
+            w[_ix(o, s_next + QUAT0 + 2, i)] = w[_ix(o, _X + QUAT0 + 2, i)] + a * d
+            d = 0.0 if held else dq3
+            w[_ix(o, _ACC + QUAT0 + 3, i)] = keep * w[_ix(o, _ACC + QUAT0 + 3, i)] + wk * d
+            w[_ix(o, s_next + QUAT0 + 3, i)] = w[_ix(o, _X + QUAT0 + 3, i)] + a * d
+            d = 0.0 if held else dwx
+            w[_ix(o, _ACC + RATE0, i)] = keep * w[_ix(o, _ACC + RATE0, i)] + wk * d
+            w[_ix(o, s_next + RATE0, i)] = w[_ix(o, _X + RATE0, i)] + a * d
+            d = 0.0 if held else dwy
+            w[_ix(o, _ACC + RATE0 + 1, i)] = keep * w[_ix(o, _ACC + RATE0 + 1, i)] + wk * d
+            w[_ix(o, s_next + RATE0 + 1, i)] = w[_ix(o, _X + RATE0 + 1, i)] + a * d
+            d = 0.0 if held else dwz
+            w[_ix(o, _ACC + RATE0 + 2, i)] = keep * w[_ix(o, _ACC + RATE0 + 2, i)] + wk * d
+            w[_ix(o, s_next + RATE0 + 2, i)] = w[_ix(o, _X + RATE0 + 2, i)] + a * d
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _stage(w, nb, s, s_next, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
+    """One RK4 stage of the drones (rows s -> s_next) with their ropes' pulls on the payload at B[bs]; returns the
+    pulls' total force and torque (see _pulls, _drone_stage)."""
+    pull = _pulls(w, nb, s, B, bs, rigid, k, c) if has_box else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    _drone_stage(w, nb, s, s_next, a, wk, keep, g, air)
+    return pull
+
+
+# Each stage's rows are constants in the function that runs it, so that its loops run in SIMD: three functions, one
+# for each set of rows a stage reads (the four stages inlined into step_system took two minutes to compile; these,
+# with the rest of the kernel, 25 s, as the loop they replaced did).
+@njit(cache=True, error_model="numpy")
+def _stage_from_x(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
+    return _stage(w, nb, _X, _S1, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+
+
+@njit(cache=True, error_model="numpy")
+def _stage_from_s1(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
+    return _stage(w, nb, _S1, _S2, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+
+
+@njit(cache=True, error_model="numpy")
+def _stage_from_s2(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
+    return _stage(w, nb, _S2, _S1, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+
+
+@njit(cache=True, error_model="numpy")
+def _finish_substep(w, nb, B, h, has_box, rigid, body):
+    """x += h/6 (k1 + 2 k2 + 2 k3 + k4), the quaternions renormalised, a rigid payload's corners' anchors moved,
+    then the ground projection: no drone below z = 0 nor sinking into it, and one resting (its free vertical
+    acceleration at the substep's start not upward) held still."""
+    for b in range(nb):
+        o = b * _BLOCK
+        for m in range(DRONE_DIM * _LANES):  # (the rows _X.. and _ACC.. are contiguous: one loop, not 13)
+            w[o + _X * _LANES + m] += (h / 6.0) * w[o + _ACC * _LANES + m]
+        for i in range(_LANES):
+            inverse = 1.0 / np.sqrt(w[_ix(o, QUAT0, i)] ** 2 + w[_ix(o, QUAT0 + 1, i)] ** 2
+                                    + w[_ix(o, QUAT0 + 2, i)] ** 2 + w[_ix(o, QUAT0 + 3, i)] ** 2)
+            for j in range(4):
+                w[_ix(o, QUAT0 + j, i)] *= inverse
+        for i in range(_LANES):  # (selects, not branches: one straight path for the block's drones)
+            on = w[_ix(o, POS0 + 2, i)] <= _GROUND_EPS_M
+            still = on & (w[_ix(o, _K1_VZ, i)] <= 0.0)  # not lifting off: at rest on the ground
+            sinking = on & (w[_ix(o, VEL0 + 2, i)] < 0.0)
+            w[_ix(o, POS0 + 2, i)] = 0.0 if on else w[_ix(o, POS0 + 2, i)]
+            w[_ix(o, VEL0 + 2, i)] = 0.0 if still | sinking else w[_ix(o, VEL0 + 2, i)]
+            for j in range(2):
+                w[_ix(o, VEL0 + j, i)] = 0.0 if still else w[_ix(o, VEL0 + j, i)]
+            for j in range(3):
+                w[_ix(o, RATE0 + j, i)] = 0.0 if still else w[_ix(o, RATE0 + j, i)]
+    if has_box:
+        for j in range(BODY_DIM):
+            B[_B_X, j] += (h / 6.0) * B[_B_ACC, j]
+    if has_box and rigid:
+        norm = np.sqrt(B[_B_X, BODY_QUAT0] ** 2 + B[_B_X, BODY_QUAT0 + 1] ** 2 + B[_B_X, BODY_QUAT0 + 2] ** 2
+                       + B[_B_X, BODY_QUAT0 + 3] ** 2)
+        for j in range(4):
+            B[_B_X, BODY_QUAT0 + j] /= norm
+        _update_anchors(B, _B_X, body[2], body[3], body[5])
+
+
+@njit(cache=True, error_model="numpy")
+def _ground_point_box(B, b1_vz):
+    """The ground projection of a point payload (as of a drone in _finish_substep)."""
+    if B[_B_X, 2] <= _GROUND_EPS_M:
+        B[_B_X, 2] = 0.0
+        if B[_B_X, 5] < 0.0:
+            B[_B_X, 5] = 0.0
+        if b1_vz <= 0.0:
+            B[_B_X, 3] = 0.0
+            B[_B_X, 4] = 0.0
+            B[_B_X, 5] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _pack(drones, rotor_n, rotor_state, ext_n, mass, inertia, arm, kappa, cd_area, hooked, hooks, l0, lag_decay,
+          lag_mean):
+    """w: each drone's state and parameters in its block's rows (see the row constants); spare lanes a still,
+    untied unit body 1 m up."""
+    n = drones.shape[0]
+    nb = (n + _LANES - 1) // _LANES
+    w = np.zeros(nb * _BLOCK)
+    for m in range(nb * _LANES):
+        o, i = (m // _LANES) * _BLOCK, m % _LANES
+        if m >= n:
+            w[_ix(o, QUAT0, i)], w[_ix(o, POS0 + 2, i)], w[_ix(o, _INV_MASS, i)] = 1.0, 1.0, 1.0
+            for j in range(3):
+                w[_ix(o, _INERTIA + j, i)], w[_ix(o, _INV_INERTIA + j, i)] = 1.0, 1.0
+            continue
+        for j in range(DRONE_DIM):
+            w[_ix(o, _X + j, i)] = drones[m, j]
+        for j in range(4):
+            w[_ix(o, _CMD + j, i)], w[_ix(o, _ROTOR + j, i)] = rotor_n[m, j], rotor_state[m, j]
+            w[_ix(o, _FLOWN + j, i)] = rotor_n[m, j]
+        for j in range(3):
+            w[_ix(o, _EXT + j, i)], w[_ix(o, _INERTIA + j, i)] = ext_n[m, j], inertia[m, j]
+            w[_ix(o, _HOOK + j, i)], w[_ix(o, _INV_INERTIA + j, i)] = hooks[m, j], 1.0 / inertia[m, j]
+        w[_ix(o, _INV_MASS, i)], w[_ix(o, _ARM, i)], w[_ix(o, _KAPPA, i)] = 1.0 / mass[m], arm[m], kappa[m]
+        w[_ix(o, _CD_AREA, i)], w[_ix(o, _TIED, i)], w[_ix(o, _L0, i)] = cd_area[m], 1.0 if hooked[m] else 0.0, l0[m]
+        w[_ix(o, _DECAY, i)], w[_ix(o, _MEAN, i)] = lag_decay[m], lag_mean[m]
+    return w, nb
+
+
+@njit(cache=True, error_model="numpy")
+def _lag_rotors(w, nb):
+    """Each rotor's force a substep on (first order toward its command, exactly) and its mean over the substep."""
+    for b in range(nb):
+        o = b * _BLOCK
+        for j in range(4):
+            for i in range(_LANES):
+                command = w[_ix(o, _CMD + j, i)]
+                gap = w[_ix(o, _ROTOR + j, i)] - command
+                w[_ix(o, _FLOWN + j, i)] = command + gap * w[_ix(o, _MEAN, i)]
+                w[_ix(o, _ROTOR + j, i)] = command + gap * w[_ix(o, _DECAY, i)]
+
+
+@njit(cache=True, error_model="numpy")
+def _after_first_stage(w, nb):
+    """The rope and drag forces of the substep's start, summed over the call, and k1's vertical acceleration (the
+    ground projection asks whether each drone was lifting off)."""
+    for b in range(nb):
+        o = b * _BLOCK
+        for j in range(3):
+            for i in range(_LANES):
+                w[_ix(o, _ROPE_SUM + j, i)] += -w[_ix(o, _PULL + j, i)]
+                w[_ix(o, _DRAG_SUM + j, i)] += w[_ix(o, _DRAG + j, i)]
+        for i in range(_LANES):
+            w[_ix(o, _K1_VZ, i)] = w[_ix(o, _ACC + VEL0 + 2, i)]
+
+
+@njit(cache=True, error_model="numpy")
+def clip_rotor_forces(rotor_n, max_n, out):
+    """out = rotor_n (N, 4) [N] clipped to each drone's [0, max_n]; False (out unfinished) if one is not finite.
+    (numpy's isfinite, all and clip take 15 us on 12 numbers: a tenth of a 3-drone tick.)"""
+    for i in range(rotor_n.shape[0]):
+        for j in range(4):
+            f = rotor_n[i, j]
+            if not np.isfinite(f):
+                return False
+            out[i, j] = min(max(f, 0.0), max_n[i])
+    return True
 
 
 @njit(cache=True, error_model="numpy")
@@ -334,66 +532,47 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
     force, advanced in place exactly (lag_decay = exp(-dt / tau)), and each substep flies its exact mean over the
     substep (lag_mean = tau / dt (1 - lag_decay)), so no impulse is lost to the discretisation.
     """
-    n = drones.shape[0]
-    k1 = np.empty((n, DRONE_DIM))
-    k2 = np.empty_like(k1)
-    k3 = np.empty_like(k1)
-    k4 = np.empty_like(k1)
-    tmp = np.empty_like(k1)
-    b1 = np.zeros(BODY_DIM)
-    b2 = np.zeros(BODY_DIM)
-    b3 = np.zeros(BODY_DIM)
-    b4 = np.zeros(BODY_DIM)
-    btmp = box.copy()
-    rope = np.zeros((n, 3))
-    drag = np.zeros((n, 3))
-    rope_mean_out[:, :] = 0.0
-    drag_mean_out[:, :] = 0.0
-    h = dt
-    flown = rotor_n.copy() if has_lag else rotor_n
+    w, nb = _pack(drones, rotor_n, rotor_state, ext_n, mass, inertia, arm, kappa, cd_area, hooked, body[1], l0,
+                  lag_decay, lag_mean)
+    B = np.zeros((5, BODY_DIM))
+    for j in range(BODY_DIM):
+        B[_B_X, j] = B[_B_S1, j] = B[_B_S2, j] = box[j]
+    h, b1_vz = dt, 0.0
     for _ in range(substeps):
         if has_lag:
-            for i in range(n):
-                for j in range(4):
-                    gap = rotor_state[i, j] - rotor_n[i, j]
-                    flown[i, j] = rotor_n[i, j] + gap * lag_mean[i]
-                    rotor_state[i, j] = rotor_n[i, j] + gap * lag_decay[i]
-        _system_derivative(drones, box, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, air, cd_area, rigid, body, k1, b1, rope, drag)
-        rope_mean_out += rope
-        drag_mean_out += drag
-        _axpy(drones, 0.5 * h, k1, tmp)
-        _axpy(box, 0.5 * h, b1, btmp)
-        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, air, cd_area, rigid, body, k2, b2, rope, drag)
-        _axpy(drones, 0.5 * h, k2, tmp)
-        _axpy(box, 0.5 * h, b2, btmp)
-        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, air, cd_area, rigid, body, k3, b3, rope, drag)
-        _axpy(drones, h, k3, tmp)
-        _axpy(box, h, b3, btmp)
-        _system_derivative(tmp, btmp, flown, ext_n, mass, inertia, arm, kappa, has_box, box_mass, hooked,
-                           l0, k, c, g, air, cd_area, rigid, body, k4, b4, rope, drag)
-        _rk4_combine(drones, h, k1, k2, k3, k4)
-        if has_box:
-            _rk4_combine(box, h, b1, b2, b3, b4)
-        for i in range(n):
-            norm = np.sqrt(drones[i, QUAT0] ** 2 + drones[i, QUAT0 + 1] ** 2 + drones[i, QUAT0 + 2] ** 2
-                           + drones[i, QUAT0 + 3] ** 2)
-            for j in range(4):
-                drones[i, QUAT0 + j] /= norm
-        if has_box and rigid:
-            norm = np.sqrt(box[BODY_QUAT0] ** 2 + box[BODY_QUAT0 + 1] ** 2 + box[BODY_QUAT0 + 2] ** 2
-                           + box[BODY_QUAT0 + 3] ** 2)
-            for j in range(4):
-                box[BODY_QUAT0 + j] /= norm
-            update_anchors(box, body[2], body[3], body[5])
-        _ground(drones, box, has_box and not rigid, k1, b1)
-    rope_mean_out /= substeps
-    drag_mean_out /= substeps
-    if has_box and rigid:
-        body_rope_forces(drones, box, hooked, body[1], l0, k, c, rope_end_out)
-    elif has_box:
-        rope_forces(drones, box, hooked, l0, k, c, rope_end_out)
-    else:
-        rope_end_out[:, :] = 0.0
+            _lag_rotors(w, nb)
+        for st in range(4):  # k1..k4: each stage's rows, step and weight in x + h/6 (k1 + 2 k2 + 2 k3 + k4)
+            bs, bs_next = (_B_X if st == 0 else (_B_S1 if st % 2 else _B_S2)), (_B_S2 if st % 2 else _B_S1)
+            a, wk, keep = (0.5 * h if st < 2 else h), (2.0 if st == 1 or st == 2 else 1.0), (0.0 if st == 0 else 1.0)
+            if st == 0:
+                pull = _stage_from_x(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+                _after_first_stage(w, nb)
+            elif st % 2:
+                pull = _stage_from_s1(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+            else:
+                pull = _stage_from_s2(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+            if has_box:
+                f0, f1, f2, t0, t1, t2 = pull
+                _box_rates(B, bs, rigid, box_mass, f0, f1, f2, t0, t1, t2, g, air, body)
+                for j in range(BODY_DIM):
+                    B[_B_ACC, j] = B[_B_DOT, j] if st == 0 else B[_B_ACC, j] + wk * B[_B_DOT, j]
+                    B[bs_next, j] = B[_B_X, j] + a * B[_B_DOT, j]
+                if st == 0:
+                    b1_vz = B[_B_ACC, 5]
+        _finish_substep(w, nb, B, h, has_box, rigid, body)
+        if has_box and not rigid:
+            _ground_point_box(B, b1_vz)
+    if has_box:
+        _pulls(w, nb, _X, B, _B_X, rigid, k, c)  # the ropes at the end of the call
+    for m in range(drones.shape[0]):
+        o, i = (m // _LANES) * _BLOCK, m % _LANES
+        for j in range(DRONE_DIM):
+            drones[m, j] = w[_ix(o, _X + j, i)]
+        for j in range(4):
+            rotor_state[m, j] = w[_ix(o, _ROTOR + j, i)]
+        for j in range(3):
+            rope_mean_out[m, j] = w[_ix(o, _ROPE_SUM + j, i)] / substeps
+            drag_mean_out[m, j] = w[_ix(o, _DRAG_SUM + j, i)] / substeps
+            rope_end_out[m, j] = -w[_ix(o, _PULL + j, i)] if has_box else 0.0
+    for j in range(BODY_DIM):
+        box[j] = B[_B_X, j]

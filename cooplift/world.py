@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cooplift.geometry import initial_hooks_of, nearest_free_hook
-from cooplift.physics import step_system
+from cooplift.physics import clip_rotor_forces, step_system
 from cooplift.scenario import Payload, Scenario, Vehicle
 from cooplift.state import BODY_DIM, BODY_QUAT, BODY_QUAT0, BOX_DIM, DRONE_DIM, POS, drone_at_rest, quat_to_rotation
 
@@ -60,6 +60,7 @@ class World:
         else:
             self._inertia_b, self._vertices, self._contact = np.ones(3), np.zeros((0, 3)), np.zeros(3)
         self._anchors = np.zeros((len(self._vertices), 3))  # where each corner sticks to the ground
+        self._still_air = np.array([0.0, 0.0, 0.0, air_density or 0.0, payload.cd_area_m2 if payload else 0.0])
         self._hooked: dict[str, bool] = {}
         self._hook_of: dict[str, int | None] = {}  # each drone's attach point (a rigid payload's)
         self._rope_l0: dict[str, float] = {}
@@ -186,6 +187,8 @@ class World:
         tau = np.where(lagged, tau, 1.0)  # (a placeholder where there is no lag: its factors are 0)
         self._lag_decay = np.where(lagged, np.exp(-self.physics_dt / tau), 0.0)
         self._lag_mean = np.where(lagged, tau / self.physics_dt * (1.0 - self._lag_decay), 0.0)
+        self._no_force = np.zeros((len(vs), 3))  # (the kernel only reads it)
+        self._body = (self._inertia_b, self._hooks, self._vertices, self._contact, np.zeros(3), self._anchors)
 
     # --- stepping -------------------------------------------------------------------------------------------
     def step(self, rotor_forces_n: np.ndarray, external_force_n: np.ndarray | None = None,
@@ -197,32 +200,31 @@ class World:
         the states then being those of t_s (a vehicle's telemetry between ticks). payload_force_n (3,) [N; world
         ENU]: a force on a rigid payload's centre of mass over the tick (a push)."""
         n = len(self.ids)
-        u = np.asarray(rotor_forces_n, dtype=float).reshape(n, 4)
-        if not np.all(np.isfinite(u)):
+        u = np.empty((n, 4))  # (clipped to each drone's [0, max]: actuator saturation)
+        if not clip_rotor_forces(np.asarray(rotor_forces_n, dtype=float).reshape(n, 4), self._fmax, u):
             raise ValueError("rotor forces must be finite")
-        u = np.clip(u, 0.0, self._fmax[:, None])
-        ext = np.zeros((n, 3)) if external_force_n is None else np.asarray(external_force_n, dtype=float)
-        ext = np.ascontiguousarray(ext.reshape(n, 3))
+        ext = self._no_force if external_force_n is None else \
+            np.ascontiguousarray(np.asarray(external_force_n, dtype=float).reshape(n, 3))
         p = self.payload
-        rope_mean = np.zeros((n, 3))
-        rope_end = np.zeros((n, 3))
-        drag = np.zeros((n, 3))
-        wind = (0.0, 0.0, 0.0) if wind_m_s is None else tuple(float(w) for w in wind_m_s)
-        rho = self.air_density or 0.0
-        air = np.array([*wind, rho, p.cd_area_m2 if p else 0.0])
-        u = np.ascontiguousarray(u)
+        air = self._still_air if wind_m_s is None else \
+            np.array([*(float(w) for w in wind_m_s), self._still_air[3], self._still_air[4]])
         if self.substeps % chunks:
             raise ValueError(f"chunks: {chunks} does not divide the {self.substeps} substeps of a tick")
-        part, part_rope, part_drag = self.substeps // chunks, np.zeros((n, 3)), np.zeros((n, 3))
-        push = np.zeros(3) if payload_force_n is None else np.asarray(payload_force_n, dtype=float).reshape(3)
-        body = (self._inertia_b, self._hooks, self._vertices, self._contact, push, self._anchors)
+        part, rope_end = self.substeps // chunks, np.empty((n, 3))  # (the kernel fills what it is given)
+        if chunks == 1:
+            rope_mean, drag = np.empty((n, 3)), np.empty((n, 3))
+            part_rope, part_drag = rope_mean, drag
+        else:
+            rope_mean, drag, part_rope, part_drag = np.zeros((n, 3)), np.zeros((n, 3)), np.empty((n, 3)), \
+                np.empty((n, 3))
+        body = self._body if payload_force_n is None else \
+            (*self._body[:4], np.asarray(payload_force_n, dtype=float).reshape(3), self._body[5])
         for c in range(chunks):
             step_system(self.states, self.body, u, ext, self._mass, self._inertia, self._arm, self._kappa,
                         p is not None, p.mass if p else 1.0, self._hook_mask, self._l0,
                         p.rope_stiffness if p else 0.0, p.rope_damping if p else 0.0, self.gravity, air,
-                        self._cd_area, self.physics_dt, part, part_rope if chunks > 1 else rope_mean, rope_end,
-                        part_drag if chunks > 1 else drag, self._has_lag, self._lag_decay, self._lag_mean,
-                        self.rotor_forces_n, self._rigid, body)
+                        self._cd_area, self.physics_dt, part, part_rope, rope_end, part_drag, self._has_lag,
+                        self._lag_decay, self._lag_mean, self.rotor_forces_n, self._rigid, body)
             if chunks > 1:
                 rope_mean += part_rope / chunks
                 drag += part_drag / chunks

@@ -259,3 +259,85 @@ def test_without_a_motor_lag_the_rotors_give_their_command_at_once_and_a_mixed_t
     alone.add_drone("fast", Vehicle(), (0.0, 0.0, 0.0))
     alone.step(np.full((1, 4), 0.1))
     assert np.array_equal(alone.states[0], w.states[0])  # the lagging neighbour changes nothing of the other's
+
+
+# --- the compiled kernel against the equations written plainly ----------------------------------------------------
+# The kernel runs the drones in SIMD blocks of eight (cooplift/physics.py): eleven drones span two blocks and leave
+# five spare lanes, so that a drone read from a neighbour's lane, a block's offset off by one or a spare lane's
+# result kept would show here.
+
+def _plain_rk4(drones, box, rotors_n, ext_n, vehicles, payload, tied, wind, rho, substeps, dt, g):
+    """The system of cooplift/physics.py's docstring, one substep at a time with drone_derivative and rope_forces
+    (a point payload, every body in the air): the reference the kernel must agree with."""
+    n = len(drones)
+    l0, k, c = np.full(n, payload.rope_length), payload.rope_stiffness, payload.rope_damping
+
+    def rates(x, b):
+        rope, dx, db = np.zeros((n, 3)), np.zeros_like(x), np.zeros(6)
+        pull = -np.array(rope_forces(x, b, tied, l0, k, c, rope))
+        for i, v in enumerate(vehicles):
+            air = wind - x[i, VEL]
+            drag = 0.5 * rho * v.cd_area_m2 * np.linalg.norm(air) * air
+            drone_derivative(x[i], rotors_n[i], v.mass, np.array(v.inertia), v.arm, v.kappa, rope[i] + ext_n[i] + drag,
+                             g, dx[i])
+        box_air = wind - b[3:6]
+        db[:3], db[3:6] = b[3:6], (-pull + 0.5 * rho * payload.cd_area_m2 * np.linalg.norm(box_air) * box_air) \
+            / payload.mass - np.array([0.0, 0.0, g])
+        return dx, db
+
+    x, b = drones.copy(), box[:6].copy()
+    for _ in range(substeps):
+        k1 = rates(x, b)
+        k2 = rates(x + 0.5 * dt * k1[0], b + 0.5 * dt * k1[1])
+        k3 = rates(x + 0.5 * dt * k2[0], b + 0.5 * dt * k2[1])
+        k4 = rates(x + dt * k3[0], b + dt * k3[1])
+        x = x + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        b = b + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        x[:, QUAT] /= np.linalg.norm(x[:, QUAT], axis=1, keepdims=True)
+    return x, b
+
+
+def _eleven_in_the_wind(payload):
+    rng = np.random.default_rng(7)
+    world = World(0.1, 0.001, G, payload, air_density=1.2, hooks=11)
+    vehicles = [Vehicle(mass=0.03 + 0.002 * i, arm=0.033 + 0.001 * i) for i in range(11)]
+    for i, v in enumerate(vehicles):
+        a = 2 * np.pi * i / 11
+        state = drone_at_rest((1.1 * np.cos(a), 1.1 * np.sin(a), 1.5 + 0.05 * i))
+        state[VEL] = 0.2 * rng.standard_normal(3)
+        state[RATE] = 0.3 * rng.standard_normal(3)
+        world.add_drone(f"d{i}", v, state[POS], state=state, hooked=payload is not None and i % 4 != 3)
+    rotors = np.array([v.mass * G / 4 * (1.0 + 0.1 * rng.standard_normal(4)) for v in vehicles])
+    return world, vehicles, rotors, 0.01 * rng.standard_normal((11, 3)), np.array([1.5, -0.5, 0.2])
+
+
+def test_the_kernel_flies_the_equations_of_motion_as_a_plain_rk4_does():
+    payload = Payload(mass=0.05, start=(0.0, 0.0, 0.9))
+    world, vehicles, rotors, ext, wind = _eleven_in_the_wind(payload)
+    world.body[3:6] = (0.1, -0.2, 0.05)
+    tied = np.array([world.is_hooked(i) for i in world.ids])
+    expected_x, expected_box = _plain_rk4(world.states, world.body, rotors, ext, vehicles, payload, tied, wind, 1.2,
+                                          world.substeps, world.physics_dt, G)
+    result = world.step(rotors, external_force_n=ext, wind_m_s=wind)
+    np.testing.assert_allclose(world.states, expected_x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(world.box, expected_box, rtol=0, atol=1e-12)
+    end_rope = np.zeros((11, 3))
+    rope_forces(world.states, world.body, tied, np.full(11, payload.rope_length), payload.rope_stiffness,
+                payload.rope_damping, end_rope)
+    np.testing.assert_allclose(result.rope_force_n, end_rope, rtol=0, atol=1e-15)
+    assert np.abs(result.rope_force_n[tied]).min() > 0 and not result.rope_force_n[~tied].any()  # taut, and untied
+
+
+def test_a_drone_in_a_team_flies_exactly_as_it_would_alone():
+    """Without a payload the drones do not meet: each one's lane in its block gives what a world of its own gives,
+    to the last bit."""
+    world, vehicles, rotors, ext, wind = _eleven_in_the_wind(None)
+    starts = world.states.copy()
+    for _ in range(3):
+        world.step(rotors, external_force_n=ext, wind_m_s=wind)
+    for i, v in enumerate(vehicles):
+        alone = World(0.1, 0.001, G, None, air_density=1.2)
+        alone.add_drone("solo", v, starts[i, POS], state=starts[i])
+        for _ in range(3):
+            alone.step(rotors[i:i + 1], external_force_n=ext[i:i + 1], wind_m_s=wind)
+        np.testing.assert_array_equal(alone.states[0], world.states[i])
