@@ -204,7 +204,7 @@ def drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n, g, out):
 @njit(cache=True, error_model="numpy")
 def _drag(v0, v1, v2, wind0, wind1, wind2, rho, cd_area):
     """Aerodynamic drag 0.5 rho CdA |w - v| (w - v) of a body moving at v in the wind w [N; world ENU] (zero
-    without air: no branch, so that a loop over drones stays one straight path)."""
+    without air; no branch, so that a loop over drones stays one straight path)."""
     r0, r1, r2 = wind0 - v0, wind1 - v1, wind2 - v2
     q = 0.5 * rho * cd_area * np.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
     return q * r0, q * r1, q * r2
@@ -312,12 +312,18 @@ def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
     derivative is zero (the normal force and friction). (Each component written out: a loop over a tuple of the
     thirteen took the SIMD away, 2.4x slower at 64 drones.)"""
     wind0, wind1, wind2, rho = air[0], air[1], air[2], air[3]
+    if rho != 0.0:  # (in still air the _DRAG rows stay the zeros _pack left: no square root per drone)
+        for b in range(nb):
+            o = b * _BLOCK
+            for i in range(_LANES):
+                w[_ix(o, _DRAG, i)], w[_ix(o, _DRAG + 1, i)], w[_ix(o, _DRAG + 2, i)] = _drag(
+                    w[_ix(o, s + VEL0, i)], w[_ix(o, s + VEL0 + 1, i)], w[_ix(o, s + VEL0 + 2, i)], wind0, wind1,
+                    wind2, rho, w[_ix(o, _CD_AREA, i)])
     for b in range(nb):
         o = b * _BLOCK
         for i in range(_LANES):
             vx, vy, vz = w[_ix(o, s + VEL0, i)], w[_ix(o, s + VEL0 + 1, i)], w[_ix(o, s + VEL0 + 2, i)]
-            dx, dy, dz = _drag(vx, vy, vz, wind0, wind1, wind2, rho, w[_ix(o, _CD_AREA, i)])
-            w[_ix(o, _DRAG, i)], w[_ix(o, _DRAG + 1, i)], w[_ix(o, _DRAG + 2, i)] = dx, dy, dz
+            dx, dy, dz = w[_ix(o, _DRAG, i)], w[_ix(o, _DRAG + 1, i)], w[_ix(o, _DRAG + 2, i)]
             ax, ay, az, dq0, dq1, dq2, dq3, dwx, dwy, dwz = _drone_rates(
                 w[_ix(o, s + QUAT0, i)], w[_ix(o, s + QUAT0 + 1, i)], w[_ix(o, s + QUAT0 + 2, i)],
                 w[_ix(o, s + QUAT0 + 3, i)], w[_ix(o, s + RATE0, i)], w[_ix(o, s + RATE0 + 1, i)],
