@@ -498,7 +498,7 @@ class Controller:
         """The input to apply and the plan it comes from; on a failed solve, shift the last plan, then hover."""
         fmax = self.vehicle.max_rotor_force
         if sol.ok:
-            plan = np.clip(sol.u_n, 0.0, fmax)
+            plan = np.minimum(np.maximum(sol.u_n, 0.0), fmax)  # (np.clip's wrapper: twice the time, the same numbers)
             self._plan, self._plan_age = plan, 0
             return plan[0].copy(), plan, False
         self.fallbacks += 1
