@@ -310,7 +310,8 @@ def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
     (keep sum + wk d; keep = 0 in the first stage) and into the next stage's states X + a d (rows s_next; unused
     after the last stage). A drone at rest on the ground whose free vertical acceleration is not upward is held: its
     derivative is zero (the normal force and friction). (Each component written out: a loop over a tuple of the
-    thirteen took the SIMD away, 2.4x slower at 64 drones.)"""
+    thirteen took the SIMD away, 2.4x slower at 64 drones; the derivative through 13 more rows and one flat loop
+    over them, as _finish_substep combines, 7 % slower.)"""
     wind0, wind1, wind2, rho = air[0], air[1], air[2], air[3]
     if rho != 0.0:  # (in still air the _DRAG rows stay the zeros _pack left: no square root per drone)
         for b in range(nb):

@@ -74,15 +74,7 @@ def euler_floats(w: float, x: float, y: float, z: float) -> tuple[float, float, 
 
 def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
     """(roll, pitch, yaw) [rad], Z-Y-X -> (w, x, y, z) unit quaternion."""
-    cr, sr = np.cos(rpy[0] / 2), np.sin(rpy[0] / 2)
-    cp, sp = np.cos(rpy[1] / 2), np.sin(rpy[1] / 2)
-    cy, sy = np.cos(rpy[2] / 2), np.sin(rpy[2] / 2)
-    return np.array([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ])
+    return np.array(quat_floats(*_floats(rpy)))
 
 
 def quat_floats(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
