@@ -16,7 +16,7 @@ from cooplift.agents.kalman import KalmanEstimator
 from cooplift.agents.linalg import solve_dare
 from cooplift.agents.model import continuous, discretize, hover_input, hover_model, with_rotor_lag
 from cooplift.agents.mpc import MPCProblem, Solution, _hover_rows, free_response_map, make_backend
-from cooplift.agents.observer import DisturbanceObserver, residual_floats, thrust_residual_n
+from cooplift.agents.observer import DisturbanceObserver, attitude_terms, residual_of, thrust_residual_n
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.airframe import motor_lag
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
@@ -24,8 +24,6 @@ from cooplift.state import (
     DRONE_DIM,
     L_ANG,
     L_POS,
-    L_RATE,
-    L_VEL,
     LIN_DIM,
     N_DIST,
     N_INPUTS,
@@ -170,17 +168,16 @@ def _floats(value) -> list:
     return value.tolist() if isinstance(value, np.ndarray) else [float(c) for c in value]
 
 
-def _linear(p: list, ref_yaw: float) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """(the linear-model state (12,) with its yaw taken next to the reference's, the attitude quaternion as floats)
-    of a drone's state (13 floats), whose quaternion must have unit norm."""
+def _linear(p: list, ref_yaw: float, weight_n: float) -> tuple[list, tuple, tuple]:
+    """(the linear-model state as 12 floats with its yaw taken next to the reference's, the attitude quaternion as
+    floats, its residual terms: observer.attitude_terms) of a drone's state (13 floats), whose quaternion must have
+    unit norm."""
     quat = qw, qx, qy, qz = tuple(p[QUAT])
     if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > 1e-6:
         raise ControllerInputError("state: quaternion must have unit norm")
     roll, pitch, yaw = euler_floats(qw, qx, qy, qz)
-    lin = [0.0] * LIN_DIM
-    lin[L_POS], lin[L_VEL], lin[L_RATE] = p[POS], p[VEL], p[RATE]
-    lin[L_ANG] = roll, pitch, ref_yaw + wrap_rad(yaw - ref_yaw)
-    return np.array(lin), quat
+    lin = [*p[POS], *p[VEL], roll, pitch, ref_yaw + wrap_rad(yaw - ref_yaw), *p[RATE]]  # (the L_ layout)
+    return lin, quat, attitude_terms(qw, qx, qy, qz, roll, pitch, weight_n)
 
 
 def _inputs(name: str, value) -> np.ndarray:
@@ -226,14 +223,17 @@ class Controller:
         self._hover = hover_input(vehicle, gravity)
         self._weight_n = vehicle.mass * gravity
         self._lag = motor_lag(dt, tau) if tau > 0.0 else (0.0, 1.0)  # (decay, mean gain) of the rotors over a tick
-        self.fused = True  # an on-time tick on the observer as one mat-vec (False: the same numbers, step by step)
+        self.lean = True  # an on-time tick on the observer on floats (False: the same numbers in numpy steps)
+        self._leanable = self.kalman is None
         self._fold_data()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
+        self._prev: tuple[list, tuple, list] | None = None  # the same as floats: (x_lin, attitude_terms, u)
+        self._z_floats: tuple[np.ndarray | None, list] = (None, [])  # (observer.z, as floats) after a lean tick
         self._plan: np.ndarray | None = None  # (N, 4) last successful plan
         self._plan_age = 0
         self._t_s = -np.inf
         self._ref_vel: tuple[float, np.ndarray] | None = None  # (t_s, reference velocity) of the last step
-        self._raw = None  # the last step's raw vector (see _fold_data), or its parts
+        self._raw = None  # the last step's raw vector (see _fold_data)
         self.ticks = 0
         self.fallbacks = 0  # ticks on which the QP failed
         self.soft_active_ticks = 0  # ticks on which a softened tilt or rate limit was in use
@@ -254,41 +254,75 @@ class Controller:
         observer takes the state as it comes."""
         t0 = time.perf_counter()
         x13, ref, ref_vel, t_s, ref_yaw = _checked(state, ref_pos_m, ref_vel_m_s, t_s, ref_yaw_rad)
-        flown = None if flown_u_n is None else _inputs("flown_u_n", flown_u_n)
-        pending = _NO_INPUTS if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
         if t_s < self._t_s:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
-        x, quat = _linear(x13, ref_yaw)  # yaw measured next to its reference
+        if self._folded_for is not self.backend:  # (a backend swapped in after construction: benchmarks, tests)
+            self._fold_data()
+        if flown_u_n is None and pending_u_n is None and self._last is not None and self.lean and self._leanable:
+            return self._on_time(t0, x13, ref, ref_vel, t_s, ref_yaw)
+        flown = None if flown_u_n is None else _inputs("flown_u_n", flown_u_n)
+        pending = _NO_INPUTS if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
+        x_list, quat, terms = _linear(x13, ref_yaw, self._weight_n)  # yaw measured next to its reference
+        x = np.array(x_list)
         if self._last is not None:
             flown = [self._last[2]] if flown is None or not len(flown) else flown
         felt = self._through_motors(flown)  # what the rotors gave (their lag known from the vehicle)
         force = None
         if self.kalman is not None:
             x, quat, force = self._kalman(x, quat, t_s, t_s if measured_t_s is None else float(measured_t_s), felt)
+            terms = attitude_terms(*quat, float(x[ROLL]), float(x[PITCH]), self._weight_n)
         u_last = (flown[-1] if flown is not None else self._last[2]) if self._last is not None else self._hover
-        r = self._residual(x, quat, u_last)
-        x0 = x
+        r = residual_of(terms, sum(u_last.tolist()))
         pending_felt, rotors_ahead = self._pending_through_motors(pending)
-        if self._folded_for is not self.backend:  # (a backend swapped in after construction: benchmarks, tests)
-            self._fold_data()
-        if self.fused and self.kalman is None and self._last is not None and len(felt) == 1 and not len(pending):
-            data, force = self._fused_tick(x, felt[0], r, rotors_ahead, ref, ref_yaw, ref_vel)
-            self._raw = (x, rotors_ahead, force, r, ref, ref_yaw, ref_vel)  # (raw's parts: w only when asked)
-        else:
-            data, force, x0, self._raw = self._tick_data(x, quat, felt, r, pending, pending_felt, rotors_ahead,
-                                                         ref, ref_yaw, ref_vel, t_s, force)
-        if self._n_data:
-            targets, sol = data[self._n_data:], self.backend.solve_data(data[:self._n_data])
-        else:
-            targets, sol = data[self._targets], self.backend.solve(data)
-        x_inf, u_inf = targets[:LIN_DIM], targets[-N_INPUTS:]
-        u, plan, fallback = self._choose(sol, u_inf)
-        if not self.rotor_states:
-            u = self._ahead_of_motors(u)
-        plan[0] = u
-        predicted = self._prediction(x0, sol, plan, fallback, self._raw)
+        data, force, x0, self._raw = self._tick_data(x, quat, felt, r, pending, pending_felt, rotors_ahead,
+                                                     ref, ref_yaw, ref_vel, t_s, force)
+        sol = self.backend.solve_data(data) if self._n_data else self.backend.solve(data)
+        return self._answer(t0, sol, data[self._x_inf], data[self._u_inf], x, x0, quat, (x.tolist(), terms), force,
+                            t_s, ref_vel, pending[0].copy() if len(pending) else None)
 
-        self._last = (x, quat, pending[0].copy() if len(pending) else u)
+    def _on_time(self, t0: float, x13: list, ref: list, ref_vel: list, t_s: float, ref_yaw: float) -> ControlOutput:
+        """step() of an on-time tick on the observer (no ticks flown or pending given): what _observe and _tick_data
+        do, the same operations on the same numbers (the same answers to the last bit), each vector gathered in one
+        list of floats: two mat-vecs (the observer's update; the target and the solver's vectors) and a third of
+        the numpy calls before the solve."""
+        x_list, quat, terms = _linear(x13, ref_yaw, self._weight_n)
+        x_prev, terms_prev, u_prev = self._prev  # (the last tick's, as floats)
+        if self.vehicle.motor_time_constant_s > 0.0:  # what the rotors gave over the last tick (they move on)
+            felt = self._through_motors([self._last[2]])[0].tolist()
+        else:
+            felt = u_prev
+        z_then, z = self._z_floats  # (the observer's state, and as floats)
+        if z_then is not self.observer.z:  # (set from outside since)
+            z = self.observer.z.tolist()
+        yaw_hat = z[YAW]  # (DisturbanceObserver.update: the last measured yaw taken next to its estimate)
+        z_now = self.observer.z = self.observer.update_map @ np.array(
+            z + x_prev[:YAW] + [yaw_hat - wrap_rad(yaw_hat - x_prev[YAW])] + x_prev[YAW + 1:] + felt
+            + [*residual_of(terms_prev, sum(felt)), 1.0])
+        self._z_floats = z_now, (z := z_now.tolist())
+        f_x, f_y, f_z = z[LIN_DIM:LIN_DIM + N_DIST]
+        r_x, r_y, r_z = residual_of(terms, sum(u_prev))
+        rotors = self._rotors.tolist() if self.rotor_states else []  # (the MPC's own states of them)
+        raw = np.array(x_list + rotors + [f_x + r_x, f_y + r_y, f_z + r_z, *ref, ref_yaw, *ref_vel, 1.0])
+        data = self._data @ raw
+        sol = self.backend.solve_data(data) if self._n_data else self.backend.solve(data)
+        x = raw[:LIN_DIM]
+        self._raw = raw
+        return self._answer(t0, sol, data[self._x_inf], data[self._u_inf], x, x, quat, (x_list, terms),
+                            z_now[LIN_DIM:LIN_DIM + N_DIST], t_s, ref_vel, None)
+
+    def _answer(self, t0: float, sol: Solution, x_inf: np.ndarray, u_inf: np.ndarray, x: np.ndarray,
+                x0: np.ndarray, quat: tuple, floats: tuple[list, tuple], force: np.ndarray, t_s: float, ref_vel,
+                next_u: np.ndarray | None) -> ControlOutput:
+        """The step's output from its solution, the tick remembered (floats: x and its attitude_terms; next_u: what
+        the drone flies next, if not this command: a late link's first pending command)."""
+        u, plan, fallback = self._choose(sol, u_inf)
+        if not self.rotor_states and self.vehicle.motor_time_constant_s > 0.0:
+            u = self._ahead_of_motors(u)
+            plan[0] = u
+        predicted = self._prediction(x0, sol, plan, fallback, self._raw)
+        next_u = u if next_u is None else next_u
+        self._last = (x, quat, next_u)
+        self._prev = (*floats, next_u.tolist())
         self._t_s = t_s
         self._ref_vel = (t_s, ref_vel)
         self.ticks += 1
@@ -313,37 +347,20 @@ class Controller:
         W[lay.u_inf] = target[LIN_DIM:]  # forces
         W[lay.v_ref, vel:vel + 3] = np.eye(3)
         W[-1, one] = 1.0
-        self._W, self._targets = W, slice(lay.x_inf.start, lay.u_inf.stop)  # (x_inf (n), u_inf (4)) in w
+        self._W, targets = W, slice(lay.x_inf.start, lay.u_inf.stop)  # (x_inf (n), u_inf (4)) in w
         if hasattr(self.backend, "solve_data"):  # its own vectors, and the targets: w itself only when asked
             own = self.backend.data_map()
-            self._data, self._n_data = np.vstack([own @ W, W[self._targets]]), len(own)
+            self._data, self._n_data = np.vstack([own @ W, W[targets]]), len(own)
         else:
             self._data, self._n_data = W, 0
+        at = self._n_data or targets.start  # where the targets sit in a tick's data: the hover model's x_inf, u_inf
+        self._x_inf, self._u_inf = slice(at, at + LIN_DIM), slice(at + n, at + n + N_INPUTS)
         self._predict = np.hstack([_hover_rows(self.problem, a) for a in free_response_map(self.problem)])
         # ((u_0..u_{N-1}, w) -> the hover model's x_1..x_N), and its rows of every position and of all of x_1
         steps = np.arange(self.problem.horizon)[:, None] * LIN_DIM
         self._outline = self._predict[np.r_[(steps + np.arange(L_POS.start, L_POS.stop)).reshape(-1),
                                             np.arange(LIN_DIM)]]
-        self._fuse_observer()
         self._folded_for = self.backend
-
-    def _fuse_observer(self) -> None:
-        """_fused: v = (z, x_prev (12), u felt (4), r_prev (3), x0 (n), r (3), p_ref, yaw_ref, v_ref, 1) -> (the
-        observer's next z, data): its update z+ = K (z, x_prev, u, r_prev, 1), and the tick's data with the force
-        d = z+[force] + r folded in."""
-        K = self.observer.update_map  # (na, na + 20): columns z, x, u, r, 1
-        na, n = len(K), self.problem.n
-        obs = na + LIN_DIM + N_INPUTS + N_DIST  # the observer's columns before its 1
-        D = self._data
-        D_d = D[:, n:n + N_DIST]  # (data of the force d)
-        K_f = K[LIN_DIM:LIN_DIM + N_DIST]
-        data = np.hstack([D_d @ K_f[:, :-1], D[:, :n], D_d, D[:, n + N_DIST:]])
-        data[:, -1] += D_d @ K_f[:, -1]
-        z_rows = np.zeros((na, data.shape[1]))
-        z_rows[:, :obs], z_rows[:, -1] = K[:, :-1], K[:, -1]
-        self._fused = np.vstack([z_rows, data])
-        self._v_yaw = na + YAW
-        self._v = np.zeros(self._fused.shape[1])
 
     def _tick_data(self, x, quat, felt, r, pending, pending_felt, rotors_ahead, ref, ref_yaw, ref_vel, t_s,
                    force) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -370,25 +387,6 @@ class Controller:
         raw = np.concatenate((x0, *rotors, d_model, ref, (ref_yaw,), ref_vel, _ONE))
         return self._data @ raw, force, x0, raw
 
-    def _fused_tick(self, x, felt, r, rotors_ahead, ref, ref_yaw, ref_vel) -> tuple[np.ndarray, np.ndarray]:
-        """_tick_data of an on-time tick on the observer, as one mat-vec (_fold_data's _fused): the observer's
-        update, the target and the solver's vectors together."""
-        x_prev, q_prev, _ = self._last
-        z = self.observer.z
-        v, na, yaw_at = self._v, len(z), self._v_yaw  # (filled in place: concatenating its 10 parts cost twice this)
-        v[:na], v[na:na + LIN_DIM] = z, x_prev
-        yaw_hat = float(z[YAW])  # the observer's yaw error wrapped: the measured yaw taken next to the estimate
-        v[yaw_at] = yaw_hat - wrap_rad(yaw_hat - float(x_prev[YAW]))
-        v[na + LIN_DIM:na + LIN_DIM + N_INPUTS] = felt
-        at = na + LIN_DIM + N_INPUTS + N_DIST
-        v[at - N_DIST:at], v[at:at + LIN_DIM] = self._residual(x_prev, q_prev, felt), x
-        if self.rotor_states:
-            v[at + LIN_DIM:at + LIN_DIM + N_INPUTS] = rotors_ahead
-        v[-11:] = [*r, *ref, ref_yaw, *ref_vel, 1.0]
-        out = self._fused @ v
-        self.observer.z = out[:na]
-        return out[na:], out[LIN_DIM:LIN_DIM + N_DIST]
-
     def _observe(self, x: np.ndarray, felt) -> np.ndarray:
         """The observer told of this tick's measurement x (12,) and the rotor forces felt since the last: its force
         estimate (3,) [N; world ENU]."""
@@ -403,8 +401,8 @@ class Controller:
 
     def _residual(self, x_lin: np.ndarray, quat: tuple, u_n: np.ndarray) -> tuple[float, float, float]:
         """thrust_residual_n of these rotor forces at this attitude, as floats."""
-        f0, f1, f2, f3 = u_n.tolist()
-        return residual_floats(*quat, float(x_lin[ROLL]), float(x_lin[PITCH]), f0 + f1 + f2 + f3, self._weight_n)
+        return residual_of(attitude_terms(*quat, float(x_lin[ROLL]), float(x_lin[PITCH]), self._weight_n),
+                           sum(u_n.tolist()))
 
     @property
     def last_w(self) -> np.ndarray | None:
@@ -412,10 +410,7 @@ class Controller:
         return None if self._raw is None else self._w(self._raw)
 
     def _w(self, raw) -> np.ndarray:
-        """w of a step's raw vector, or of its parts (x, rotors, force, r, p_ref, yaw_ref, v_ref): d = force + r."""
-        if isinstance(raw, tuple):
-            x, rotors, force, r, ref, yaw, vel = raw
-            raw = np.concatenate((x, *((rotors,) if self.rotor_states else ()), force + r, ref, (yaw,), vel, _ONE))
+        """w of a step's raw vector."""
         return self._W @ raw
 
     def _prediction(self, x0: np.ndarray, sol: Solution, plan: np.ndarray, fallback: bool, raw):
@@ -500,7 +495,7 @@ class Controller:
         if sol.ok:
             plan = np.minimum(np.maximum(sol.u_n, 0.0), fmax)  # (np.clip's wrapper: twice the time, the same numbers)
             self._plan, self._plan_age = plan, 0
-            return plan[0].copy(), plan, False
+            return plan[0], plan, False  # (a view: the plan is new every tick, and only its first row is ever set)
         self.fallbacks += 1
         self._plan_age += 1
         if self._plan is not None and self._plan_age < len(self._plan):

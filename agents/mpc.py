@@ -214,11 +214,12 @@ class DaqpBackend:
         self.lim = np.r_[lim, lim]
         self.lower = np.r_[np.zeros(nu + N_SLACK), np.full(len(self.lim), -1e30)]
         self.upper_bounds = np.r_[np.full(nu, problem.max_force_n), np.full(N_SLACK, 1e30)]
-        # a tick's data = (f, y) = data_map w, y = M[idx] w the limited quantities' free response, so that the
-        # bounds are (upper_bounds, lim - y, lim + y): half the rows of offset, and the constant bounds kept apart
-        self._data_map = np.vstack([self.F, M[idx]])
-        self._lim = lim
+        # a tick's data = data_map w = (lim - y, lim + y, f), y = M[idx] w the limited quantities' free response
+        # (the limits in w's 1 column): the bounds that change are one copy, the constant ones kept apart
+        y_map, one = M[idx], np.eye(1, problem.w.dim, problem.w.dim - 1)
+        self._data_map = np.vstack([lim[:, None] * one - y_map, lim[:, None] * one + y_map, self.F])
         self._upper = np.concatenate((self.upper_bounds, self.lim))  # every tick's bounds, written in place
+        self._nb, self._n_lim, self._n_data = len(self.upper_bounds), len(self.lim), len(self._data_map)
         self.Gamma, self.M = _hover_rows(problem, Gamma), _hover_rows(problem, M)
         self.model = daqp.Model()
         self.model.settings = {"iter_limit": DAQP_ITER_LIMIT}
@@ -226,8 +227,8 @@ class DaqpBackend:
         self.nu = nu
 
     def data_map(self) -> np.ndarray:
-        """(nf + limits, w.dim): w -> (f, y), what a tick gives DAQP as one mat-vec of w (the controller folds it
-        into its own: Controller._data)."""
+        """(2 limits + nf, w.dim): w -> (the softened limits' bounds, f), what a tick gives DAQP as one mat-vec of
+        w (the controller folds it into its own: Controller._data)."""
         return self._data_map
 
     def solve(self, w: np.ndarray) -> Solution:
@@ -236,12 +237,10 @@ class DaqpBackend:
         return Solution(sol.u_n, states, sol.slack, sol.ok, sol.status, sol.iterations, sol.solve_ms)
 
     def solve_data(self, data: np.ndarray) -> Solution:
-        """Solve for data = data_map() @ w; the plan's states are left to the caller (Solution.states None: the
-        controller computes them when asked)."""
-        nf, nb, k = len(self.F), len(self.upper_bounds), len(self._lim)
-        f, y, upper = data[:nf], data[nf:], self._upper
-        np.subtract(self._lim, y, out=upper[nb:nb + k])  # (the -M[idx] rows of offset)
-        np.add(self._lim, y, out=upper[nb + k:])
+        """Solve for data = data_map() @ w (anything after it ignored: the controller's targets); the plan's states
+        are left to the caller (Solution.states None: the controller computes them when asked)."""
+        upper, f = self._upper, data[self._n_lim:self._n_data]
+        upper[self._nb:] = data[:self._n_lim]
         t0 = time.perf_counter()
         if not self._set_up:
             self.model.setup(self.H, f, self.A, upper, self.lower)
@@ -250,7 +249,7 @@ class DaqpBackend:
             self.model.update(f=f, bupper=upper)
         z, _, flag, info = self.model.solve()
         dt_ms = (time.perf_counter() - t0) * 1e3
-        ok = flag >= 1 and math.isfinite(sum(z.tolist()))  # (a NaN or an infinity in z makes the sum one)
+        ok = flag >= 1 and math.isfinite(z @ z)  # (a NaN or an infinity in z makes it one; so would |z| > 1e154)
         status = _DAQP_STATUS.get(flag) or f"daqp:{flag}"
         return Solution(z[:self.nu].reshape(-1, N_INPUTS), None, z[self.nu:], ok, status,
                         int(info.get("iterations", -1)) if isinstance(info, dict) else -1, dt_ms)

@@ -82,9 +82,21 @@ def residual_floats(qw: float, qx: float, qy: float, qz: float, roll_rad: float,
                     weight_n: float) -> tuple[float, float, float]:
     """thrust_residual_n on Python floats (the controller's step: a third of the numpy version's cost): the thrust
     along the body z axis, R(q) e_z, less the hover model's (m g pitch, -m g roll, T)."""
-    return (thrust_n * (2 * (qx * qz + qw * qy)) - weight_n * pitch_rad,
-            thrust_n * (2 * (qy * qz - qw * qx)) + weight_n * roll_rad,
-            thrust_n * (1.0 - 2.0 * (qx * qx + qy * qy)) - thrust_n)
+    return residual_of(attitude_terms(qw, qx, qy, qz, roll_rad, pitch_rad, weight_n), thrust_n)
+
+
+def attitude_terms(qw: float, qx: float, qy: float, qz: float, roll_rad: float, pitch_rad: float,
+                   weight_n: float) -> tuple[float, float, float, float, float]:
+    """What residual_floats needs of an attitude, for any thrust: R(q) e_z (3) and the hover model's -m g pitch,
+    m g roll (a step takes the residuals of two thrusts at one attitude)."""
+    return (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy),
+            -(weight_n * pitch_rad), weight_n * roll_rad)
+
+
+def residual_of(terms: tuple[float, float, float, float, float], thrust_n: float) -> tuple[float, float, float]:
+    """residual_floats of a thrust [N] at an attitude's terms (attitude_terms)."""
+    ez_x, ez_y, ez_z, pitch_n, roll_n = terms
+    return thrust_n * ez_x + pitch_n, thrust_n * ez_y + roll_n, thrust_n * ez_z - thrust_n
 
 
 class DisturbanceObserver:

@@ -349,33 +349,31 @@ def test_time_must_not_go_backwards():
 
 @pytest.mark.parametrize("backend", ["daqp", "lqr"])
 @pytest.mark.parametrize("tau_s", [0.0, 0.05])
-def test_the_fused_tick_gives_the_answers_of_the_tick_step_by_step(backend, tau_s):
-    """An on-time tick on the observer is one mat-vec (Controller._fused_tick: the observer, the target and the
-    solver's vectors together); step by step (fused = False) it gives the same answers, on a moving reference under
-    a pull, with ideal rotors and with the MPC's rotor states. The two controllers fly 150 ticks each on its own
-    observer, whose states drift apart by rounding (to 1e-7: its body rates are where L cancels A's couplings, and
-    the plan never reads them); the outputs follow to 1e-8 (measured: the first ticks 1e-11, the last 1.5e-9 with
-    the rotor states, 3e-10 on the physics before the SIMD kernel, whose flight differs at 1e-14), the predicted
-    states, 25 ticks of the model on, to 1e-7 (1.5e-8). One term of the fusion off by a millionth fails it."""
+def test_the_lean_tick_gives_the_answers_of_the_tick_step_by_step_to_the_last_bit(backend, tau_s):
+    """An on-time tick on the observer runs on floats gathered into two vectors (Controller._on_time); step by step
+    in numpy (lean = False) the same operations give the same answers, bit for bit, for 150 ticks on a moving
+    reference under a pull, with ideal rotors and with the MPC's rotor states. Each took its own way every tick."""
     vehicle = Vehicle(motor_time_constant_s=tau_s)
     cfg = ControllerConfig(backend=backend)
-    fused, plain = Controller(vehicle, G, DT, cfg), Controller(vehicle, G, DT, cfg)
-    plain.fused = False
+    lean, plain = Controller(vehicle, G, DT, cfg), Controller(vehicle, G, DT, cfg)
+    plain.lean = False
+    taken = []
+    lean._on_time = lambda *args, way=lean._on_time: taken.append(1) or way(*args)
+    plain._on_time = lambda *args: pytest.fail("the plain controller took the lean way")
     world = World(DT, 0.001, G)
     world.add_drone("a", vehicle, (0.0, 0.0, 0.0))
     for k in range(150):
         t, x = k * DT, world.state("a")
         ref, vel = (0.1 * t, 0.05 * t, 1.0), (0.1, 0.05, 0.0)
-        a, b = fused.step(x, ref, t, ref_vel_m_s=vel), plain.step(x, ref, t, ref_vel_m_s=vel)
+        a, b = lean.step(x, ref, t, ref_vel_m_s=vel), plain.step(x, ref, t, ref_vel_m_s=vel)
         for name in ("rotor_forces_n", "force_estimate_n", "target_state", "target_input", "predicted_states",
                      "planned_u_n", "estimate"):
-            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0,
-                                       atol=1e-7 if name == "predicted_states" else 1e-8, err_msg=f"{name}, {k}")
-        np.testing.assert_allclose(fused.last_w, plain.last_w, rtol=0, atol=1e-8)
-        np.testing.assert_allclose(fused.observer.z, plain.observer.z, rtol=0, atol=1e-7)
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name}, {k}")
+        np.testing.assert_array_equal(lean.last_w, plain.last_w)
+        np.testing.assert_array_equal(lean.observer.z, plain.observer.z)
         world.step(a.rotor_forces_n[None, :], np.array([[0.02, -0.01, -0.05]]))
-    assert isinstance(fused._raw, tuple) and not isinstance(plain._raw, tuple)  # (each took its own way)
-    assert np.abs(fused.observer.force_n - (0.02, -0.01, -0.05)).max() < 5e-3  # (and the pull was found)
+    assert len(taken) == 149  # (every tick but the first)
+    assert np.abs(lean.observer.force_n - (0.02, -0.01, -0.05)).max() < 5e-3  # (and the pull was found)
 
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp", "lqr"])
