@@ -89,23 +89,24 @@ class ControlOutput:
 
 
 class _Prediction:
-    """A plan's predicted states, computed when first asked for: (u_0..u_{N-1}, w) -> x_1..x_N is one mat-vec."""
+    """A plan's predicted states, computed when first asked for: (u_0..u_{N-1}, raw) -> x_1..x_N is one mat-vec (raw:
+    the step's raw vector, see Controller._fold_data; x_0 is its first 12)."""
 
-    def __init__(self, ctl: Controller, x0: np.ndarray, u_n: np.ndarray, raw) -> None:
-        self.ctl, self.x0, self.u_n, self.raw = ctl, x0, u_n, raw
+    def __init__(self, ctl: Controller, u_n: np.ndarray, raw: np.ndarray) -> None:
+        self.ctl, self.u_n, self.raw = ctl, u_n, raw
 
     def _data(self) -> np.ndarray:
-        return np.concatenate((self.u_n.reshape(-1), self.ctl._w(self.raw)))
+        return np.concatenate((self.u_n.reshape(-1), self.raw))
 
     def __call__(self) -> np.ndarray:
         out = np.empty((len(self.u_n) + 1, LIN_DIM))
-        out[0] = self.x0
+        out[0] = self.raw[:LIN_DIM]
         out[1:] = (self.ctl._predict @ self._data()).reshape(-1, LIN_DIM)
         return out
 
     def outline(self) -> tuple[np.ndarray, np.ndarray]:
-        rows = self.ctl._outline @ self._data()
-        return np.vstack([self.x0[L_POS], rows[:-LIN_DIM].reshape(-1, 3)]), rows[-LIN_DIM:]
+        rows = self.ctl._outline @ self._data()  # (x_0's position passed through first: no stacking)
+        return rows[:-LIN_DIM].reshape(-1, 3), rows[-LIN_DIM:]
 
 
 class DroneController(Protocol):
@@ -355,11 +356,11 @@ class Controller:
             self._data, self._n_data = W, 0
         at = self._n_data or targets.start  # where the targets sit in a tick's data: the hover model's x_inf, u_inf
         self._x_inf, self._u_inf = slice(at, at + LIN_DIM), slice(at + n, at + n + N_INPUTS)
-        self._predict = np.hstack([_hover_rows(self.problem, a) for a in free_response_map(self.problem)])
-        # ((u_0..u_{N-1}, w) -> the hover model's x_1..x_N), and its rows of every position and of all of x_1
-        steps = np.arange(self.problem.horizon)[:, None] * LIN_DIM
-        self._outline = self._predict[np.r_[(steps + np.arange(L_POS.start, L_POS.stop)).reshape(-1),
-                                            np.arange(LIN_DIM)]]
+        gamma, m = (_hover_rows(self.problem, a) for a in free_response_map(self.problem))
+        self._predict = np.hstack([gamma, m @ W])  # (u_0..u_{N-1}, raw) -> the hover model's x_1..x_N, and (x_0's
+        steps = np.arange(self.problem.horizon)[:, None] * LIN_DIM  # position, then every position, and all of x_1)
+        self._outline = np.vstack([np.eye(3, self._predict.shape[1], gamma.shape[1]), self._predict[
+            np.r_[(steps + np.arange(L_POS.start, L_POS.stop)).reshape(-1), np.arange(LIN_DIM)]]])
         self._folded_for = self.backend
 
     def _tick_data(self, x, quat, felt, r, pending, pending_felt, rotors_ahead, ref, ref_yaw, ref_vel, t_s,
@@ -407,18 +408,14 @@ class Controller:
     @property
     def last_w(self) -> np.ndarray | None:
         """The QP data w of the last step (for checks against a reference solver)."""
-        return None if self._raw is None else self._w(self._raw)
-
-    def _w(self, raw) -> np.ndarray:
-        """w of a step's raw vector."""
-        return self._W @ raw
+        return None if self._raw is None else self._W @ self._raw
 
     def _prediction(self, x0: np.ndarray, sol: Solution, plan: np.ndarray, fallback: bool, raw):
         """The plan's predicted states x_0..x_N (N+1, 12): the solver's own, or a _Prediction that computes them
         from the inputs it planned (a failed solve: the plan flown instead) when they are first asked for."""
         if sol.states is not None and not fallback:
             return np.vstack([x0, sol.states])
-        return _Prediction(self, x0, plan if fallback else sol.u_n, raw)
+        return _Prediction(self, plan if fallback else sol.u_n, raw)
 
     def _lagged(self, rotors: np.ndarray, commands) -> tuple[list[np.ndarray], np.ndarray]:
         """(the mean rotor forces (4,) [N] over each tick of these commands, the rotors after them), from the
