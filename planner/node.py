@@ -11,7 +11,7 @@ import numpy as np
 from cooplift.geometry import initial_hooks_of, lift_of, separation_m
 from cooplift.planner.planner import Observation, Planner
 from cooplift.scenario import Scenario
-from cooplift.state import BOX_POS, BOX_VEL, POS, VEL
+from cooplift.state import BOX_POS, BOX_VEL, DRONE_DIM, POS, VEL
 from cooplift.wire import EventKind, Goal, GoalReply, Plan, Reference, Snapshot
 
 
@@ -54,8 +54,10 @@ class PlannerNode:
             elif e.kind == EventKind.LEAVE and (e.id in p.ids or e.id in p.approaching):
                 p.leave(e.id)
         team = [(i, x) for i, x, f in zip(snap.ids, snap.states, snap.failsafe, strict=True) if not f]
+        ids, states = [i for i, _ in team], np.array([x for _, x in team]).reshape(-1, DRONE_DIM)
         box = None if snap.box is None else np.array(snap.box)
-        obs = Observation(snap.t_s, {i: np.array(x[POS]) for i, x in team}, {i: np.array(x[VEL]) for i, x in team},
+        pos, vel = dict(zip(ids, states[:, POS], strict=True)), dict(zip(ids, states[:, VEL], strict=True))  # (rows)
+        obs = Observation(snap.t_s, pos, vel,
                           None if box is None else box[BOX_POS] - self.rest, None if box is None else box[BOX_VEL],
                           None if snap.box_attitude is None else np.array(snap.box_attitude))
         step = p.step(obs)

@@ -139,6 +139,7 @@ class Planner:
         self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
         self._off_from: dict[str, np.ndarray] = {}
         self._off_to: dict[str, np.ndarray] = {}
+        self._move_rows: tuple[tuple, np.ndarray, np.ndarray] = ((), np.zeros((0, 3)), np.zeros((0, 3)))
         self._t0, self._duration, self._t = 0.0, 0.0, 0.0
         self._then: tuple[dict[str, np.ndarray], float] | None = None  # the move that follows this one
         self._settled_since: float | None = None
@@ -336,17 +337,30 @@ class Planner:
         self._then = None
         self._off_from = self._current_offsets()
         self._off_to = {i: targets.get(i, self._off_from[i]) for i in self.ids}
+        self._move_rows = (tuple(self.ids), np.array([self._off_from[i] for i in self.ids]).reshape(-1, 3),
+                           np.array([self._off_to[i] - self._off_from[i] for i in self.ids]).reshape(-1, 3))
         travel = max(np.linalg.norm(self._off_to[i] - self._off_from[i]) for i in self.ids)
         self._t0, self._duration = self._t, max(1.5 * travel / self.plan.speed, min_s)  # smoothstep: 1.5x mean
         self._settled_since = None
 
-    def _offset(self, drone_id: str) -> np.ndarray:
-        s = smoothstep((self._t - self._t0) / self._duration)
-        return self._off_from[drone_id] + s * (self._off_to[drone_id] - self._off_from[drone_id])
+    def _move(self) -> tuple[np.ndarray, np.ndarray]:
+        """The move's offsets from and to (as to - from) of every drone, rows in `ids` order: what _move_to set (a
+        team changes only through it; rebuilt if it did not)."""
+        ids, start, travel = self._move_rows
+        if ids != tuple(self.ids):
+            start = np.array([self._off_from[i] for i in self.ids]).reshape(-1, 3)
+            travel = np.array([self._off_to[i] - self._off_from[i] for i in self.ids]).reshape(-1, 3)
+            self._move_rows = tuple(self.ids), start, travel
+        return start, travel
 
-    def _offset_rate(self, drone_id: str) -> np.ndarray:
+    def _offsets(self) -> np.ndarray:
+        """Every drone's offset now (rows in `ids` order), along the move."""
+        start, travel = self._move()
+        return start + smoothstep((self._t - self._t0) / self._duration) * travel
+
+    def _offset_rates(self) -> np.ndarray:
         s = min(max((self._t - self._t0) / self._duration, 0.0), 1.0)
-        return 6.0 * s * (1.0 - s) / self._duration * (self._off_to[drone_id] - self._off_from[drone_id])
+        return 6.0 * s * (1.0 - s) / self._duration * self._move()[1]
 
     @property
     def moving(self) -> bool:
@@ -381,15 +395,17 @@ class Planner:
                                          HEIGHT_LIMIT_M))
         lift = np.array([0.0, 0.0, self._z_corr])
         self._damp_swing(box_obs)
-        self._refs = {i: self.box.pos + self._offset(i) + lift + self._sw for i in self.ids}
+        refs = self.box.pos + self._offsets() + lift + self._sw  # (rows in `ids` order: one array, not one a drone)
+        self._refs = dict(zip(self.ids, refs, strict=True))
         hooked = self._hook(obs, box_obs)
-        self._measure_tracking(obs)
-        settled = self._settled(obs, box_vel)
+        errors = self._errors(obs, refs)
+        self._measure_tracking(errors)
+        settled = self._settled(errors, box_vel)
         if self._await_settle and settled and not self.moving:
             self._await_settle = False
         self._advance(obs, box_obs, settled and not holding and not hooked)
-        vels = {i: self.box.vel + self._offset_rate(i) + self._sw_v for i in self.ids}
-        refs = {i: r.copy() for i, r in self._refs.items()}
+        vels = dict(zip(self.ids, self.box.vel + self._offset_rates() + self._sw_v, strict=True))
+        refs = dict(zip(self.ids, refs.copy(), strict=True))
         for i, p in [*self.parked.items(), *self.approaching.items()]:
             refs[i], vels[i] = p.copy(), np.zeros(3)
         return PlanStep(refs, vels, self.phase, self.wp, self._events,
@@ -522,20 +538,24 @@ class Planner:
             self._await_settle = True
         return bool(ready)
 
-    def _measure_tracking(self, obs: Observation) -> None:
+    def _errors(self, obs: Observation, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(each drone's squared distance from its reference [m^2], whether it is off the ground), in `ids` order."""
+        pos = np.array([obs.drone_pos_m[i] for i in self.ids]).reshape(-1, 3)
+        return np.sum((pos - refs) ** 2, axis=1), pos[:, 2] > LANDED_Z_M
+
+    def _measure_tracking(self, errors: tuple[np.ndarray, np.ndarray]) -> None:
         """The team's mean square tracking error, averaged over ~TRACK_WINDOW_S (for slack_m). On the ground a
         drone does not track (it waits for lift): that is not an error of the team's."""
-        airborne = [float(np.sum((obs.drone_pos_m[i] - self._refs[i]) ** 2)) for i in self.ids
-                    if obs.drone_pos_m[i][2] > LANDED_Z_M]
-        if airborne:
+        square_m2, airborne = errors
+        if airborne.any():
             a = min(self.dt / TRACK_WINDOW_S, 1.0)
-            self._track_ms += a * (float(np.mean(airborne)) - self._track_ms)
+            self._track_ms += a * (float(np.mean(square_m2[airborne])) - self._track_ms)
 
-    def _settled(self, obs: Observation, box_vel: np.ndarray) -> bool:
+    def _settled(self, errors: tuple[np.ndarray, np.ndarray], box_vel: np.ndarray) -> bool:
         """Settled: over the last settle_s, every drone within settle_radius_m of its reference and the box's mean
         velocity below settle_radius_m per second, on average (so gusts that shake the team for a moment do not
         reset the count)."""
-        err = max(float(np.linalg.norm(obs.drone_pos_m[i] - self._refs[i])) for i in self.ids)
+        err = float(np.sqrt(errors[0].max()))
         tilt_m, spin_m_s = self._body_motion
         if self._settled_since is None:  # reset by a phase change or a formation move: a new window
             self._settled_since = self._t
