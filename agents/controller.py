@@ -224,8 +224,7 @@ class Controller:
         self._hover = hover_input(vehicle, gravity)
         self._weight_n = vehicle.mass * gravity
         self._lag = motor_lag(dt, tau) if tau > 0.0 else (0.0, 1.0)  # (decay, mean gain) of the rotors over a tick
-        self.lean = True  # an on-time tick on the observer on floats (False: the same numbers in numpy steps)
-        self._leanable = self.kalman is None
+        self.lean = True  # an on-time tick on floats (False: the same numbers in numpy steps)
         self._fold_data()
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (x_lin, quat, u) of the last tick
         self._prev: tuple[list, tuple, list] | None = None  # the same as floats: (x_lin, attitude_terms, u)
@@ -259,8 +258,8 @@ class Controller:
             raise ControllerInputError(f"t_s: time went backwards ({t_s} < {self._t_s})")
         if self._folded_for is not self.backend:  # (a backend swapped in after construction: benchmarks, tests)
             self._fold_data()
-        if flown_u_n is None and pending_u_n is None and self._last is not None and self.lean and self._leanable:
-            return self._on_time(t0, x13, ref, ref_vel, t_s, ref_yaw)
+        if flown_u_n is None and pending_u_n is None and self._last is not None and self.lean:
+            return self._on_time(t0, x13, ref, ref_vel, t_s, ref_yaw, measured_t_s)
         flown = None if flown_u_n is None else _inputs("flown_u_n", flown_u_n)
         pending = _NO_INPUTS if pending_u_n is None else _inputs("pending_u_n", pending_u_n)
         x_list, quat, terms = _linear(x13, ref_yaw, self._weight_n)  # yaw measured next to its reference
@@ -281,26 +280,25 @@ class Controller:
         return self._answer(t0, sol, data[self._x_inf], data[self._u_inf], x, x0, quat, (x.tolist(), terms), force,
                             t_s, ref_vel, pending[0].copy() if len(pending) else None)
 
-    def _on_time(self, t0: float, x13: list, ref: list, ref_vel: list, t_s: float, ref_yaw: float) -> ControlOutput:
-        """step() of an on-time tick on the observer (no ticks flown or pending given): what _observe and _tick_data
+    def _on_time(self, t0: float, x13: list, ref: list, ref_vel: list, t_s: float, ref_yaw: float,
+                 measured_t_s) -> ControlOutput:
+        """step() of an on-time tick (no ticks flown or pending given): what _observe (or _kalman) and _tick_data
         do, the same operations on the same numbers (the same answers to the last bit), each vector gathered in one
-        list of floats: two mat-vecs (the observer's update; the target and the solver's vectors) and a third of
-        the numpy calls before the solve."""
+        list of floats: on the observer two mat-vecs (its update; the target and the solver's vectors) and a third
+        of the numpy calls before the solve."""
         x_list, quat, terms = _linear(x13, ref_yaw, self._weight_n)
         x_prev, terms_prev, u_prev = self._prev  # (the last tick's, as floats)
         if self.vehicle.motor_time_constant_s > 0.0:  # what the rotors gave over the last tick (they move on)
-            felt = self._through_motors([self._last[2]])[0].tolist()
+            felt = self._through_motors([self._last[2]])
         else:
-            felt = u_prev
-        z_then, z = self._z_floats  # (the observer's state, and as floats)
-        if z_then is not self.observer.z:  # (set from outside since)
-            z = self.observer.z.tolist()
-        yaw_hat = z[YAW]  # (DisturbanceObserver.update: the last measured yaw taken next to its estimate)
-        z_now = self.observer.z = self.observer.update_map @ np.array(
-            z + x_prev[:YAW] + [yaw_hat - wrap_rad(yaw_hat - x_prev[YAW])] + x_prev[YAW + 1:] + felt
-            + [*residual_of(terms_prev, sum(felt)), 1.0])
-        self._z_floats = z_now, (z := z_now.tolist())
-        f_x, f_y, f_z = z[LIN_DIM:LIN_DIM + N_DIST]
+            felt = [self._last[2]]
+        if self.kalman is not None:
+            x, quat, force = self._kalman(np.array(x_list), quat, t_s,
+                                          t_s if measured_t_s is None else float(measured_t_s), felt)
+            terms = attitude_terms(*quat, float(x[ROLL]), float(x[PITCH]), self._weight_n)
+            x_list, (f_x, f_y, f_z) = x.tolist(), force.tolist()
+        else:
+            f_x, f_y, f_z, force = self._observed(x_prev, terms_prev, felt[0].tolist())
         r_x, r_y, r_z = residual_of(terms, sum(u_prev))
         rotors = self._rotors.tolist() if self.rotor_states else []  # (the MPC's own states of them)
         raw = np.array(x_list + rotors + [f_x + r_x, f_y + r_y, f_z + r_z, *ref, ref_yaw, *ref_vel, 1.0])
@@ -308,8 +306,21 @@ class Controller:
         sol = self.backend.solve_data(data) if self._n_data else self.backend.solve(data)
         x = raw[:LIN_DIM]
         self._raw = raw
-        return self._answer(t0, sol, data[self._x_inf], data[self._u_inf], x, x, quat, (x_list, terms),
-                            z_now[LIN_DIM:LIN_DIM + N_DIST], t_s, ref_vel, None)
+        return self._answer(t0, sol, data[self._x_inf], data[self._u_inf], x, x, quat, (x_list, terms), force, t_s,
+                            ref_vel, None)
+
+    def _observed(self, x_prev: list, terms_prev: tuple, felt: list) -> tuple[float, float, float, np.ndarray]:
+        """DisturbanceObserver.update told of the last tick (its state, attitude terms and the rotor forces felt
+        over it, as floats): the force estimate as floats and as an array."""
+        z_then, z = self._z_floats  # (the observer's state, and as floats)
+        if z_then is not self.observer.z:  # (set from outside since)
+            z = self.observer.z.tolist()
+        yaw_hat = z[YAW]  # (as the observer's update: the last measured yaw taken next to its estimate)
+        z_now = self.observer.z = self.observer.update_map @ np.array(
+            z + x_prev[:YAW] + [yaw_hat - wrap_rad(yaw_hat - x_prev[YAW])] + x_prev[YAW + 1:] + felt
+            + [*residual_of(terms_prev, sum(felt)), 1.0])
+        self._z_floats = z_now, (z := z_now.tolist())
+        return *z[LIN_DIM:LIN_DIM + N_DIST], z_now[LIN_DIM:LIN_DIM + N_DIST]
 
     def _answer(self, t0: float, sol: Solution, x_inf: np.ndarray, u_inf: np.ndarray, x: np.ndarray,
                 x0: np.ndarray, quat: tuple, floats: tuple[list, tuple], force: np.ndarray, t_s: float, ref_vel,

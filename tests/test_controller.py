@@ -12,7 +12,7 @@ from cooplift.agents.observer import augmented, observer_gain
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.benchmarks import cvxpy_mpc
 from cooplift.physics import drone_derivative
-from cooplift.scenario import ControllerConfig, Vehicle
+from cooplift.scenario import ControllerConfig, Sensors, Vehicle
 from cooplift.state import (
     LIN_DIM,
     N_INPUTS,
@@ -347,15 +347,19 @@ def test_time_must_not_go_backwards():
         ctl.step(drone_at_rest((0, 0, 1)), (0, 0, 1), 0.5)
 
 
-@pytest.mark.parametrize("backend", ["daqp", "lqr"])
-@pytest.mark.parametrize("tau_s", [0.0, 0.05])
-def test_the_lean_tick_gives_the_answers_of_the_tick_step_by_step_to_the_last_bit(backend, tau_s):
-    """An on-time tick on the observer runs on floats gathered into two vectors (Controller._on_time); step by step
-    in numpy (lean = False) the same operations give the same answers, bit for bit, for 150 ticks on a moving
-    reference under a pull, with ideal rotors and with the MPC's rotor states. Each took its own way every tick."""
+@pytest.mark.parametrize(("backend", "tau_s", "estimator"), [
+    ("daqp", 0.0, "observer"), ("daqp", 0.05, "observer"), ("lqr", 0.0, "observer"), ("lqr", 0.05, "observer"),
+    ("daqp", 0.0, "kalman"), ("daqp", 0.05, "kalman")])
+def test_the_lean_tick_gives_the_answers_of_the_tick_step_by_step_to_the_last_bit(backend, tau_s, estimator):
+    """An on-time tick runs on floats gathered into a few vectors (Controller._on_time); step by step in numpy
+    (lean = False) the same operations give the same answers, bit for bit, for 150 ticks on a moving reference under
+    a pull, with ideal rotors and with the MPC's rotor states, on the observer and on the Kalman estimator (mocap).
+    Each took its own way every tick."""
     vehicle = Vehicle(motor_time_constant_s=tau_s)
     cfg = ControllerConfig(backend=backend)
-    lean, plain = Controller(vehicle, G, DT, cfg), Controller(vehicle, G, DT, cfg)
+    sensors = Sensors(preset="mocap").resolved() if estimator == "kalman" else None
+    lean, plain = Controller(vehicle, G, DT, cfg, sensors), Controller(vehicle, G, DT, cfg, sensors)
+    assert (lean.kalman is None) == (estimator == "observer")
     plain.lean = False
     taken = []
     lean._on_time = lambda *args, way=lean._on_time: taken.append(1) or way(*args)
@@ -370,10 +374,10 @@ def test_the_lean_tick_gives_the_answers_of_the_tick_step_by_step_to_the_last_bi
                      "planned_u_n", "estimate"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name}, {k}")
         np.testing.assert_array_equal(lean.last_w, plain.last_w)
-        np.testing.assert_array_equal(lean.observer.z, plain.observer.z)
+        np.testing.assert_array_equal(*((c.observer.z if c.kalman is None else c._z) for c in (lean, plain)))
         world.step(a.rotor_forces_n[None, :], np.array([[0.02, -0.01, -0.05]]))
     assert len(taken) == 149  # (every tick but the first)
-    assert np.abs(lean.observer.force_n - (0.02, -0.01, -0.05)).max() < 5e-3  # (and the pull was found)
+    assert np.abs(a.force_estimate_n - (0.02, -0.01, -0.05)).max() < 5e-3  # (and the pull was found)
 
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp", "lqr"])
