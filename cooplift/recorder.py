@@ -139,52 +139,41 @@ class Recorder:
             self.fallbacks += c.fallback
             self.soft_limit_ticks += c.soft_violation > 1e-6
         t, dt = before.t_s, self.scenario.sim.control_dt
-        refs = {r.id: np.array(r.pos_m) for r in plan.refs}
+        refs = dict(zip([r.id for r in plan.refs], np.array([r.pos_m for r in plan.refs]).reshape(-1, 3),
+                        strict=True))  # (rows of one array: per-drone arrays were most of a tick at 64 drones)
         states = np.array(after.states).reshape(-1, 13)
-        pos_at_ref = {i: np.array(x[POS]) for i, x in zip(before.ids, before.states, strict=True)}
         truth_of = dict(zip(before.ids, before.states, strict=True))  # (ids.index per drone: N^2 at 64 drones)
         pos = states[:, POS]
         airborne = pos[:, 2] > AIRBORNE_Z_M
         rope = np.array(after.rope_force_n).reshape(-1, 3)
         tension = np.linalg.norm(rope, axis=1)
         drag = np.array(after.wind_force_n).reshape(-1, 3) if after.wind_force_n else None
-        for i, r in refs.items():
-            if i in self._last_refs:
-                self.max_ref_speed = max(self.max_ref_speed, float(np.linalg.norm(r - self._last_refs[i])) / dt)
-            self._last_refs[i] = r
+        self._ref_speeds(refs, dt)
         payload = self.scenario.payload is not None
         tilts = tilts_deg(states[:, QUAT]).tolist()
-        for k, i in enumerate(after.ids):
+        judged = [(k, i) for k, i in enumerate(after.ids) if airborne[k] and i in refs]
+        at_ref = np.array([truth_of[i][POS] for _, i in judged]).reshape(-1, 3)  # (where each was at the ref's tick)
+        track = np.sum((at_ref - np.array([refs[i] for _, i in judged]).reshape(-1, 3)) ** 2, axis=1).tolist()
+        for (k, i), sq_track, pos_at_ref in zip(judged, track, at_ref, strict=True):
             log = self.drones[i]
-            if not airborne[k] or i not in refs:
-                continue
-            log.sq_track += float(np.sum((pos_at_ref[i] - refs[i]) ** 2))
+            log.sq_track += sq_track
             log.n_track += 1
             log.max_tilt_deg = max(log.max_tilt_deg, tilts[k])
             c = commands.get(i)
             if c is not None and c.estimate_pos_m is not None and c.estimate_att_rad is not None:
-                truth = truth_of[i]
-                log.sq_est_pos += float(np.sum((np.array(c.estimate_pos_m) - pos_at_ref[i]) ** 2))
-                log.sq_est_att += attitude_error_deg(c.estimate_att_rad, truth[QUAT]) ** 2
+                e_x, e_y, e_z = c.estimate_pos_m
+                p_x, p_y, p_z = pos_at_ref.tolist()
+                d_x, d_y, d_z = e_x - p_x, e_y - p_y, e_z - p_z
+                log.sq_est_pos += d_x * d_x + d_y * d_y + d_z * d_z
+                log.sq_est_att += attitude_error_deg(c.estimate_att_rad, truth_of[i][QUAT]) ** 2
                 log.n_est += 1
             if payload:  # judged from ESTIMATE_GRACE_S after hooking (CONTRACT.md)
                 start = None if log.hooked_at_s is None else log.hooked_at_s + ESTIMATE_GRACE_S
             else:  # no rope: the estimate should read zero from ESTIMATE_GRACE_S after the drone starts
                 start = (log.joined_at_s or 0.0) + ESTIMATE_GRACE_S
-            if start is not None and t >= start and i in commands:
-                estimate = np.array(commands[i].force_estimate_n)
-                log.sq_dist += float(np.sum((estimate - rope[k]) ** 2))
-                log.n_dist += 1
-                log.tension_sum_n += float(tension[k])
-                if self._model_error(i) is not None:
-                    missed = self._missed_n(i, commands[i], truth_of[i],
-                                            rope[k] + (drag[k] if drag is not None else 0.0))
-                    log.sq_model += float(np.sum((estimate - missed) ** 2))
-                if drag is not None:
-                    external = rope[k] + drag[k]
-                    log.sq_ext += float(np.sum((estimate - external) ** 2))
-                    log.wind_sum_n += float(np.linalg.norm(drag[k]))
-                    log.ext_sum_n += float(np.linalg.norm(external))
+            if start is not None and t >= start and c is not None:
+                self._judge_estimate(log, i, c, truth_of[i], rope[k], float(tension[k]),
+                                     None if drag is None else drag[k])
         if airborne.any() and len(after.ids) > 1:
             d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
             either = airborne[:, None] | airborne[None, :]
@@ -216,6 +205,29 @@ class Recorder:
                 for k, i in enumerate(ids):
                     self.drones[i].share_sum += float(shares[k])
                     self.drones[i].n_share += 1
+
+    def _ref_speeds(self, refs: dict[str, np.ndarray], dt: float) -> None:
+        """The fastest any reference has moved from one tick to the next (max_ref_speed)."""
+        for i, r in refs.items():
+            if i in self._last_refs:
+                self.max_ref_speed = max(self.max_ref_speed, float(np.linalg.norm(r - self._last_refs[i])) / dt)
+            self._last_refs[i] = r
+
+    def _judge_estimate(self, log: DroneLog, drone_id: str, c: Command, truth, rope_n: np.ndarray,
+                        tension_n: float, drag_n: np.ndarray | None) -> None:
+        """A drone's force estimate against the rope's pull (and the wind's, the model's error) over a tick."""
+        estimate = np.array(c.force_estimate_n)
+        log.sq_dist += float(np.sum((estimate - rope_n) ** 2))
+        log.n_dist += 1
+        log.tension_sum_n += tension_n
+        if self._model_error(drone_id) is not None:
+            missed = self._missed_n(drone_id, c, truth, rope_n + (drag_n if drag_n is not None else 0.0))
+            log.sq_model += float(np.sum((estimate - missed) ** 2))
+        if drag_n is not None:
+            external = rope_n + drag_n
+            log.sq_ext += float(np.sum((estimate - external) ** 2))
+            log.wind_sum_n += float(np.linalg.norm(drag_n))
+            log.ext_sum_n += float(np.linalg.norm(external))
 
     def _body_tick(self, after: Snapshot, plan: Plan) -> None:
         """A rigid payload's tilt and heading in the cruise, and its attitude now."""
