@@ -172,16 +172,19 @@ def _body_derivative(B, r, mass, inertia, f0, f1, f2, t0, t1, t2, g, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _drone_rates(q0, q1, q2, q3, wx, wy, wz, f1, f2, f3, f4, fx, fy, fz, inv_mass, jx, jy, jz, inv_jx, inv_jy,
-                 inv_jz, arm, kappa, g):
+def _wrench(f1, f2, f3, f4, arm, kappa):
+    """The rotors' total thrust [N] and torque (body FLU) [N m] from their forces f1..f4 (paper eq. 3)."""
+    return f1 + f2 + f3 + f4, arm * (f1 - f2 - f3 + f4), arm * (-f1 - f2 + f3 + f4), kappa * (f1 - f2 + f3 - f4)
+
+
+@njit(cache=True, error_model="numpy")
+def _drone_rates(q0, q1, q2, q3, wx, wy, wz, thrust, mx, my, mz, fx, fy, fz, inv_mass, jx, jy, jz, inv_jx, inv_jy,
+                 inv_jz, g):
     """A drone's acceleration [m/s^2; world ENU], quaternion rate and body angular acceleration [rad/s^2] under its
-    rotor forces f1..f4 and an external force (fx, fy, fz) [N; world ENU]: (ax, ay, az, dq0..dq3, dwx, dwy, dwz).
+    rotors' thrust and torque (_wrench) and an external force (fx, fy, fz) [N; world ENU]: (ax, ay, az, dq0..dq3,
+    dwx, dwy, dwz).
     (1 / mass and 1 / J given: a multiplication where a division would make every drone wait on the divider.)"""
-    thrust = f1 + f2 + f3 + f4
     bx, by, bz = _thrust_dir(q0, q1, q2, q3)
-    mx = arm * (f1 - f2 - f3 + f4)
-    my = arm * (-f1 - f2 + f3 + f4)
-    mz = kappa * (f1 - f2 + f3 - f4)
     return ((thrust * bx + fx) * inv_mass, (thrust * by + fy) * inv_mass, (thrust * bz + fz) * inv_mass - g,
             0.5 * (-q1 * wx - q2 * wy - q3 * wz), 0.5 * (q0 * wx + q2 * wz - q3 * wy),
             0.5 * (q0 * wy - q1 * wz + q3 * wx), 0.5 * (q0 * wz + q1 * wy - q2 * wx),
@@ -196,9 +199,9 @@ def drone_derivative(x, rotor_n, mass, inertia, arm, kappa, force_n, g, out):
         out[POS0 + j] = x[VEL0 + j]
     (out[VEL0], out[VEL0 + 1], out[VEL0 + 2], out[QUAT0], out[QUAT0 + 1], out[QUAT0 + 2], out[QUAT0 + 3], out[RATE0],
      out[RATE0 + 1], out[RATE0 + 2]) = _drone_rates(
-        x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3], x[RATE0], x[RATE0 + 1], x[RATE0 + 2], rotor_n[0],
-        rotor_n[1], rotor_n[2], rotor_n[3], force_n[0], force_n[1], force_n[2], 1.0 / mass, inertia[0], inertia[1],
-        inertia[2], 1.0 / inertia[0], 1.0 / inertia[1], 1.0 / inertia[2], arm, kappa, g)
+        x[QUAT0], x[QUAT0 + 1], x[QUAT0 + 2], x[QUAT0 + 3], x[RATE0], x[RATE0 + 1], x[RATE0 + 2],
+        *_wrench(rotor_n[0], rotor_n[1], rotor_n[2], rotor_n[3], arm, kappa), force_n[0], force_n[1], force_n[2],
+        1.0 / mass, inertia[0], inertia[1], inertia[2], 1.0 / inertia[0], 1.0 / inertia[1], 1.0 / inertia[2], g)
 
 
 @njit(cache=True, error_model="numpy")
@@ -228,7 +231,9 @@ _CMD, _ROTOR, _FLOWN = 52, 56, 60  # (4 rows each) rotor forces [N]: commanded, 
 _EXT, _PULL, _HOOK_AT, _DRAG, _ROPE_SUM, _DRAG_SUM = 64, 67, 70, 73, 76, 79  # (3 rows each) [N; world ENU] / [m]
 _INV_MASS, _INERTIA, _INV_INERTIA, _ARM, _KAPPA, _CD_AREA = 82, 83, 86, 89, 90, 91  # parameters (3 rows: inertias)
 _TIED, _HOOK, _L0, _DECAY, _MEAN = 92, 93, 96, 97, 98  # the ropes (3 rows: the hook), the rotors' lag factors
-_K1_VZ, _ROWS = 99, 100  # k1's vertical acceleration (the ground projection's)
+_K1_VZ, _WRENCH, _ROWS = 99, 100, 104  # k1's vertical acceleration (the ground projection's); (4 rows) the flown
+# forces' thrust [N] and torque [N m; body FLU], the same over a substep's four stages: found once, not in each
+# (6-10 % of a substep at 64 drones, the same numbers)
 _BLOCK = _ROWS * _LANES
 _B_X, _B_S1, _B_S2, _B_ACC, _B_DOT = 0, 1, 2, 3, 4  # the payload's rows in B: its state, stage states, sums, d/dt
 
@@ -328,13 +333,12 @@ def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
             ax, ay, az, dq0, dq1, dq2, dq3, dwx, dwy, dwz = _drone_rates(
                 w[_ix(o, s + QUAT0, i)], w[_ix(o, s + QUAT0 + 1, i)], w[_ix(o, s + QUAT0 + 2, i)],
                 w[_ix(o, s + QUAT0 + 3, i)], w[_ix(o, s + RATE0, i)], w[_ix(o, s + RATE0 + 1, i)],
-                w[_ix(o, s + RATE0 + 2, i)], w[_ix(o, _FLOWN, i)], w[_ix(o, _FLOWN + 1, i)],
-                w[_ix(o, _FLOWN + 2, i)], w[_ix(o, _FLOWN + 3, i)], -w[_ix(o, _PULL, i)] + w[_ix(o, _EXT, i)] + dx,
+                w[_ix(o, s + RATE0 + 2, i)], w[_ix(o, _WRENCH, i)], w[_ix(o, _WRENCH + 1, i)],
+                w[_ix(o, _WRENCH + 2, i)], w[_ix(o, _WRENCH + 3, i)], -w[_ix(o, _PULL, i)] + w[_ix(o, _EXT, i)] + dx,
                 -w[_ix(o, _PULL + 1, i)] + w[_ix(o, _EXT + 1, i)] + dy,
                 -w[_ix(o, _PULL + 2, i)] + w[_ix(o, _EXT + 2, i)] + dz, w[_ix(o, _INV_MASS, i)],
                 w[_ix(o, _INERTIA, i)], w[_ix(o, _INERTIA + 1, i)], w[_ix(o, _INERTIA + 2, i)],
-                w[_ix(o, _INV_INERTIA, i)], w[_ix(o, _INV_INERTIA + 1, i)], w[_ix(o, _INV_INERTIA + 2, i)],
-                w[_ix(o, _ARM, i)], w[_ix(o, _KAPPA, i)], g)
+                w[_ix(o, _INV_INERTIA, i)], w[_ix(o, _INV_INERTIA + 1, i)], w[_ix(o, _INV_INERTIA + 2, i)], g)
             held = (w[_ix(o, s + POS0 + 2, i)] <= _GROUND_EPS_M) & (az <= 0.0) & (vz <= 0.0)
             d = 0.0 if held else vx
             w[_ix(o, _ACC + POS0, i)] = keep * w[_ix(o, _ACC + POS0, i)] + wk * d
@@ -413,12 +417,11 @@ def _finish_substep(w, nb, B, h, has_box, rigid, body):
         o = b * _BLOCK
         for m in range(DRONE_DIM * _LANES):  # (the rows _X.. and _ACC.. are contiguous: one loop, not 13)
             w[o + _X * _LANES + m] += (h / 6.0) * w[o + _ACC * _LANES + m]
-        for i in range(_LANES):
+        for i in range(_LANES):  # (selects, not branches: one straight path for the block's drones)
             inverse = 1.0 / np.sqrt(w[_ix(o, QUAT0, i)] ** 2 + w[_ix(o, QUAT0 + 1, i)] ** 2
                                     + w[_ix(o, QUAT0 + 2, i)] ** 2 + w[_ix(o, QUAT0 + 3, i)] ** 2)
             for j in range(4):
                 w[_ix(o, QUAT0 + j, i)] *= inverse
-        for i in range(_LANES):  # (selects, not branches: one straight path for the block's drones)
             on = w[_ix(o, POS0 + 2, i)] <= _GROUND_EPS_M
             still = on & (w[_ix(o, _K1_VZ, i)] <= 0.0)  # not lifting off: at rest on the ground
             sinking = on & (w[_ix(o, VEL0 + 2, i)] < 0.0)
@@ -495,6 +498,18 @@ def _lag_rotors(w, nb):
 
 
 @njit(cache=True, error_model="numpy")
+def _wrenches(w, nb):
+    """The _WRENCH rows from the flown rotor forces (once a substep with lagging rotors, else once a call)."""
+    for b in range(nb):
+        o = b * _BLOCK
+        for i in range(_LANES):
+            (w[_ix(o, _WRENCH, i)], w[_ix(o, _WRENCH + 1, i)], w[_ix(o, _WRENCH + 2, i)],
+             w[_ix(o, _WRENCH + 3, i)]) = _wrench(w[_ix(o, _FLOWN, i)], w[_ix(o, _FLOWN + 1, i)],
+                                                  w[_ix(o, _FLOWN + 2, i)], w[_ix(o, _FLOWN + 3, i)],
+                                                  w[_ix(o, _ARM, i)], w[_ix(o, _KAPPA, i)])
+
+
+@njit(cache=True, error_model="numpy")
 def _after_first_stage(w, nb):
     """The rope and drag forces of the substep's start, summed over the call, and k1's vertical acceleration (the
     ground projection asks whether each drone was lifting off)."""
@@ -545,9 +560,11 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
     for j in range(BODY_DIM):
         B[_B_X, j] = B[_B_S1, j] = B[_B_S2, j] = box[j]
     h, b1_vz = dt, 0.0
+    _wrenches(w, nb)
     for _ in range(substeps):
         if has_lag:
             _lag_rotors(w, nb)
+            _wrenches(w, nb)
         for st in range(4):  # k1..k4: each stage's rows, step and weight in x + h/6 (k1 + 2 k2 + 2 k3 + k4)
             bs, bs_next = (_B_X if st == 0 else (_B_S1 if st % 2 else _B_S2)), (_B_S2 if st % 2 else _B_S1)
             a, wk, keep = (0.5 * h if st < 2 else h), (2.0 if st == 1 or st == 2 else 1.0), (0.0 if st == 0 else 1.0)
