@@ -309,14 +309,27 @@ def _box_rates(B, bs, rigid, box_mass, f0, f1, f2, t0, t1, t2, g, air, body):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
+def _advance(w, at, d, s_next, a, wk, first, last):
+    """One component of a drone's RK4 stage at w[at] (its row of the states): its derivative d into the sum of the
+    k's (wk d in the first stage, then sum + wk d) and the next stage's state X + a d; in the last stage (a = h/6)
+    the state itself moves on, X + h/6 (k1 + 2 k2 + 2 k3 + k4), and the sum is not written back. (first and last
+    are constants in each stage's function: the compiler drops what a stage does not do.)"""
+    acc = wk * d if first else w[at + _ACC * _LANES] + wk * d
+    if last:
+        w[at] = w[at] + a * acc
+    else:
+        w[at + _ACC * _LANES] = acc
+        w[at + s_next * _LANES] = w[at] + a * d
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _drone_stage(w, nb, s, s_next, a, wk, first, last, g, air):
     """One RK4 stage of every drone: the derivative d at the states in rows s under the flown rotor forces, the
-    external forces, the ropes' pulls and the wind's drag (into the _DRAG rows), folded into the sum of the k's
-    (keep sum + wk d; keep = 0 in the first stage) and into the next stage's states X + a d (rows s_next; unused
-    after the last stage). A drone at rest on the ground whose free vertical acceleration is not upward is held: its
-    derivative is zero (the normal force and friction). (Each component written out: a loop over a tuple of the
-    thirteen took the SIMD away, 2.4x slower at 64 drones; the derivative through 13 more rows and one flat loop
-    over them, as _finish_substep combines, 7 % slower.)"""
+    external forces, the ropes' pulls and the wind's drag (into the _DRAG rows), folded into the sum of the k's and
+    into the next stage's states, or in the last stage into the states themselves (_advance). A drone at rest on the
+    ground whose free vertical acceleration is not upward is held: its derivative is zero (the normal force and
+    friction). (Each component its own line: a loop over a tuple of the thirteen took the SIMD away, 2.4x slower at
+    64 drones; the derivative through 13 more rows and one flat loop over them, 7 % slower.)"""
     wind0, wind1, wind2, rho = air[0], air[1], air[2], air[3]
     if rho != 0.0:  # (in still air the _DRAG rows stay the zeros _pack left: no square root per drone)
         for b in range(nb):
@@ -340,83 +353,61 @@ def _drone_stage(w, nb, s, s_next, a, wk, keep, g, air):
                 w[_ix(o, _INERTIA, i)], w[_ix(o, _INERTIA + 1, i)], w[_ix(o, _INERTIA + 2, i)],
                 w[_ix(o, _INV_INERTIA, i)], w[_ix(o, _INV_INERTIA + 1, i)], w[_ix(o, _INV_INERTIA + 2, i)], g)
             held = (w[_ix(o, s + POS0 + 2, i)] <= _GROUND_EPS_M) & (az <= 0.0) & (vz <= 0.0)
-            d = 0.0 if held else vx
-            w[_ix(o, _ACC + POS0, i)] = keep * w[_ix(o, _ACC + POS0, i)] + wk * d
-            w[_ix(o, s_next + POS0, i)] = w[_ix(o, _X + POS0, i)] + a * d
-            d = 0.0 if held else vy
-            w[_ix(o, _ACC + POS0 + 1, i)] = keep * w[_ix(o, _ACC + POS0 + 1, i)] + wk * d
-            w[_ix(o, s_next + POS0 + 1, i)] = w[_ix(o, _X + POS0 + 1, i)] + a * d
-            d = 0.0 if held else vz
-            w[_ix(o, _ACC + POS0 + 2, i)] = keep * w[_ix(o, _ACC + POS0 + 2, i)] + wk * d
-            w[_ix(o, s_next + POS0 + 2, i)] = w[_ix(o, _X + POS0 + 2, i)] + a * d
-            d = 0.0 if held else ax
-            w[_ix(o, _ACC + VEL0, i)] = keep * w[_ix(o, _ACC + VEL0, i)] + wk * d
-            w[_ix(o, s_next + VEL0, i)] = w[_ix(o, _X + VEL0, i)] + a * d
-            d = 0.0 if held else ay
-            w[_ix(o, _ACC + VEL0 + 1, i)] = keep * w[_ix(o, _ACC + VEL0 + 1, i)] + wk * d
-            w[_ix(o, s_next + VEL0 + 1, i)] = w[_ix(o, _X + VEL0 + 1, i)] + a * d
-            d = 0.0 if held else az
-            w[_ix(o, _ACC + VEL0 + 2, i)] = keep * w[_ix(o, _ACC + VEL0 + 2, i)] + wk * d
-            w[_ix(o, s_next + VEL0 + 2, i)] = w[_ix(o, _X + VEL0 + 2, i)] + a * d
-            d = 0.0 if held else dq0
-            w[_ix(o, _ACC + QUAT0, i)] = keep * w[_ix(o, _ACC + QUAT0, i)] + wk * d
-            w[_ix(o, s_next + QUAT0, i)] = w[_ix(o, _X + QUAT0, i)] + a * d
-            d = 0.0 if held else dq1
-            w[_ix(o, _ACC + QUAT0 + 1, i)] = keep * w[_ix(o, _ACC + QUAT0 + 1, i)] + wk * d
-            w[_ix(o, s_next + QUAT0 + 1, i)] = w[_ix(o, _X + QUAT0 + 1, i)] + a * d
-            d = 0.0 if held else dq2
-            w[_ix(o, _ACC + QUAT0 + 2, i)] = keep * w[_ix(o, _ACC + QUAT0 + 2, i)] + wk * d
-            w[_ix(o, s_next + QUAT0 + 2, i)] = w[_ix(o, _X + QUAT0 + 2, i)] + a * d
-            d = 0.0 if held else dq3
-            w[_ix(o, _ACC + QUAT0 + 3, i)] = keep * w[_ix(o, _ACC + QUAT0 + 3, i)] + wk * d
-            w[_ix(o, s_next + QUAT0 + 3, i)] = w[_ix(o, _X + QUAT0 + 3, i)] + a * d
-            d = 0.0 if held else dwx
-            w[_ix(o, _ACC + RATE0, i)] = keep * w[_ix(o, _ACC + RATE0, i)] + wk * d
-            w[_ix(o, s_next + RATE0, i)] = w[_ix(o, _X + RATE0, i)] + a * d
-            d = 0.0 if held else dwy
-            w[_ix(o, _ACC + RATE0 + 1, i)] = keep * w[_ix(o, _ACC + RATE0 + 1, i)] + wk * d
-            w[_ix(o, s_next + RATE0 + 1, i)] = w[_ix(o, _X + RATE0 + 1, i)] + a * d
-            d = 0.0 if held else dwz
-            w[_ix(o, _ACC + RATE0 + 2, i)] = keep * w[_ix(o, _ACC + RATE0 + 2, i)] + wk * d
-            w[_ix(o, s_next + RATE0 + 2, i)] = w[_ix(o, _X + RATE0 + 2, i)] + a * d
+            _advance(w, _ix(o, POS0, i), 0.0 if held else vx, s_next, a, wk, first, last)
+            _advance(w, _ix(o, POS0 + 1, i), 0.0 if held else vy, s_next, a, wk, first, last)
+            _advance(w, _ix(o, POS0 + 2, i), 0.0 if held else vz, s_next, a, wk, first, last)
+            _advance(w, _ix(o, VEL0, i), 0.0 if held else ax, s_next, a, wk, first, last)
+            _advance(w, _ix(o, VEL0 + 1, i), 0.0 if held else ay, s_next, a, wk, first, last)
+            _advance(w, _ix(o, VEL0 + 2, i), 0.0 if held else az, s_next, a, wk, first, last)
+            _advance(w, _ix(o, QUAT0, i), 0.0 if held else dq0, s_next, a, wk, first, last)
+            _advance(w, _ix(o, QUAT0 + 1, i), 0.0 if held else dq1, s_next, a, wk, first, last)
+            _advance(w, _ix(o, QUAT0 + 2, i), 0.0 if held else dq2, s_next, a, wk, first, last)
+            _advance(w, _ix(o, QUAT0 + 3, i), 0.0 if held else dq3, s_next, a, wk, first, last)
+            _advance(w, _ix(o, RATE0, i), 0.0 if held else dwx, s_next, a, wk, first, last)
+            _advance(w, _ix(o, RATE0 + 1, i), 0.0 if held else dwy, s_next, a, wk, first, last)
+            _advance(w, _ix(o, RATE0 + 2, i), 0.0 if held else dwz, s_next, a, wk, first, last)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _stage(w, nb, s, s_next, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
+def _stage(w, nb, s, s_next, B, bs, has_box, rigid, k, c, a, wk, first, last, g, air):
     """One RK4 stage of the drones (rows s -> s_next) with their ropes' pulls on the payload at B[bs]; returns the
     pulls' total force and torque (see _pulls, _drone_stage)."""
     pull = _pulls(w, nb, s, B, bs, rigid, k, c) if has_box else (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    _drone_stage(w, nb, s, s_next, a, wk, keep, g, air)
+    _drone_stage(w, nb, s, s_next, a, wk, first, last, g, air)
     return pull
 
 
-# Each stage's rows are constants in the function that runs it, so that its loops run in SIMD: three functions, one
-# for each set of rows a stage reads (the four stages inlined into step_system took two minutes to compile; these,
-# with the rest of the kernel, 25 s, as the loop they replaced did).
+# Each stage's rows and weights are constants in the function that runs it, so that its loops run in SIMD and drop
+# what the stage does not do (the first reads no sum, the last writes no next stage: 10 % at 64 drones over three
+# functions with the weights as arguments): four functions (the four stages inlined into step_system took two
+# minutes to compile; these, with the rest of the kernel, 38 s, against 23 s before _advance).
 @njit(cache=True, error_model="numpy")
-def _stage_from_x(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
-    return _stage(w, nb, _X, _S1, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
-
-
-@njit(cache=True, error_model="numpy")
-def _stage_from_s1(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
-    return _stage(w, nb, _S1, _S2, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+def _stage_1(w, nb, B, bs, has_box, rigid, k, c, a, g, air):
+    return _stage(w, nb, _X, _S1, B, bs, has_box, rigid, k, c, a, 1.0, True, False, g, air)
 
 
 @njit(cache=True, error_model="numpy")
-def _stage_from_s2(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air):
-    return _stage(w, nb, _S2, _S1, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+def _stage_2(w, nb, B, bs, has_box, rigid, k, c, a, g, air):
+    return _stage(w, nb, _S1, _S2, B, bs, has_box, rigid, k, c, a, 2.0, False, False, g, air)
+
+
+@njit(cache=True, error_model="numpy")
+def _stage_3(w, nb, B, bs, has_box, rigid, k, c, a, g, air):
+    return _stage(w, nb, _S2, _S1, B, bs, has_box, rigid, k, c, a, 2.0, False, False, g, air)
+
+
+@njit(cache=True, error_model="numpy")
+def _stage_4(w, nb, B, bs, has_box, rigid, k, c, a, g, air):
+    return _stage(w, nb, _S1, _X, B, bs, has_box, rigid, k, c, a, 1.0, False, True, g, air)
 
 
 @njit(cache=True, error_model="numpy")
 def _finish_substep(w, nb, B, h, has_box, rigid, body):
-    """x += h/6 (k1 + 2 k2 + 2 k3 + k4), the quaternions renormalised, a rigid payload's corners' anchors moved,
-    then the ground projection: no drone below z = 0 nor sinking into it, and one resting (its free vertical
-    acceleration at the substep's start not upward) held still."""
+    """After the last stage (which moved the drones' states on): the quaternions renormalised, the payload's state
+    moved on (a rigid one's anchors too), then the ground projection: no drone below z = 0 nor sinking into it, and
+    one resting (its free vertical acceleration at the substep's start not upward) held still."""
     for b in range(nb):
         o = b * _BLOCK
-        for m in range(DRONE_DIM * _LANES):  # (the rows _X.. and _ACC.. are contiguous: one loop, not 13)
-            w[o + _X * _LANES + m] += (h / 6.0) * w[o + _ACC * _LANES + m]
         for i in range(_LANES):  # (selects, not branches: one straight path for the block's drones)
             inverse = 1.0 / np.sqrt(w[_ix(o, QUAT0, i)] ** 2 + w[_ix(o, QUAT0 + 1, i)] ** 2
                                     + w[_ix(o, QUAT0 + 2, i)] ** 2 + w[_ix(o, QUAT0 + 3, i)] ** 2)
@@ -567,14 +558,16 @@ def step_system(drones, box, rotor_n, ext_n, mass, inertia, arm, kappa, has_box,
             _wrenches(w, nb)
         for st in range(4):  # k1..k4: each stage's rows, step and weight in x + h/6 (k1 + 2 k2 + 2 k3 + k4)
             bs, bs_next = (_B_X if st == 0 else (_B_S1 if st % 2 else _B_S2)), (_B_S2 if st % 2 else _B_S1)
-            a, wk, keep = (0.5 * h if st < 2 else h), (2.0 if st == 1 or st == 2 else 1.0), (0.0 if st == 0 else 1.0)
+            a, wk = (0.5 * h if st < 2 else h), (2.0 if st == 1 or st == 2 else 1.0)
             if st == 0:
-                pull = _stage_from_x(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+                pull = _stage_1(w, nb, B, bs, has_box, rigid, k, c, a, g, air)
                 _after_first_stage(w, nb)
-            elif st % 2:
-                pull = _stage_from_s1(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
-            else:
-                pull = _stage_from_s2(w, nb, B, bs, has_box, rigid, k, c, a, wk, keep, g, air)
+            elif st == 1:
+                pull = _stage_2(w, nb, B, bs, has_box, rigid, k, c, a, g, air)
+            elif st == 2:
+                pull = _stage_3(w, nb, B, bs, has_box, rigid, k, c, a, g, air)
+            else:  # (the drones' states move on in it: h / 6 their step)
+                pull = _stage_4(w, nb, B, bs, has_box, rigid, k, c, h / 6.0, g, air)
             if has_box:
                 f0, f1, f2, t0, t1, t2 = pull
                 _box_rates(B, bs, rigid, box_mass, f0, f1, f2, t0, t1, t2, g, air, body)
