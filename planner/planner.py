@@ -139,7 +139,7 @@ class Planner:
         self._refs = {i: np.asarray(p, dtype=float) for i, p in drone_starts_m.items()}
         self._off_from: dict[str, np.ndarray] = {}
         self._off_to: dict[str, np.ndarray] = {}
-        self._move_rows: tuple[tuple, np.ndarray, np.ndarray] = ((), np.zeros((0, 3)), np.zeros((0, 3)))
+        self._move_rows: tuple[tuple, np.ndarray, np.ndarray] | None = None  # (ids, from, to - from) as rows
         self._t0, self._duration, self._t = 0.0, 0.0, 0.0
         self._then: tuple[dict[str, np.ndarray], float] | None = None  # the move that follows this one
         self._settled_since: float | None = None
@@ -337,21 +337,18 @@ class Planner:
         self._then = None
         self._off_from = self._current_offsets()
         self._off_to = {i: targets.get(i, self._off_from[i]) for i in self.ids}
-        self._move_rows = (tuple(self.ids), np.array([self._off_from[i] for i in self.ids]).reshape(-1, 3),
-                           np.array([self._off_to[i] - self._off_from[i] for i in self.ids]).reshape(-1, 3))
+        self._move_rows = None  # (as rows: _move)
         travel = max(np.linalg.norm(self._off_to[i] - self._off_from[i]) for i in self.ids)
         self._t0, self._duration = self._t, max(1.5 * travel / self.plan.speed, min_s)  # smoothstep: 1.5x mean
         self._settled_since = None
 
     def _move(self) -> tuple[np.ndarray, np.ndarray]:
-        """The move's offsets from and to (as to - from) of every drone, rows in `ids` order: what _move_to set (a
-        team changes only through it; rebuilt if it did not)."""
-        ids, start, travel = self._move_rows
-        if ids != tuple(self.ids):
-            start = np.array([self._off_from[i] for i in self.ids]).reshape(-1, 3)
-            travel = np.array([self._off_to[i] - self._off_from[i] for i in self.ids]).reshape(-1, 3)
-            self._move_rows = tuple(self.ids), start, travel
-        return start, travel
+        """The move's offsets from and to (as to - from) of every drone, rows in `ids` order: stacked once a move
+        (and again if the team changed without one)."""
+        if self._move_rows is None or self._move_rows[0] != tuple(self.ids):
+            self._move_rows = (tuple(self.ids), np.array([self._off_from[i] for i in self.ids]).reshape(-1, 3),
+                               np.array([self._off_to[i] - self._off_from[i] for i in self.ids]).reshape(-1, 3))
+        return self._move_rows[1], self._move_rows[2]
 
     def _offsets(self) -> np.ndarray:
         """Every drone's offset now (rows in `ids` order), along the move."""
