@@ -315,10 +315,7 @@ class Controller:
         z_then, z = self._z_floats  # (the observer's state, and as floats)
         if z_then is not self.observer.z:  # (set from outside since)
             z = self.observer.z.tolist()
-        yaw_hat = z[YAW]  # (as the observer's update: the last measured yaw taken next to its estimate)
-        z_now = self.observer.z = self.observer.update_map @ np.array(
-            z + x_prev[:YAW] + [yaw_hat - wrap_rad(yaw_hat - x_prev[YAW])] + x_prev[YAW + 1:] + felt
-            + [*residual_of(terms_prev, sum(felt)), 1.0])
+        z_now = self.observer.update_floats(z, x_prev, felt, residual_of(terms_prev, sum(felt)))
         self._z_floats = z_now, (z := z_now.tolist())
         return *z[LIN_DIM:LIN_DIM + N_DIST], z_now[LIN_DIM:LIN_DIM + N_DIST]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from cooplift.agents.model import LinearModel
-from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL, wrap_rad
+from cooplift.state import L_ANG, L_VEL, LIN_DIM, N_DIST, PITCH, ROLL, YAW, wrap_rad
 
 AUG_DIM = LIN_DIM + N_DIST  # the constant-force model; the ramp model adds the force's rate (3 more states)
 
@@ -109,7 +109,6 @@ class DisturbanceObserver:
         # the update as one mat-vec of (z, x, u, r, 1): z+ = (Aa - L C) z + L x + Ba u + Bda r + ba
         C = np.eye(LIN_DIM, len(self.Aa))
         self.update_map = np.hstack([self.Aa - self.L @ C, self.L, self.Ba, self.Bda, self.ba[:, None]])
-        self.yaw_in_update = len(self.Aa) + L_ANG.stop - 1  # where the measured yaw sits in that vector
 
     @property
     def force_n(self) -> np.ndarray:
@@ -125,10 +124,15 @@ class DisturbanceObserver:
         residual force (3,)."""
         if self.z is None:
             self.reset(x_lin)
-        v = self.z.tolist() + x_lin.tolist() + u_n.tolist() + list(residual_n) + [1.0]  # (a list: one conversion)
-        yaw_hat = v[L_ANG.stop - 1]  # the yaw error wrapped: the measured yaw taken next to the estimate
-        v[self.yaw_in_update] = yaw_hat - wrap_rad(yaw_hat - v[self.yaw_in_update])
-        self.z = self.update_map @ np.array(v)
+        self.update_floats(self.z.tolist(), x_lin.tolist(), u_n.tolist(), list(residual_n))
+
+    def update_floats(self, z: list, x_lin: list, u_n: list, residual_n) -> np.ndarray:
+        """update on Python floats, z the estimate now (the controller's on-time tick keeps it as floats): the new
+        estimate z (an array)."""
+        yaw_hat = z[L_ANG.stop - 1]  # the yaw error wrapped: the measured yaw taken next to the estimate
+        x = [*x_lin[:YAW], yaw_hat - wrap_rad(yaw_hat - x_lin[YAW]), *x_lin[YAW + 1:]]
+        self.z = self.update_map @ np.array(z + x + u_n + [*residual_n, 1.0])  # (one list: one conversion)
+        return self.z
 
     def predict(self, x_lin: np.ndarray, inputs_n, residuals_n) -> tuple[np.ndarray, np.ndarray]:
         """The state (12,) and force (3,) after flying inputs_n (d, 4) [N] with these residual forces (d, 3) from
