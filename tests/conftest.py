@@ -17,6 +17,19 @@ ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
 
 
+def pytest_configure(config):
+    """Compile the physics kernel once, in the process that starts the workers, before any test runs: on a fresh
+    clone the four workers and the simhosts they start would otherwise each compile it at the same time (38 s
+    alone; four at once beside `stress-ng --cpu 2` outlasted a fixture's 120 s and an agent's 150 s wait to join)."""
+    if hasattr(config, "workerinput"):
+        return  # (an xdist worker: the process that started it has compiled the kernel)
+    from cooplift.benchmarks.sim import hanging_world
+
+    for shape in ("point", "box"):  # (numba's cache on disk: later processes load it)
+        world, forces = hanging_world(3, 0.001, shape=shape)
+        world.step(forces)
+
+
 @pytest.fixture(scope="session")
 def paper():
     return load_scenario(PAPER)
