@@ -371,8 +371,13 @@ class SimProcess:
         step would otherwise stall the first ticks of a realtime run by seconds on a fresh or loaded machine (a
         bridge's watchdog then stops the setpoints, and the vehicle fails safe)."""
         scratch = copy.deepcopy(self.host.world)
-        if scratch.ids:
-            scratch.step(np.zeros((len(scratch.ids), 4)))
+        if not scratch.ids:  # the team joins later: one of the scenario's drones flies (the kernel's types are the
+            # same); without one the kernel loaded on the first tick, holding the GIL that Zenoh's callbacks wait on:
+            # under load past the 1 s lease, and every agent lost the simhost as the team started
+            first = self.s.drones[0] if self.s.drones else None
+            vehicle = first.vehicle(self.s.vehicle) if first else self.s.vehicle
+            scratch.add_drone("warm-up", vehicle, first.start if first else (0.0, 0.0, 0.0), hooked=False)
+        scratch.step(np.zeros((len(scratch.ids), 4)))
 
     def run(self) -> Report:
         h, opts = self.host, self.opts
