@@ -16,7 +16,13 @@ from cooplift.agents.kalman import KalmanEstimator
 from cooplift.agents.linalg import solve_dare
 from cooplift.agents.model import continuous, discretize, hover_input, hover_model, with_rotor_lag
 from cooplift.agents.mpc import MPCProblem, Solution, _hover_rows, free_response_map, make_backend
-from cooplift.agents.observer import DisturbanceObserver, attitude_terms, residual_of, thrust_residual_n
+from cooplift.agents.observer import (
+    DisturbanceObserver,
+    attitude_terms,
+    residual_floats,
+    residual_of,
+    thrust_residual_n,
+)
 from cooplift.agents.target import SteadyStateTarget
 from cooplift.airframe import motor_lag
 from cooplift.scenario import ControllerConfig, SensorSpec, Vehicle
@@ -410,8 +416,7 @@ class Controller:
 
     def _residual(self, x_lin: np.ndarray, quat: tuple, u_n: np.ndarray) -> tuple[float, float, float]:
         """thrust_residual_n of these rotor forces at this attitude, as floats."""
-        return residual_of(attitude_terms(*quat, float(x_lin[ROLL]), float(x_lin[PITCH]), self._weight_n),
-                           sum(u_n.tolist()))
+        return residual_floats(*quat, float(x_lin[ROLL]), float(x_lin[PITCH]), sum(u_n.tolist()), self._weight_n)
 
     @property
     def last_w(self) -> np.ndarray | None:
