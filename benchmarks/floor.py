@@ -61,7 +61,30 @@ EXPRESS = False  # the default (batched) publishers, as the runtime declares the
 def _publisher(z, key: str):
     import zenoh
 
-    return z.declare_publisher(key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = z.declare_publisher(key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
+    return _ShmPublisher(pub) if SHM else pub
+
+
+SHM = False  # --shm: Zenoh's shared memory on, and every put from a buffer of it (the runtime's is off)
+
+
+class _ShmPublisher:
+    """A publisher whose puts go out as shared-memory buffers (the bytes copied into one, as a runtime that encodes
+    each message anew would), so that a peer on this host reads them in place."""
+
+    _provider = None
+
+    def __init__(self, pub) -> None:
+        import zenoh
+
+        if _ShmPublisher._provider is None:
+            _ShmPublisher._provider = zenoh.shm.ShmProvider.default_backend(4 << 20)
+        self.pub, self.policy = pub, zenoh.shm.BlockOn(zenoh.shm.GarbageCollect())
+
+    def put(self, payload: bytes) -> None:
+        buf = self._provider.alloc(len(payload), policy=self.policy)
+        buf[:] = payload
+        self.pub.put(buf)
 
 
 WORK = False  # --work: each tick the simhost also steps the physics of its N drones and box, and each agent a real
@@ -103,12 +126,14 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
     """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
     keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
     lock, tick_done = threading.Lock(), threading.Event()
-    got = {"answered": set(), "alive": set()}
+    got = {"answered": set(), "alive": set(), "in_shm": 0}
     need = n + 1  # the plan and every command
 
     def heard(sample) -> None:
+        in_shm = SHM and sample.payload.as_shm() is not None  # (it came as a buffer of shared memory)
         with lock:
             got["answered"].add(str(sample.key_expr))
+            got["in_shm"] += in_shm
             if len(got["answered"]) == need:
                 tick_done.set()
 
@@ -148,8 +173,8 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
                                  f"answers)")
             physics()
         wall = time.perf_counter() - t0
-        print(msgspec.json.encode({"ticks": ticks, "wall_s": wall, "realtime_factor": ticks * dt_s / wall}).decode(),
-              flush=True)
+        print(msgspec.json.encode({"ticks": ticks, "wall_s": wall, "realtime_factor": ticks * dt_s / wall,
+                                   "received_in_shm": got["in_shm"]}).decode(), flush=True)
 
 
 def planner(opts: ZenohOptions, n: int) -> None:
@@ -211,15 +236,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--id")
     p.add_argument("--express", action="store_true", help="express publishers instead of the default (batched) ones")
     p.add_argument("--work", action="store_true", help="and the physics and a controller step each tick")
+    p.add_argument("--shm", action="store_true", help="Zenoh's shared memory, every put from a buffer of it")
     a = p.parse_args(argv)
-    global EXPRESS, WORK
-    EXPRESS, WORK = a.express, a.work
+    global EXPRESS, WORK, SHM
+    EXPRESS, WORK, SHM = a.express, a.work, a.shm
     if a.role == "sim":
-        sim(ZenohOptions(run=a.run, listen=(a.endpoint,)), a.drones, a.ticks, a.dt)
+        sim(ZenohOptions(run=a.run, listen=(a.endpoint,), shared_memory=SHM), a.drones, a.ticks, a.dt)
     elif a.role == "planner":
-        planner(ZenohOptions(run=a.run, connect=(a.endpoint,)), a.drones)
+        planner(ZenohOptions(run=a.run, connect=(a.endpoint,), shared_memory=SHM), a.drones)
     else:
-        agent(ZenohOptions(run=a.run, connect=(a.endpoint,)), a.drones, a.id)
+        agent(ZenohOptions(run=a.run, connect=(a.endpoint,), shared_memory=SHM), a.drones, a.id)
     return 0
 
 

@@ -61,10 +61,23 @@ def measure(n: int, duration_s: float, port: int) -> dict:
                                   "gather")}
 
 
-def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bool = False) -> dict:
+def _let_stop(procs, timeout_s: float) -> None:
+    """Wait up to timeout_s for these processes to exit by themselves."""
+    import subprocess
+
+    end = time.monotonic() + timeout_s
+    try:
+        for p in procs:
+            p.wait(max(0.1, end - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        pass
+
+
+def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bool = False,
+                  shm: bool = False) -> dict:
     """The floor (cooplift.benchmarks.floor): the same processes and messages with no physics and no control
     (express: with express publishers instead of the default, batched ones; work: and the physics and a controller
-    step a tick, variant floor_work)."""
+    step a tick, variant floor_work; shm: Zenoh's shared memory, every put from a buffer of it)."""
     import json
     import subprocess
     import sys
@@ -72,7 +85,7 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
     run, endpoint = f"bench-floor-{n}-{port}", f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "cooplift.benchmarks.floor"]
     common = ["--run", run, "--endpoint", endpoint, "--drones", str(n), *(["--express"] if express else []),
-              *(["--work"] if work else [])]
+              *(["--work"] if work else []), *(["--shm"] if shm else [])]
     sim = subprocess.Popen([*base, "sim", *common, "--ticks", str(ticks)], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     peers = [subprocess.Popen([*base, "planner", *common], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -81,6 +94,7 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
                                stderr=subprocess.DEVNULL, start_new_session=True) for k in range(n)]
     try:
         out, err = sim.communicate(timeout=300)
+        _let_stop(peers, 10.0)  # (they stop when the simhost's token goes; killed, they leave --shm's in /dev/shm)
     finally:
         for p in [sim, *peers]:
             p.kill()
@@ -89,7 +103,8 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
         raise RuntimeError(f"floor of {n}: {err.strip().splitlines()[-1] if err.strip() else sim.returncode}")
     got = json.loads(out.strip().splitlines()[-1])
     return {"variant": "floor_work" if work else "floor", "drones": n, "realtime_factor": got["realtime_factor"],
-            "tick_ms_mean": 1e3 * got["wall_s"] / got["ticks"]}
+            "tick_ms_mean": 1e3 * got["wall_s"] / got["ticks"],
+            **({"received_in_shm": got["received_in_shm"]} if shm else {})}
 
 
 PER_HOST = 16  # --hosts K: agents per network namespace

@@ -42,6 +42,7 @@ class ZenohOptions:
     config_file: str | None = None
     secure: str | None = None  # a folder from `cooplift certs`: TLS with mutual authentication and access rules
     identity: str = "user"  # whose certificate this session shows (see cooplift/security.py)
+    shared_memory: bool = False  # Zenoh's shared memory (off: see MAX_MESSAGE_BYTES and docs/runtime.md's floors)
 
 
 def config_dict(opts: ZenohOptions, router: bool) -> dict:
@@ -51,7 +52,7 @@ def config_dict(opts: ZenohOptions, router: bool) -> dict:
         "scouting": {"multicast": {"enabled": opts.multicast}, "gossip": {"enabled": False}},
         "transport": {"link": {"tx": {"lease": LEASE_MS, "keep_alive": 4},
                                "rx": {"max_message_size": MAX_MESSAGE_BYTES}},
-                      "shared_memory": {"enabled": False}},
+                      "shared_memory": {"enabled": opts.shared_memory}},
     }
     ends = (lambda e: [_tls(x) for x in e]) if opts.secure else list
     if router:

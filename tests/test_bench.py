@@ -129,3 +129,22 @@ def test_bench_payloads_measures_a_rigid_payload_against_its_targets(tmp_path):
     assert row["completed"] and row["targets_met"], row
     assert row["box_error_max_m"] <= row["tolerance_m"] and row["tilt_max_deg"] <= row["tilt_limit_deg"]
     assert row["share_error_max"] <= 0.02
+
+
+def test_the_floor_measures_zenoh_shared_memory():
+    """`measure_floor(..., shm=True)`: every message of a tick really comes through Zenoh's shared memory (how
+    docs/runtime.md measured it and left it off); the segments it leaves in /dev/shm removed after."""
+    from pathlib import Path
+
+    from cooplift.benchmarks.floor import WARM_TICKS
+    from cooplift.benchmarks.swarm import measure_floor
+    from cooplift.ports import free_port
+
+    shm = Path("/dev/shm")
+    before = set(shm.glob("*.zenoh"))
+    try:
+        row = measure_floor(3, 5, free_port(), shm=True)
+    finally:
+        for left in set(shm.glob("*.zenoh")) - before:  # (eclipse-zenoh/zenoh#2787: they outlive the processes)
+            left.unlink(missing_ok=True)
+    assert row["realtime_factor"] > 0 and row["received_in_shm"] >= (5 + WARM_TICKS) * (3 + 1)
