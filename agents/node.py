@@ -67,10 +67,10 @@ class AgentNode:
         self._answered, self._answer = reply.tick - 1, None  # the last tick answered and its encoded command
 
     def take(self, msg: DroneState | Reference, more_waiting: bool = False) -> Answer:
-        """One decoded state or reference from the simhost. A state and a reference of the same tick make a step;
-        a tick seen again (the simhost started it again) gets the same answer again; a tick out of order or too far
-        ahead is refused; with more_waiting (messages behind this one) the step waits for the newest tick, not a
-        backlog of old ones."""
+        """One decoded state or reference. A state and a reference of the same tick (or a state that carries its
+        reference) make a step; a tick seen again (the simhost started it again) gets the same answer again; a tick
+        out of order or too far ahead is refused; with more_waiting (messages behind this one) the step waits for the
+        newest tick, not a backlog of old ones."""
         last = self._answered
         if msg.tick == last and self._state is not None:
             return Answer(send=self._answer)
@@ -78,6 +78,8 @@ class AgentNode:
             return Answer(reject=f"{type(msg).__name__}: tick {msg.tick} does not follow {last}")
         if isinstance(msg, DroneState):
             self._state = msg
+            if msg.ref is not None:  # (the simhost's in lockstep: JoinReply.ref_in_state)
+                self._ref = msg.ref
         else:
             self._ref = msg
         state, ref = self._state, self._ref

@@ -44,16 +44,20 @@ def serve(opts: ZenohOptions, drone_id: str, start_m=None, start_timeout_s: floa
         run = find_sim(z, opts.run, start_timeout_s)
         keys = Keys(run)
         token = secrets.token_hex(4)
+        refs = z.declare_subscriber(keys.ref(drone_id), lambda s: inbox.put(("ref", s.payload.to_bytes())))
         keep = [
             watch_sim(z, run, lambda: inbox.put(("gone", None))),
             z.declare_subscriber(keys.state(drone_id), lambda s: inbox.put(("state", s.payload.to_bytes()))),
-            z.declare_subscriber(keys.ref(drone_id), lambda s: inbox.put(("ref", s.payload.to_bytes()))),
             z.liveliness().declare_token(keys.alive_agent(drone_id, token)),
         ]
         req = JoinRequest(id=drone_id, start=None if start_m is None else tuple(start_m), pid=os.getpid(),
                           host=socket.gethostname()[:255], token=token)
         reply = join(z, keys, req, max(start_timeout_s, JOIN_REPLY_TIMEOUT_S))
         _LOG.info(f"joined run {run!r} at t = {reply.t_s:.1f} s")
+        if reply.ref_in_state:  # (its states carry its references: one message a tick to wake for)
+            refs.undeclare()
+        else:
+            keep.append(refs)
         pub = z.declare_publisher(keys.cmd(drone_id))
         fly(AgentNode(reply), inbox, pub.put, keys, drone_id, slow_ms)
         del keep

@@ -2,16 +2,16 @@
 
 The same processes (a simhost that is the Zenoh router, a planner and N agents, each its own process, one session
 each, on loopback), the same keys and the same messages byte for byte (real wire messages of N drones, encoded
-once), in the same pattern per tick: the simhost puts the world and each drone's state, the planner answers the
-world with the plan and each drone's reference, each agent answers its state and reference with its command, and the
-next tick starts once the plan and every command are in. No physics, no control, no decoding: the runtime's
-overhead is its real-time factor over this one's, measured in the same run. With --work (the `floor_work` rows) the
-simhost also steps the physics of its N drones and box and each agent a real controller once a tick: what the
-runtime cannot do without, so that the rest of its cost (decoding, the planner, the recorder, the bookkeeping, the
-hops) is the gap between the two.
+once), in the same pattern per tick: the simhost puts the world, the planner answers it with the plan and each
+drone's reference, the simhost then puts each drone's state with its reference in it, each agent answers its state
+with its command, and the next tick starts once every command is in. No physics, no control, no decoding: the
+runtime's overhead is its real-time factor over this one's, measured in the same run. With --work (the `floor_work`
+rows) the simhost also steps the physics of its N drones and box and each agent a real controller once a tick: what
+the runtime cannot do without, so that the rest of its cost (decoding, the planner, the recorder, the bookkeeping,
+the hops) is the gap between the two.
 
-Run by `bench swarm` as `python -m cooplift.benchmarks.floor ROLE ...`; each role is a callback that puts on an
-publisher, and the simhost's loop waits on one event per tick.
+Run by `bench swarm` as `python -m cooplift.benchmarks.floor ROLE ...`; each role is a callback that puts on a
+publisher, and the simhost's loop waits on two events per tick (the plan, then every command).
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ def messages(n: int) -> dict[str, bytes]:
     ids = ids_of(n)
     world = Snapshot(tick=1, t_s=0.1, ids=tuple(ids), states=(rest,) * n, hooked=(True,) * n,
                      failsafe=(False,) * n, rope_force_n=((0.1, 0.1, -0.1),) * n, box=(0.0,) * 6)
-    state = DroneState(tick=1, t_s=0.1, id=ids[-1], state=rest, flew_cmd_tick=0, heard_cmd=(1, 1))
     refs = tuple(Reference(tick=1, t_s=0.1, id=i, pos_m=(1.0, 1.0, 1.0), vel_m_s=(0.1, 0.1, 0.0)) for i in ids)
+    state = DroneState(tick=1, t_s=0.1, id=ids[-1], state=rest, flew_cmd_tick=0, heard_cmd=(1, 1), ref=refs[-1])
     plan = Plan(tick=1, t_s=0.1, phase="cruise", waypoint=0, waypoints_total=1, refs=refs)
     cmd = Command(tick=1, id=ids[-1], rotor_forces_n=(0.07,) * 4, plan_u_n=((0.07,) * 4,) * (HORIZON - 1),
                   force_estimate_n=(0.01, 0.01, -0.1), solve_ms=0.05, step_ms=0.3, status="daqp:1",
@@ -125,12 +125,14 @@ def _control():
 def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
     """Tick `ticks` times once the planner and every agent are up; print the real-time factor of the ticking."""
     keys, msg, ids = Keys(opts.run), messages(n), ids_of(n)
-    lock, tick_done = threading.Lock(), threading.Event()
+    lock, tick_done, plan_in = threading.Lock(), threading.Event(), threading.Event()
     got = {"answered": set(), "alive": set(), "in_shm": 0}
     need = n + 1  # the plan and every command
 
     def heard(sample) -> None:
         in_shm = SHM and sample.payload.as_shm() is not None  # (it came as a buffer of shared memory)
+        if str(sample.key_expr) == keys.plan:
+            plan_in.set()
         with lock:
             got["answered"].add(str(sample.key_expr))
             got["in_shm"] += in_shm
@@ -163,10 +165,14 @@ def sim(opts: ZenohOptions, n: int, ticks: int, dt_s: float) -> None:
                 got["answered"] = set()
                 tick_done.clear()
             for _ in range(10 if k < WARM_TICKS else 1):  # (a warm-up tick is sent again: see WARM_TICKS)
+                wait_s = 1.0 if k < WARM_TICKS else 10.0
+                plan_in.clear()
                 pub_world.put(msg["world"])
-                for pub in pub_state:
+                if not plan_in.wait(wait_s):
+                    continue
+                for pub in pub_state:  # each state with its reference, once the plan is in
                     pub.put(msg["state"])
-                if tick_done.wait(1.0 if k < WARM_TICKS else 10.0):
+                if tick_done.wait(wait_s):
                     break
             else:
                 raise SystemExit(f"floor: tick {k} incomplete after 10 s ({len(got['answered'])} of {need} "
@@ -186,7 +192,7 @@ def planner(opts: ZenohOptions, n: int) -> None:
 
         def world(_sample) -> None:
             pub_plan.put(msg["plan"])
-            for pub in pub_ref:
+            for pub in pub_ref:  # (the runtime's, for the realtime clock and bridges: no agent here listens)
                 pub.put(msg["ref"])
 
         keep = [z.declare_subscriber(keys.world, world),  # noqa: F841
@@ -197,28 +203,18 @@ def planner(opts: ZenohOptions, n: int) -> None:
 
 
 def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
-    """Answer each tick's state and reference (both in, in either order) with the command."""
+    """Answer each tick's state (which carries its reference) with the command."""
     keys, msg = Keys(opts.run), messages(n)
-    lock, gone = threading.Lock(), threading.Event()
-    have = {"state": False, "ref": False}
+    gone = threading.Event()
     control = _control()
     with open_session(opts) as z:
         pub = _publisher(z, keys.cmd(drone_id))
 
-        def arrived(kind: str):
-            def take(_sample) -> None:
-                with lock:
-                    have[kind] = True
-                    ready = have["state"] and have["ref"]
-                    if ready:
-                        have["state"] = have["ref"] = False
-                if ready:
-                    control()
-                    pub.put(msg["cmd"])
-            return take
+        def take(_sample) -> None:
+            control()
+            pub.put(msg["cmd"])
 
-        keep = [z.declare_subscriber(keys.state(drone_id), arrived("state")),  # noqa: F841
-                z.declare_subscriber(keys.ref(drone_id), arrived("ref")),
+        keep = [z.declare_subscriber(keys.state(drone_id), take),  # noqa: F841
                 z.liveliness().declare_subscriber(keys.alive_sim, lambda s: gone.set() if
                                                   str(s.kind).endswith("DELETE") else None),
                 z.liveliness().declare_token(keys.alive_agent(drone_id, "floor"))]

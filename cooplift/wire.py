@@ -8,8 +8,10 @@ MAX_ABS bounds every physical quantity) and returns a reason instead of raising 
 
 Keys live under a run prefix, ``cooplift/<run>/`` (several runs can share one Zenoh network):
     sim/world            Snapshot per tick              simhost -> planner, recorder, viewer
-    drone/<id>/state     DroneState per tick            simhost (or a bridge) -> that drone's agent
-    drone/<id>/ref       Reference per tick             planner -> that drone's agent
+    drone/<id>/state     DroneState per tick            simhost (or a bridge) -> that drone's agent; in lockstep the
+                                                        simhost's carries the drone's Reference from the plan
+    drone/<id>/ref       Reference per tick             planner -> that drone's agent (when its states do not carry
+                                                        it) and its MAVLink bridge
     drone/<id>/cmd       Command per tick (on a late link sent for a tick up to MAX_LEAD_TICKS ahead of its
                          state's, see agents/node.py)   agent -> simhost (or a bridge)
     drone/<id>/truth     DroneState per tick            simhost -> the emulated MAVLink vehicle of a drone flown
@@ -107,6 +109,17 @@ class Event(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True, forbi
     hook: int | None = None  # hooked: the rigid payload's attach point its rope ties to
 
 
+class Reference(_Msg, frozen=True):
+    """Where the planner wants one drone at this tick."""
+
+    tick: Tick
+    t_s: SimTime
+    id: DroneId
+    pos_m: Vec3  # world ENU
+    vel_m_s: Vec3 = (0.0, 0.0, 0.0)  # the reference's own velocity (feed-forward)
+    yaw_rad: Num = 0.0
+
+
 class DroneState(_Msg, frozen=True):
     """One drone's own state at the start of a tick (what its agent may know)."""
 
@@ -120,22 +133,18 @@ class DroneState(_Msg, frozen=True):
                                                 # command heard from the agent
     measured_t_s: SimTime | None = None  # with [sensors]: `state` is a measurement, taken at this time (its age is
     # t_s - measured_t_s; unchanged from the last tick's when no new one came); None: the truth at t_s
+    ref: Reference | None = None  # this tick's reference of the drone, when the simhost sends them together (in
+    # lockstep, once the plan is in: JoinReply.ref_in_state); None: it comes on drone/<id>/ref
 
     def check(self) -> None:
         super().check()
         if abs(math.fsum(q * q for q in self.state[QUAT]) - 1.0) > 1e-6:
             raise ValueError("state: quaternion must have unit norm")
-
-
-class Reference(_Msg, frozen=True):
-    """Where the planner wants one drone at this tick."""
-
-    tick: Tick
-    t_s: SimTime
-    id: DroneId
-    pos_m: Vec3  # world ENU
-    vel_m_s: Vec3 = (0.0, 0.0, 0.0)  # the reference's own velocity (feed-forward)
-    yaw_rad: Num = 0.0
+        if self.ref is not None:
+            self.ref.check()
+            if (self.ref.tick, self.ref.id) != (self.tick, self.id):
+                raise ValueError(f"ref: the reference of {self.ref.id!r} at tick {self.ref.tick} in the state of "
+                                 f"{self.id!r} at tick {self.tick}")
 
 
 class Command(_Msg, frozen=True):
@@ -257,6 +266,8 @@ class JoinReply(_Msg, frozen=True):
     clock: Clock = "lockstep"  # the simhost's: on the realtime clock an agent whose
     # commands come late sends them ahead; in lockstep the clock waits for them instead (a lead would let it run
     # ahead of a slow agent)
+    ref_in_state: bool = False  # each of the drone's states carries its reference (DroneState.ref): its agent need
+    # not listen to drone/<id>/ref (one message a tick instead of two)
 
     def check(self) -> None:
         """A refusal says why; an acceptance carries all an agent needs to build its controller and fly."""

@@ -58,8 +58,9 @@ def serve(opts: ZenohOptions, scenario: Scenario | None = None, start_timeout_s:
                     gate.reject(keys.world, f"Snapshot: planner failed on it: {type(exc).__name__}: {exc}")
                     continue
                 last_tick = snap.tick
-                last_out = [(keys.ref(r.id), wire.encode(r)) for r in plan.refs] + [(keys.plan, wire.encode(plan))]
-            for key, payload in last_out:  # each drone's reference first: its agent is waiting for it
+                last_out = [(keys.plan, wire.encode(plan))] + [(keys.ref(r.id), wire.encode(r)) for r in plan.refs]
+            for key, payload in last_out:  # the plan first: in lockstep the simhost sends each state with its
+                # reference from it (the references alone go to the agents of the realtime clock and to bridges)
                 pub = pub_plan if key == keys.plan else pub_ref.get(key)
                 if pub is None:
                     pub = pub_ref[key] = z.declare_publisher(key)

@@ -76,6 +76,7 @@ class SimHost:
                  trace: bool = False) -> None:
         self.s, self.run = scenario, run
         self.clock = "lockstep"  # told to joining agents (the simhost process sets its own)
+        self.ref_in_state = False  # told to joining agents too: their states carry their references (SimProcess)
         self.world = World.from_scenario(scenario)
         self.rec = Recorder(scenario)
         self.trace = Trace() if trace else None
@@ -162,7 +163,7 @@ class SimHost:
         sensors = self.sensors.get(req.id)
         return JoinReply(ok=True, run=self.run, id=req.id, tick=self.world.tick, t_s=self.world.t_s,
                          vehicle=model, controller=self.s.controller, gravity=self.s.sim.gravity,
-                         control_dt=self.s.sim.control_dt, clock=self.clock,
+                         control_dt=self.s.sim.control_dt, clock=self.clock, ref_in_state=self.ref_in_state,
                          sensors=None if sensors is None else sensors.spec)
 
     def _refusal(self, req: JoinRequest) -> str | None:

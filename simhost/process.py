@@ -73,6 +73,11 @@ class SimProcess:
         self.host = SimHost(scenario, opts.zenoh.run, failsafe_factory, trace=opts.trace)
         self.host.clock = opts.clock
         self.host.defer_record = True  # recorded while the planner and the agents work on the next tick
+        # in lockstep each drone's state goes out with its reference, once the plan is in: one message a tick wakes
+        # its agent, not two (the floor of bench swarm: 1.1-1.7x faster so); on the realtime clock a state must not
+        # wait for the planner, and a drone flown through MAVLink gets its state from its bridge
+        self.host.ref_in_state = opts.clock == "lockstep" and not opts.via_mavlink
+        self._states_held: list = []  # (publisher, DroneState) of this tick, until the plan's references come
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.gate = wire.Gate(_LOG.warning)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
@@ -137,12 +142,26 @@ class SimProcess:
             states = [wire.DroneState(tick=snap.tick, t_s=snap.t_s, id=i, state=x)
                       for i, x in zip(snap.ids, snap.states, strict=True) if i in self.vehicles_ready]
         key = self.keys.truth if self.opts.via_mavlink else self.keys.state
+        out = []
         for msg in states:
             pub = self.pub_state.get(msg.id)
             if pub is None:
                 pub = self.pub_state[msg.id] = self.z.declare_publisher(key(msg.id))
-            pub.put(wire.encode(msg))
+            out.append((pub, msg))
+        if self.host.ref_in_state:
+            self._states_held = out  # (sent by _plan)
+        else:
+            for pub, msg in out:
+                pub.put(wire.encode(msg))
         return snap
+
+    def _send_states(self, plan: Plan) -> None:
+        """This tick's states, each with its drone's reference from the plan (once a tick: a plan sent again for
+        it changes nothing)."""
+        held, self._states_held = self._states_held, []
+        refs = {r.id: r for r in plan.refs}
+        for pub, msg in held:
+            pub.put(wire.encode(msgspec.structs.replace(msg, ref=refs.get(msg.id))))
 
     @property
     def telemetry_chunks(self) -> int:
@@ -312,6 +331,8 @@ class SimProcess:
             self.gate.reject(self.keys.plan, why)
         elif verdict != Verdict.STALE:
             self.planner_rejected = plan.rejected
+        if verdict == Verdict.NOW and self._states_held:
+            self._send_states(plan)
 
     # --- between ticks ----------------------------------------------------------------------------------------
     def _boundary(self) -> None:

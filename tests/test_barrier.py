@@ -163,6 +163,24 @@ def test_an_agent_steps_on_a_state_and_a_reference_of_one_tick_in_either_order()
     assert second.stepped and wire.decode(Command, second.send)[0].tick == 11
 
 
+def test_an_agent_steps_on_a_state_that_carries_its_reference_as_on_the_pair():
+    """In lockstep the simhost sends each state with its reference (JoinReply.ref_in_state): one message a tick
+    makes the step, and the very command the pair would have made."""
+    import msgspec
+
+    from cooplift import wire
+
+    def timeless(payload: bytes) -> Command:  # (a command's step_ms and solve_ms are measured)
+        return msgspec.structs.replace(wire.decode(Command, payload)[0], step_ms=0.0, solve_ms=0.0)
+
+    pair, alone = _agent(), _agent()
+    for k in (10, 11, 12):
+        pair.take(_ref(k))
+        by_pair = pair.take(_state(k))
+        by_one = alone.take(msgspec.structs.replace(_state(k), ref=_ref(k)))
+        assert by_one.stepped and timeless(by_one.send) == timeless(by_pair.send)
+
+
 def test_an_agent_answers_a_tick_started_again_with_the_same_bytes_and_refuses_ticks_out_of_order():
     node = _agent()
     node.take(_state(10))

@@ -217,13 +217,15 @@ def _garbage(drone_id: str) -> list[tuple[str, bytes]]:
     bad_states = [b"", pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "state": nan_state}),
                   pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "state": state[:5]}),
                   pack({"version": 7, "tick": 0, "t_s": 0.0, "id": drone_id, "state": state})]
-    bad_refs = [b"\x00" * 64, pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [float("inf")] * 3}),
-                pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [1.0]}),
-                pack({"version": 2, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [0.0, 0.0, 1.0]})]
+    ref = {"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "pos_m": [0.0, 0.0, 1.0]}
+    bad_refs = [{**ref, "pos_m": [float("inf")] * 3}, {**ref, "pos_m": [1.0]}, {**ref, "version": 2},
+                {**ref, "id": "d2"}]  # (in lockstep a drone's reference comes in its state)
+    bad_states += [pack({"version": 1, "tick": 0, "t_s": 0.0, "id": drone_id, "state": state, "ref": r})
+                   for r in bad_refs]
     bad_world = [b"nonsense", pack({"version": 1, "tick": 0, "t_s": 0.0, "ids": ["a"], "states": [],
                                     "hooked": [], "failsafe": [], "rope_force_n": []})]
     return ([(keys.cmd(drone_id), b) for b in bad_cmds] + [(keys.state(drone_id), b) for b in bad_states]
-            + [(keys.ref(drone_id), b) for b in bad_refs] + [(keys.world, b) for b in bad_world]
+            + [(keys.world, b) for b in bad_world]
             + [(keys.plan, b"\x93\x01\x02")])
 
 

@@ -105,6 +105,17 @@ def test_a_state_must_have_a_unit_quaternion():
     assert msg is None and "quaternion" in reason
 
 
+def test_a_state_carries_only_its_own_reference_of_its_own_tick():
+    """In lockstep the simhost sends each drone's reference inside its state (JoinReply.ref_in_state): it round-trips
+    exactly, and one of another drone or another tick is refused, naming both."""
+    ref = Reference(tick=4, t_s=0.4, id="d1", pos_m=(1.0, 2.0, 1.5), vel_m_s=(0.1, 0.0, 0.0), yaw_rad=0.3)
+    state = DroneState(tick=4, t_s=0.4, id="d1", state=STATE, ref=ref)
+    assert wire.decode(DroneState, wire.encode(state)) == (state, None)
+    for other in (msgspec.structs.replace(ref, id="d2"), msgspec.structs.replace(ref, tick=3)):
+        msg, reason = wire.decode(DroneState, wire.encode(msgspec.structs.replace(state, ref=other)))
+        assert msg is None and reason.startswith("DroneState: ref: the reference of") and "'d1' at tick 4" in reason
+
+
 def test_a_snapshot_with_mismatched_rows_is_refused():
     snap = Snapshot(tick=0, t_s=0.0, ids=("a", "b"), states=(STATE,), hooked=(True, True), failsafe=(False, False),
                     rope_force_n=((0.0, 0.0, 0.0),) * 2)
