@@ -202,6 +202,12 @@ def planner(opts: ZenohOptions, n: int) -> None:
         gone.wait(600.0)
 
 
+AGENT_HOPS = ("callback", "queue", "pull")  # --agent: where an agent answers its state. callback: in Zenoh's own
+# callback (the floor's: fastest); queue: the callback queues the bytes for the main thread (the runtime's); pull:
+# the main thread takes each sample from a Zenoh FIFO channel (no Python runs on Zenoh's threads)
+AGENT_HOP = "callback"
+
+
 def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
     """Answer each tick's state (which carries its reference) with the command."""
     keys, msg = Keys(opts.run), messages(n)
@@ -214,11 +220,38 @@ def agent(opts: ZenohOptions, n: int, drone_id: str) -> None:
             control()
             pub.put(msg["cmd"])
 
-        keep = [z.declare_subscriber(keys.state(drone_id), take),  # noqa: F841
+        keep = [_state_subscriber(z, keys.state(drone_id), take),  # noqa: F841
                 z.liveliness().declare_subscriber(keys.alive_sim, lambda s: gone.set() if
                                                   str(s.kind).endswith("DELETE") else None),
                 z.liveliness().declare_token(keys.alive_agent(drone_id, "floor"))]
         gone.wait(600.0)
+
+
+def _state_subscriber(z, key: str, take):
+    """The agent's subscription, answered as AGENT_HOP says (the main thread's loops end with the process)."""
+    import queue
+
+    import zenoh
+
+    if AGENT_HOP == "callback":
+        return z.declare_subscriber(key, take)
+    if AGENT_HOP == "queue":
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        sub, next_bytes = z.declare_subscriber(key, lambda s: inbox.put(s.payload.to_bytes())), inbox.get
+    else:
+        sub = z.declare_subscriber(key, zenoh.handlers.FifoChannel(64))
+        next_bytes = lambda: sub.recv().payload.to_bytes()  # noqa: E731
+
+    def main_thread() -> None:
+        while True:
+            try:
+                payload = next_bytes()
+            except Exception:  # noqa: BLE001 (the channel closes with the session)
+                return
+            take(payload)
+
+    threading.Thread(target=main_thread, daemon=True).start()
+    return sub
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,9 +266,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--express", action="store_true", help="express publishers instead of the default (batched) ones")
     p.add_argument("--work", action="store_true", help="and the physics and a controller step each tick")
     p.add_argument("--shm", action="store_true", help="Zenoh's shared memory, every put from a buffer of it")
+    p.add_argument("--agent", choices=AGENT_HOPS, default="callback", help="where an agent answers its state")
     a = p.parse_args(argv)
-    global EXPRESS, WORK, SHM
-    EXPRESS, WORK, SHM = a.express, a.work, a.shm
+    global EXPRESS, WORK, SHM, AGENT_HOP
+    EXPRESS, WORK, SHM, AGENT_HOP = a.express, a.work, a.shm, a.agent
     if a.role == "sim":
         sim(ZenohOptions(run=a.run, listen=(a.endpoint,), shared_memory=SHM), a.drones, a.ticks, a.dt)
     elif a.role == "planner":

@@ -74,10 +74,11 @@ def _let_stop(procs, timeout_s: float) -> None:
 
 
 def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bool = False,
-                  shm: bool = False) -> dict:
+                  shm: bool = False, agent: str = "callback") -> dict:
     """The floor (cooplift.benchmarks.floor): the same processes and messages with no physics and no control
     (express: with express publishers instead of the default, batched ones; work: and the physics and a controller
-    step a tick, variant floor_work; shm: Zenoh's shared memory, every put from a buffer of it)."""
+    step a tick, variant floor_work; shm: Zenoh's shared memory, every put from a buffer of it; agent: where an
+    agent answers its state, cooplift.benchmarks.floor.AGENT_HOPS)."""
     import json
     import subprocess
     import sys
@@ -85,7 +86,7 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
     run, endpoint = f"bench-floor-{n}-{port}", f"tcp/127.0.0.1:{port}"
     base = [sys.executable, "-m", "cooplift.benchmarks.floor"]
     common = ["--run", run, "--endpoint", endpoint, "--drones", str(n), *(["--express"] if express else []),
-              *(["--work"] if work else []), *(["--shm"] if shm else [])]
+              *(["--work"] if work else []), *(["--shm"] if shm else []), "--agent", agent]
     sim = subprocess.Popen([*base, "sim", *common, "--ticks", str(ticks)], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     peers = [subprocess.Popen([*base, "planner", *common], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
