@@ -148,3 +148,13 @@ def test_the_floor_measures_zenoh_shared_memory():
         for left in set(shm.glob("*.zenoh")) - before:  # (eclipse-zenoh/zenoh#2787: they outlive the processes)
             left.unlink(missing_ok=True)
     assert row["realtime_factor"] > 0 and row["received_in_shm"] >= (5 + WARM_TICKS) * (3 + 1)
+
+
+@pytest.mark.parametrize("hop", ["queue", "pull"])
+def test_the_floor_measures_where_an_agent_answers(hop):
+    """`measure_floor(..., agent=...)` (docs/runtime.md): an agent that answers from its main thread, its state queued
+    by the callback or pulled from Zenoh's channel, answers every tick."""
+    from cooplift.benchmarks.swarm import measure_floor
+    from cooplift.ports import free_port
+
+    assert measure_floor(3, 5, free_port(), agent=hop)["realtime_factor"] > 0
