@@ -74,8 +74,8 @@ class SimProcess:
         self.host.clock = opts.clock
         self.host.defer_record = True  # recorded while the planner and the agents work on the next tick
         # in lockstep each drone's state goes out with its reference, once the plan is in: one message a tick wakes
-        # its agent, not two (the floor of bench swarm: 1.1-1.7x faster so); on the realtime clock a state must not
-        # wait for the planner, and a drone flown through MAVLink gets its state from its bridge
+        # its agent, not two (1.07-1.57x the real-time factor, docs/runtime.md); on the realtime clock a state must
+        # not wait for the planner, and a drone flown through MAVLink gets its state from its bridge
         self.host.ref_in_state = opts.clock == "lockstep" and not opts.via_mavlink
         self._states_held: list = []  # (publisher, DroneState) of this tick, until the plan's references come
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
