@@ -109,17 +109,18 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
 
 
 PER_HOST = 16  # --hosts K: agents per network namespace
+QUICK_PER_HOST = 4  # --hosts K --quick: the smoke test of the plumbing, not of a loaded machine's start of 16
 
 
-def measure_hosts(k: int, duration_s: float) -> dict:
-    """16 K drones, their agents 16 to a network namespace ("host"), each namespace joined to the simhost's by a veth
-    pair of its own (cooplift.benchmarks.netns), the simhost and the planner in theirs: every message between two
-    hosts crosses the simhost's router, as on K machines (on this one's cores)."""
+def measure_hosts(k: int, duration_s: float, per_host: int = PER_HOST) -> dict:
+    """per_host K drones, their agents per_host to a network namespace ("host"), each namespace joined to the
+    simhost's by a veth pair of its own (cooplift.benchmarks.netns), the simhost and the planner in theirs: every
+    message between two hosts crosses the simhost's router, as on K machines (on this one's cores)."""
     import json
 
     from cooplift.benchmarks.netns import Hosts
 
-    n, port = PER_HOST * k, 7447  # (each namespace its own network: the port cannot collide)
+    n, port = per_host * k, 7447  # (each namespace its own network: the port cannot collide)
     names = [f"h{j}" for j in range(1, k + 1)]
     with tempfile.TemporaryDirectory() as tmp:
         path, report = Path(tmp) / f"swarm-{n}.toml", Path(tmp) / "report.json"
@@ -135,8 +136,8 @@ def measure_hosts(k: int, duration_s: float) -> dict:
             hosts.start("sim", "-m", "cooplift", "planner", *zenoh, "--connect", f"tcp/127.0.0.1:{port}",
                         log=Path(tmp) / "planner.log")
             for j, h in enumerate(names):
-                for d in range(PER_HOST):
-                    hosts.start(h, "-m", "cooplift", "agent", "--id", f"d{PER_HOST * j + d}", *zenoh, "--connect",
+                for d in range(per_host):
+                    hosts.start(h, "-m", "cooplift", "agent", "--id", f"d{per_host * j + d}", *zenoh, "--connect",
                                 sim_for[h], log=Path(tmp) / f"agent-{j}-{d}.log")
             code = sim.wait(timeout=600)
             if not report.exists():
@@ -147,7 +148,7 @@ def measure_hosts(k: int, duration_s: float) -> dict:
             hosts.close()
     if "timing" not in doc or doc.get("realtime_factor") is None:
         raise RuntimeError(f"--hosts {k}: {doc.get('failure')}")
-    return {"variant": "hosts", "drones": n, "hosts": k, "agents_per_host": PER_HOST,
+    return {"variant": "hosts", "drones": n, "hosts": k, "agents_per_host": per_host,
             "realtime_factor": doc["realtime_factor"], "tick_ms_p50": doc["timing"]["tick_ms"],
             "deadline_misses": doc["deadline_misses"], "status": doc["status"]}
 
@@ -156,9 +157,9 @@ def run(json_path: str | None = None, quick: bool = False, hosts: int | None = N
     teams = (3, 8) if quick else TEAMS
     rows = []
     if hosts is not None:  # the same team on loopback, then across the namespaces
-        n = PER_HOST * hosts
-        ours = {"variant": "cooplift", **measure(n, 2.0 if quick else 30.0, free_port())}
-        across = measure_hosts(hosts, 2.0 if quick else 30.0)
+        per_host = QUICK_PER_HOST if quick else PER_HOST
+        ours = {"variant": "cooplift", **measure(per_host * hosts, 2.0 if quick else 30.0, free_port())}
+        across = measure_hosts(hosts, 2.0 if quick else 30.0, per_host)
         across["vs_loopback"] = across["realtime_factor"] / ours["realtime_factor"]
         rows += [ours, across]
         teams = ()

@@ -59,14 +59,14 @@ def test_bench_swarm_writes_contract_json(tmp_path):
 
 @pytest.mark.skipif(cannot_make_namespaces() is not None, reason=str(cannot_make_namespaces()))
 def test_bench_swarm_across_network_namespaces(tmp_path):
-    """--hosts 1: 16 agents in a namespace of their own, reachable only through the simhost's router; the same team on
-    loopback beside it, and every namespace removed after."""
+    """--hosts 1: agents in a namespace of their own (--quick: 4, the full benchmark 16), reachable only through the
+    simhost's router; the same team on loopback beside it, and every namespace removed after."""
     path = tmp_path / "hosts.json"
     assert main(["bench", "swarm", "--hosts", "1", "--quick", "--json", str(path)]) == 0
     rows = json.loads(path.read_text())["results"]
-    assert [(r["variant"], r["drones"]) for r in rows] == [("cooplift", 16), ("hosts", 16)]
+    assert [(r["variant"], r["drones"]) for r in rows] == [("cooplift", 4), ("hosts", 4)]
     across = rows[1]
-    assert across["hosts"] == 1 and across["agents_per_host"] == 16 and across["realtime_factor"] > 0
+    assert across["hosts"] == 1 and across["agents_per_host"] == 4 and across["realtime_factor"] > 0
     assert across["vs_loopback"] == across["realtime_factor"] / rows[0]["realtime_factor"]
     mine = f"cl{os.getpid() % 100000}"  # (this process's: the netns test may be making its own meanwhile)
     assert not [n for n in ip("netns", "list").stdout.split() if n.startswith(mine)]
