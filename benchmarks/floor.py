@@ -51,8 +51,8 @@ def messages(n: int) -> dict[str, bytes]:
 
 
 WARM_TICKS = 5  # unmeasured first ticks, each sent again each second until answered: a peer's liveliness token can
-# reach the simhost before the planner's session has heard of that agent's subscription to its reference (the put
-# then goes nowhere; once in one run of the suite here). The runtime's deadline covers the same race.
+# reach the simhost before its publishers have heard of that peer's subscription (the put then goes nowhere; once
+# in one run of the suite here, with the planner's references). The runtime's deadline covers the same race.
 EXPRESS = False  # the default (batched) publishers, as the runtime declares them: on loopback they beat express
 # ones (3 / 16 / 64 drones: 164 / 49 / 13x against 153 / 40 / 10x, 2026-12-21), the N state puts of a tick going
 # out together; --express measures them
