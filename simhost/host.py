@@ -22,7 +22,7 @@ from cooplift.report import Outcome, Report, Status
 from cooplift.scenario import START_GAP_M, Scenario, Wind
 from cooplift.sensors import SensorModel
 from cooplift.simhost.failsafe import Failsafe
-from cooplift.state import BOX_DIM, POS, QUAT, RATE, VEL
+from cooplift.state import BOX_DIM, DRONE_DIM, POS, QUAT, RATE, VEL
 from cooplift.wire import (
     Clock,
     Command,
@@ -43,6 +43,9 @@ _LOG = logging.getLogger("cooplift.sim")
 LOST_TILT_DEG = 60.0  # a drone tilted past this has lost control: the mission fails
 MAX_FALLBACKS = 20  # this many solver failures in a row and a drone's controller has failed: the mission fails
 DIVERGED = (1e4, 1e3, 1e4)  # |position| [m], |velocity| [m/s], |body rate| [rad/s] beyond which the state diverged
+_STATE_BOUND = np.full(DRONE_DIM, np.finfo(float).max)  # |x| of a drone's state within these: not diverged
+_STATE_BOUND[POS], _STATE_BOUND[VEL], _STATE_BOUND[RATE] = DIVERGED  # (a quaternion only finite)
+_UPRIGHT_COS = 0.51  # cos(tilt) = cos(roll) cos(pitch) above this: both within 59.3 deg, none past LOST_TILT_DEG
 ENDED_PHASES = (Phase.SETDOWN, Phase.LANDING, Phase.DONE)
 
 
@@ -77,6 +80,7 @@ class SimHost:
         self.s, self.run = scenario, run
         self.clock = "lockstep"  # told to joining agents (the simhost process sets its own)
         self.ref_in_state = False  # told to joining agents too: their states carry their references (SimProcess)
+        self._spans: tuple[tuple, np.ndarray] = ((), np.zeros(0))  # (world ids, their rotor spans [m])
         self.world = World.from_scenario(scenario)
         self.rec = Recorder(scenario)
         self.trace = Trace() if trace else None
@@ -375,7 +379,23 @@ class SimHost:
         self.end(Outcome.internal(what, self.world.t_s))
 
     def _check(self) -> str | None:
-        """The physical failures, the integrator's first: a blown-up state is not a drone's fault."""
+        """The physical failures, the integrator's first: a blown-up state is not a drone's fault. Each has a test
+        of a few array operations that passes on every tick of a flight; only a tick that fails it is looked at
+        closely (the checks cost a fifth of the simhost's step at 16 drones when each was made every tick)."""
+        w = self.world
+        x = w.states
+        if not ((np.abs(x) <= _STATE_BOUND).all() and (np.abs(w.box) <= DIVERGED[0]).all()):  # (NaN fails it too)
+            failure = self._diverged()
+            if failure is not None:
+                return failure
+        qx, qy = x[:, QUAT.start + 1], x[:, QUAT.start + 2]
+        if not (1.0 - 2.0 * (qx * qx + qy * qy) > _UPRIGHT_COS).all():  # cos of the tilt of the body's z axis
+            for i, tilt in zip(w.ids, tilts_deg(x[:, QUAT]).tolist(), strict=True):
+                if tilt > LOST_TILT_DEG:
+                    return f"drone {i} lost control at t = {w.t_s:.1f} s (tilt {tilt:.0f} deg)"
+        return self._collision()
+
+    def _diverged(self) -> str | None:
         w = self.world
         x = w.states
         limits = np.array(DIVERGED)
@@ -387,10 +407,7 @@ class SimHost:
             return (f"the simulation diverged at t = {w.t_s:.1f} s ({who}'s state is non-finite or beyond "
                     f"{DIVERGED[0]:g} m, {DIVERGED[1]:g} m/s): the RK4 integrator at physics_dt = {w.physics_dt:g} s "
                     f"cannot follow it; a smaller physics_dt, softer ropes or a heavier box")
-        for i, tilt in zip(w.ids, tilts_deg(x[:, QUAT]).tolist(), strict=True):
-            if tilt > LOST_TILT_DEG:
-                return f"drone {i} lost control at t = {w.t_s:.1f} s (tilt {tilt:.0f} deg)"
-        return self._collision()
+        return None
 
     def _collision(self) -> str | None:
         """Two drones closer than a rotor span (either in the air) have collided."""
@@ -398,7 +415,14 @@ class SimHost:
         if len(w.ids) < 2:
             return None
         pos = w.states[:, POS]
-        span = np.array([w.vehicles[i].span_m for i in w.ids])
+        ids = tuple(w.ids)
+        if self._spans[0] != ids:  # (the team's rotor spans, until a drone joins)
+            self._spans = ids, np.array([w.vehicles[i].span_m for i in ids])
+        span = self._spans[1]
+        apart = pos[:, None, :] - pos[None, :, :]
+        reach = 1.01 * float(span.max())  # (none closer than this but each to itself: no pair is looked at closely)
+        if np.count_nonzero(np.einsum("ijk,ijk->ij", apart, apart) < reach * reach) == len(pos):
+            return None
         d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
         airborne = pos[:, 2] > 0.02
         hit = (d < np.maximum(span[:, None], span[None, :])) & (airborne[:, None] | airborne[None, :])

@@ -228,6 +228,28 @@ def _hovering_host(write_toml, starts):
     return host, PlannerNode(s)
 
 
+@pytest.mark.parametrize(("roll_deg", "pitch_deg", "lost"), [(61, 0, True), (0, -61, True), (59, 0, False),
+                                                             (45, 45, False), (-50, 55, False), (170, 0, True)])
+def test_a_drone_tilted_past_60_deg_has_lost_control_and_one_within_has_not(write_toml, roll_deg, pitch_deg, lost):
+    """The simhost's checks (SimHost._check) at the boundary: a tilt past LOST_TILT_DEG in roll or pitch fails the
+    run with that tilt; within it (even where the body's z axis leans further, 45 and 45 deg) nothing fails."""
+    from cooplift.state import euler_to_quat
+
+    host, _ = _hovering_host(write_toml, {"a": (0.0, 0.0, 5.0)})
+    host.world.states[0, 6:10] = euler_to_quat(np.deg2rad([roll_deg, pitch_deg, 0.0]))
+    failure = host._check()
+    assert (failure is not None) == lost, failure
+    if lost:
+        assert failure == f"drone a lost control at t = 0.0 s (tilt {max(abs(roll_deg), abs(pitch_deg))} deg)"
+
+
+@pytest.mark.parametrize("value", [np.inf, -np.inf, np.nan])
+def test_a_non_finite_attitude_is_a_diverged_state(write_toml, value):
+    host, _ = _hovering_host(write_toml, {"a": (0.0, 0.0, 1.0)})
+    host.world.states[0, 7] = value
+    assert "the simulation diverged" in (host._check() or "")
+
+
 def test_drones_that_touch_have_collided(write_toml):
     host, planner = _hovering_host(write_toml, {"a": (0.0, 0.0, 1.0), "b": (0.5, 0.0, 1.0)})
     host.world.states[1, 0] = 0.05  # b blown into a (the physics has no drone-drone contact)
