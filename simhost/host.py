@@ -396,6 +396,7 @@ class SimHost:
         return self._collision()
 
     def _diverged(self) -> str | None:
+        """Why the state diverged (which drone, or the box), if it did."""
         w = self.world
         x = w.states
         limits = np.array(DIVERGED)
@@ -423,7 +424,7 @@ class SimHost:
         reach = 1.01 * float(span.max())  # (none closer than this but each to itself: no pair is looked at closely)
         if np.count_nonzero(np.einsum("ijk,ijk->ij", apart, apart) < reach * reach) == len(pos):
             return None
-        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+        d = np.linalg.norm(apart, axis=2)
         airborne = pos[:, 2] > 0.02
         hit = (d < np.maximum(span[:, None], span[None, :])) & (airborne[:, None] | airborne[None, :])
         np.fill_diagonal(hit, False)
