@@ -39,10 +39,10 @@ class Answer:
     stepped: bool = False  # the controller ran (a fault injection's slow step goes here)
 
 
-def _p90_higher(values) -> int:
-    """np.percentile(values, 90, method="higher") of a few hundred ticks, without numpy's per-call overhead."""
+def _median_higher(values) -> int:
+    """np.percentile(values, 50, method="higher") of a few hundred ticks, without numpy's per-call overhead."""
     ordered = sorted(values)
-    return int(ordered[math.ceil(0.9 * (len(ordered) - 1))])
+    return int(ordered[math.ceil(0.5 * (len(ordered) - 1))])
 
 
 class AgentNode:
@@ -145,8 +145,11 @@ class AgentNode:
         waiting = state.tick - min(unheard) if unheard else 0  # not arrived when this state was taken: their lag is
         # at least this (a stall, before it ends; no heard_cmd: nothing to tell, as from a MAVLink bridge)
         if not self.realtime:  # the smallest lead that works: a longer one lets the clock stop waiting, run ahead
-            self.lags.extend(samples)  # of the agent and lengthen its lag (so the 90th percentile of 5 s)
-            return min(_p90_higher(self.lags) if self.lags else 0, MAX_LEAD_TICKS)
+            self.lags.extend(samples)  # of the agent and lengthen its lag, for good (so the median of 5 s: with the
+            # 90th percentile, an agent whose lags were 2 and now and then 3 led by 3, the clock ran ahead of it and its
+            # lags stayed 2-3; it tracked 4x worse and 6 of 17 runs beside a hog did not finish; a lag above the median
+            # costs that tick's command, and the clock, waiting for the next, keeps in step with the agent)
+            return min(_median_higher(self.lags) if self.lags else 0, MAX_LEAD_TICKS)
         if not self.late and max([*samples, waiting]) > 0:
             self.late = True
             self.lags.append(MAX_LEAD_TICKS)

@@ -4,7 +4,9 @@ tests/test_barrier.py drives it with scripted times (a first slow tick, a stall,
 Realtime: tick k's messages are due by the wall-clock time of tick k+1, and tick k+1 starts then. The first tick that
 has a plan starts the clock (the first solves and routes take what they take, and are not counted as misses), and a
 clock found stopped (the loop itself stalled) goes on from where it is rather than race to catch up. Lockstep: a tick
-waits deadline_s for its messages, and with --speed lasts at least min_tick_s."""
+waits deadline_s for its plan, an agent deadline_s from when its state went out (a state that carries its reference
+goes out once the plan is in, and the planner's time is not the agent's), and with --speed a tick lasts at least
+min_tick_s."""
 
 from __future__ import annotations
 
@@ -34,6 +36,14 @@ class Pacer:
         if (behind := now - self.due(k + 1)) > self.stall_s:
             self.t0 += behind  # stopped, not slow: go on from here
         return self.due(k + 1)
+
+    def answers_due(self, due: float, states_out: float | None) -> float:
+        """When the tick's commands are due, its messages being due at `due` and its states sent at `states_out`
+        (None: not yet). Lockstep gives an agent deadline_s from its state, as before states waited for the plan:
+        the planner's time is not the agent's."""
+        if self.realtime or states_out is None:
+            return due
+        return max(due, states_out + self.deadline_s)
 
     def next_start(self, k: int, tick_start: float, now: float) -> float:
         """Tick k (started at tick_start) has flown at `now`: the wall time the next tick may start."""

@@ -78,6 +78,7 @@ class SimProcess:
         # not wait for the planner, and a drone flown through MAVLink gets its state from its bridge
         self.host.ref_in_state = opts.clock == "lockstep" and not opts.via_mavlink
         self._states_held: list = []  # (publisher, DroneState) of this tick, until the plan's references come
+        self._states_out: float | None = None  # the wall time this tick's states went out (None: not yet)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.gate = wire.Gate(_LOG.warning)
         self.joins: list[tuple[object, JoinRequest, float]] = []  # (query, request, since) for the next boundary
@@ -149,10 +150,11 @@ class SimProcess:
                 pub = self.pub_state[msg.id] = self.z.declare_publisher(key(msg.id))
             out.append((pub, msg))
         if self.host.ref_in_state:
-            self._states_held = out  # (sent by _plan)
+            self._states_held, self._states_out = out, None  # (sent by _plan)
         else:
             for pub, msg in out:
                 pub.put(wire.encode(msg))
+            self._states_out = time.perf_counter()
         return snap
 
     def _send_states(self, plan: Plan) -> None:
@@ -162,6 +164,7 @@ class SimProcess:
         refs = {r.id: r for r in plan.refs}
         for pub, msg in held:
             pub.put(wire.encode(msgspec.structs.replace(msg, ref=refs.get(msg.id))))
+        self._states_out = time.perf_counter()
 
     @property
     def telemetry_chunks(self) -> int:
@@ -500,7 +503,8 @@ class SimProcess:
     def _gather(self, deadline: float) -> None:
         """Hand the inbox to the barrier until it is complete or the deadline passes."""
         b = self.barrier
-        while not b.complete and not self.planner_lost and (left := deadline - time.perf_counter()) > 0:
+        while not b.complete and not self.planner_lost and \
+                (left := self.pacer.answers_due(deadline, self._states_out) - time.perf_counter()) > 0:
             self._take(left)
             b.forget(self.leaves, self.vehicles_ready)  # an agent that vanished is not waited for
 

@@ -4,6 +4,7 @@ leaves mid-wait, a first tick with no plan)."""
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -202,6 +203,25 @@ def test_an_agent_behind_its_inbox_answers_the_newest_tick_not_a_backlog():
     assert answer.stepped and node.last_tick == 11  # tick 10 was never stepped: the newest won
 
 
+def test_a_slow_lockstep_agent_leads_by_its_usual_lag_not_its_longest():
+    """Answers that can first fly 2 ticks after their state, one in five 3: the agent sends each command 2 ticks
+    ahead. Leading by 3 (the 90th percentile) let the clock stop waiting for it and run ahead: its lags then stayed
+    2-3, it tracked 4x worse, and the slow-agent fault failed 6 runs of 17 beside a hog."""
+    import msgspec
+
+    from cooplift import wire
+
+    node, answered = _agent(), {}  # state tick -> the tick its command was for
+    for k in range(10, 70):
+        heard = None
+        if k - 3 in answered:  # the simhost heard the answer to the state of 3 ticks ago, and when it could fly
+            heard = (answered[k - 3], k - 3 + (3 if k % 5 == 0 else 2))
+        answer = node.take(msgspec.structs.replace(_state(k), ref=_ref(k), heard_cmd=heard))
+        if answer.send is not None:
+            answered[k] = wire.decode(Command, answer.send)[0].tick
+    assert node.lead == 2 and node.max_lead == 2, (node.lead, node.max_lead)
+
+
 def test_an_agent_refuses_a_state_its_controller_cannot_take_and_steps_on_the_next():
     import msgspec
 
@@ -267,3 +287,16 @@ def test_a_stopped_realtime_clock_goes_on_from_where_it_is_and_lockstep_waits_it
     lock = Pacer(realtime=False, tick_s=0.05, deadline_s=2.0, min_tick_s=0.05)
     assert lock.deadline(3, now=1.0, planned=True) == 3.0 and lock.next_start(3, tick_start=1.0, now=1.01) == 1.05
     assert Pacer(realtime=False, tick_s=0.1, deadline_s=2.0).next_start(3, tick_start=1.0, now=1.01) == 1.0
+
+
+def test_a_lockstep_agent_has_its_deadline_from_its_state_and_the_realtime_clock_none_of_its_own():
+    """States held for the plan go out late: the agents' time runs from then, not from the tick's start."""
+    from cooplift.simhost.pacer import Pacer
+
+    lock = Pacer(realtime=False, tick_s=0.1, deadline_s=0.04)
+    due = lock.deadline(3, now=1.0, planned=True)
+    assert lock.answers_due(due, states_out=None) == due  # waiting for the plan: the tick's own deadline
+    assert lock.answers_due(due, states_out=1.03) == pytest.approx(1.07)  # 30 ms for the plan: the agents still have 40
+    assert lock.answers_due(due, states_out=0.99) == due  # (never before the tick's own)
+    clock = Pacer(realtime=True, tick_s=0.1, deadline_s=2.0, t0=0.0, paced=True)
+    assert clock.answers_due(0.4, states_out=0.38) == 0.4  # realtime: the wall clock decides
