@@ -245,8 +245,7 @@ def fly(launch: Launch, on_progress=None) -> tuple[Report | None, str | None]:
                     return None, _died("the recorder (cooplift view)", view)
             _start_team(launch)
             while sim.proc.poll() is None:
-                dead = None if flying else next((c for c in launch.children if c.name not in ("sim", "view")
-                                                 and c.proc.poll() is not None), None)
+                dead = None if flying else failed_in_startup(launch.children)
                 if dead is not None:  # the simhost would wait its whole start timeout for it
                     not_started = f"not started: {_died(dead.name, dead)}"
                     break
@@ -319,6 +318,14 @@ def _start_team(launch: Launch) -> None:
     launch.start_planner()
     for d in launch.scenario.drones:
         launch.start_drone(d.id)
+
+
+def failed_in_startup(children: list[Child]) -> Child | None:
+    """A child of the team that has died, before the flight began as far as the launcher has heard. Exit 0 is not
+    one: a peer exits 0 when the simhost has ended the run, and a short mission on a loaded machine ends before the
+    launcher has read a progress message past tick 0 (reported 'not started: planner exited (code 0)', 2 and 3 runs in
+    12 of a 2 s, 16-drone mission beside stress-ng); the simhost's own exit then says how the run ended."""
+    return next((c for c in children if c.name not in ("sim", "view") and c.proc.poll() not in (None, 0)), None)
 
 
 def _not_started(launch: Launch, sim: Child, last, failure: str) -> Report:

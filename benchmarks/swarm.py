@@ -109,7 +109,7 @@ def measure_floor(n: int, ticks: int, port: int, express: bool = False, work: bo
 
 
 PER_HOST = 16  # --hosts K: agents per network namespace
-QUICK_PER_HOST = 4  # --hosts K --quick: the smoke test of the plumbing, not of a loaded machine's start of 16
+QUICK_PER_HOST = 4  # --hosts K --quick: the smoke test of the plumbing (the suite's), not a measurement
 
 
 def measure_hosts(k: int, duration_s: float, per_host: int = PER_HOST) -> dict:

@@ -416,6 +416,27 @@ def test_an_agent_that_dies_in_start_up_fails_the_run_at_once_with_its_last_word
     assert "agent-d2.log" in report["failure"] and time.monotonic() - start < 60.0
 
 
+def test_a_peer_that_exits_0_in_start_up_is_not_a_start_failure_and_one_that_dies_is(tmp_path):
+    """A peer exits 0 when the simhost has ended the run: a short mission on a loaded machine can end before the
+    launcher has heard a progress message past tick 0, and was reported 'not started: planner exited (code 0)'."""
+    from cooplift.app.launcher import Child, failed_in_startup
+
+    def child(name: str, code: int | None) -> Child:
+        script = "import time; time.sleep(60)" if code is None else f"raise SystemExit({code})"
+        proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+        if code is not None:
+            proc.wait(timeout=30)
+        return Child(name, proc, tmp_path / f"{name}.log")
+
+    done, flying, sim = child("planner", 0), child("agent-d1", None), child("sim", 1)
+    crashed = child("agent-d2", 3)
+    try:
+        assert failed_in_startup([sim, done, flying]) is None  # (the simhost's own exit is handled apart)
+        assert failed_in_startup([sim, done, flying, crashed]) is crashed
+    finally:
+        reap(flying.proc)
+
+
 @pytest.fixture
 def full_disk(tmp_path):
     """A 64 KiB tmpfs, filled to its last 12 KiB (room for the logs, not for a report or a trace)."""
