@@ -451,6 +451,8 @@ class Keys:
             return parts[1], None, None
         if len(parts) == 3 and parts[1] == "vehicle":
             return "vehicle", parts[2], None
+        if len(parts) == 3 and parts[1] == "view":
+            return "view", None, parts[2]
         if len(parts) == 4 and parts[1] == "agent":
             return "agent", parts[2], parts[3]
         return "", None, None

@@ -33,6 +33,7 @@ TELEMETRY_HZ = 50.0  # --via-mavlink: the vehicles' telemetry rate, at least (PX
 VEHICLE_WAIT_S = 30.0  # --via-mavlink: a join waits this long for its vehicle to be armed in offboard
 LEASE_S = LEASE_MS / 1e3
 STALL_S = LEASE_S / 2  # the simhost's loop late by this much was itself stopped (logged; realtime resumes from it)
+VIEWS_FINISH_S = 10.0  # at its end the simhost waits this long at most for each viewer to have read the run
 STALL_BLAME_S = 3 * LEASE_S  # a peer lost this soon after a stall past the lease was lost to that stall
 
 
@@ -92,6 +93,7 @@ class SimProcess:
         self.leaves: list[str] = []
         self.tokens: dict[str, str] = {}  # drone id -> the liveliness token of its agent
         self.dead_tokens: set[str] = set()
+        self.views: set[str] = set()  # the tokens of the viewers (recorders) attached: the end waits for them
         self.planner_alive = False
         self.vehicles_ready: set[str] = set()  # --via-mavlink: drones whose emulated vehicle is armed in offboard
         self.external_states: dict[str, np.ndarray] = {}  # the latest measured state of each external drone
@@ -282,6 +284,8 @@ class SimProcess:
             if not alive and drone_id in self.host.joined and drone_id not in self.leaves:
                 self.autopilot_left[drone_id] = "its vehicle vanished"
                 self.leaves.append(drone_id)
+        elif role == "view":
+            (self.views.add if alive else self.views.discard)(token)
         elif role == "agent":
             if alive:
                 self.live_tokens.add((drone_id, token))
@@ -424,7 +428,23 @@ class SimProcess:
                 _LOG.error(f"internal error: {type(exc).__name__}: {exc}")
                 h.internal_error(f"in the simhost: {type(exc).__name__}: {exc}")
             self.wall_s = 0.0 if t0 is None else time.perf_counter() - t0
-            return self._end()
+            report = self._end()
+            self._let_views_finish()
+            return report
+
+    def _let_views_finish(self) -> None:
+        """Before the session closes (which drops what its links have not sent): until every viewer, having read
+        the run's last progress message, has gone, or VIEWS_FINISH_S. A viewer lagging on a loaded machine lost
+        the last snapshot of the demo's recording (1262 rows of 1263), and one frozen past the lease is gone anyway."""
+        end = time.perf_counter() + VIEWS_FINISH_S
+        try:
+            while self.views and (left := end - time.perf_counter()) > 0:
+                self._take(left)
+        except KeyboardInterrupt:  # a signal now ends the wait, not the report (it is noted, not obeyed)
+            return
+        if self.views:
+            _LOG.warning(f"{len(self.views)} viewer(s) had not read the run's end within {VIEWS_FINISH_S:g} s: "
+                         "their recordings may lack its last ticks")
 
     def _start(self) -> bool:
         """Warm the physics and wait for the planner and the initial team; False if the run ended meanwhile."""

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+import zenoh
 
 from cooplift import wire
 from cooplift.app.launcher import processes_of
@@ -202,6 +203,28 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
     verify(rrd)
     frames = rows_per_entity(rrd)["/world/drones/d1"]
     assert 0 < frames < round(report["sim_time_s"] / 0.1) - 100  # it joined after 5 s and left before the end
+
+
+def test_the_simhost_keeps_its_session_until_its_viewers_have_read_the_end(launched, short_drones):
+    """A viewer stops at the run's last progress message; the simhost closes its session (which drops what its links
+    have not sent yet) only once every viewer has gone. Here the test's own token stands for a viewer that is late:
+    the simhost waits for it, and ends at once when it goes. (Closing at once, the demo's recorder once lost its
+    last snapshot on a loaded machine: 1262 rows of 1263.)"""
+    run = launched(short_drones)
+    sim_gone: queue.SimpleQueue = queue.SimpleQueue()
+    watch = run.session.liveliness().declare_subscriber(
+        run.keys.alive_sim, lambda s: sim_gone.put(s.kind) if s.kind == zenoh.SampleKind.DELETE else None)
+    viewer = run.session.liveliness().declare_token(run.keys.alive_view("late"))
+    try:
+        run.wait_for(lambda p: p.ended, timeout_s=120.0)
+        with pytest.raises(queue.Empty):  # (up to simhost.process.VIEWS_FINISH_S, 10 s, it would wait)
+            sim_gone.get(timeout=3.0)
+        assert run.proc.poll() is None
+    finally:
+        viewer.undeclare()
+        watch.undeclare()
+    code, report = run.finish(timeout_s=60.0)
+    assert code == 0 and report["ok"], report["failure"]
 
 
 def _garbage(drone_id: str) -> list[tuple[str, bytes]]:

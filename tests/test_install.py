@@ -54,6 +54,7 @@ def test_a_plain_install_runs_the_demo_from_another_folder_and_flies_the_local_r
     pids = {i: d["pid"] for i, d in report["drones"].items()}
     assert set(pids) == {"d1", "d2", "d3", "d4"} and len(set(pids.values())) == 4
     assert (latest / "logs" / "agent-d4.log").is_file()
+    assert "had not read the run's end" not in (latest / "logs" / "sim.log").read_text()  # the recorder stopped there
     verify(latest / "recording.rrd")  # recorded by a `cooplift view` process
     rows = rows_per_entity(latest / "recording.rrd")
     assert rows["/world/drones/d1"] == round(report["sim_time_s"] / 0.1) + 1 and rows["/world/drones/d4"] > 0

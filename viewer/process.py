@@ -1,20 +1,26 @@
 """`cooplift view`: a rerun recording of a running mission, from any machine on its Zenoh network. It subscribes to
 the snapshots, the plans and the commands, logs tick k once snapshot k+1 shows the tick is over, and leaves without
-disturbing anyone (the simhost never waits for it). Transport only: the logging is viewer.log's."""
+disturbing anyone (the simhost's clock never waits for it). It stops at the run's last progress message, which comes
+after every snapshot on the same link (data of one publisher session, one priority), and the simhost's end waits for
+that: stopping when the simhost's token vanished, as it did, lost the last snapshot of the demo's recording on a
+loaded machine (its session closed before its link had sent everything, or the token's end, a declaration, came
+first). Transport only: the logging is viewer.log's."""
 
 from __future__ import annotations
 
 import logging
 import queue
 import secrets
+import time
 from pathlib import Path
 
 from cooplift import wire
 from cooplift.viewer.log import RunLog
-from cooplift.wire import Command, Keys, Plan, Snapshot
+from cooplift.wire import Command, Keys, Plan, Progress, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 
 _LOG = logging.getLogger("cooplift.view")
+GONE_GRACE_S = 2.0  # the simhost gone (killed, or its wait for us over): what was on its way still comes this long
 
 
 def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start_timeout_s: float = 30.0) -> int:
@@ -33,18 +39,28 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
             z.declare_subscriber(keys.plan, lambda s: inbox.put(("plan", None, s.payload.to_bytes()))),
             z.declare_subscriber(keys.all_cmds,
                                  lambda s: inbox.put(("cmd", str(s.key_expr), s.payload.to_bytes()))),
+            z.declare_subscriber(keys.progress, lambda s: inbox.put(("progress", None, s.payload.to_bytes()))),
             z.liveliness().declare_token(keys.alive_view(secrets.token_hex(4))),
         ]
         _LOG.info(f"recording run {run!r} to {' and '.join(str(w) for w in (rrd, stream) if w)}")
         current: Snapshot | None = None
         plans: dict[int, Plan] = {}
         commands: dict[int, dict[str, Command]] = {}
+        gone_at = None  # when the simhost's token vanished
         try:
             while True:
-                kind, key, payload = inbox.get()  # Ctrl-C here: the recording so far is closed and kept
-                if kind == "gone":
+                try:  # Ctrl-C here: the recording so far is closed and kept
+                    kind, key, payload = inbox.get(timeout=None if gone_at is None else
+                                                   max(gone_at + GONE_GRACE_S - time.monotonic(), 0.0))
+                except queue.Empty:
                     break
-                if kind == "plan":
+                if kind == "gone":
+                    gone_at = time.monotonic()
+                elif kind == "progress":
+                    progress = gate.accept(Progress, keys.progress, payload)
+                    if progress is not None and progress.ended:
+                        break  # every snapshot of the run came before it
+                elif kind == "plan":
                     plan = gate.accept(Plan, keys.plan, payload)
                     if plan is not None and (current is None or plan.tick <= current.tick + wire.TICK_WINDOW):
                         plans[plan.tick] = plan
