@@ -227,6 +227,37 @@ def test_the_simhost_keeps_its_session_until_its_viewers_have_read_the_end(launc
     assert code == 0 and report["ok"], report["failure"]
 
 
+def test_a_recorder_behind_at_the_run_s_end_still_records_every_tick(launched, tmp_path, short_drones, local_report):
+    """The launcher's recorder (--rrd) frozen (SIGSTOP) over the run's end, well within the 1 s lease, so that the last
+    snapshots and the end reach it together: its recording still holds every tick to the last. It used to stop as
+    soon as it heard of the end, and zenoh-python hands each subscription's messages over on a thread of its own:
+    the end came with snapshots still to come (the demo on CI: 1262 and 1255 rows of 1263)."""
+    from tests.test_viewer import rows_per_entity, verify
+
+    end_s = local_report(short_drones)["sim_time_s"]  # (lockstep: the distributed run ends at the very tick)
+    rrd = tmp_path / "behind.rrd"
+    run = launched(short_drones, "--rrd", str(rrd), "--speed", "5")  # 0.3 s of wall time is 1.5 s of the run
+    run.wait_for(lambda p: p.t_s >= end_s - 1.5)
+    view = _pids_of(run.run, " view ")
+    assert len(view) == 1, view
+    os.kill(view[0], signal.SIGSTOP)
+    try:
+        frozen = time.monotonic()
+        while time.monotonic() - frozen < 0.6:  # until the end is out (or 0.6 s: the lease is 1 s)
+            try:
+                msg, _ = wire.decode(Progress, run.progress.get(timeout=0.05))
+            except queue.Empty:
+                continue
+            if msg is not None and msg.ended:
+                break
+    finally:
+        os.kill(view[0], signal.SIGCONT)
+    code, report = run.finish()
+    assert code == 0 and report["sim_time_s"] == end_s, report["failure"]
+    verify(rrd)
+    assert rows_per_entity(rrd)["/world/drones/d1"] == round(end_s / 0.1) + 1
+
+
 def _garbage(drone_id: str) -> list[tuple[str, bytes]]:
     """Malformed messages for every key the processes read: bytes, NaN, wrong shapes, a wrong version."""
     keys = Keys("X")

@@ -1,14 +1,16 @@
 """`cooplift view`: a rerun recording of a running mission, from any machine on its Zenoh network. It subscribes to
 the snapshots, the plans and the commands, logs tick k once snapshot k+1 shows the tick is over, and leaves without
-disturbing anyone (the simhost's clock never waits for it). It stops at the run's last progress message, which comes
-after every snapshot on the same link (data of one publisher session, one priority), and the simhost's end waits for
-that: stopping when the simhost's token vanished, as it did, lost the last snapshot of the demo's recording on a
-loaded machine (its session closed before its link had sent everything, or the token's end, a declaration, came
-first). Transport only: the logging is viewer.log's."""
+disturbing anyone (the simhost's clock never waits for it). It stops once it has the run's last snapshot, whose tick
+the last progress message names, and the simhost's end waits for that. Stopping when the simhost's token vanished,
+as it did, lost the last snapshots of the demo's recording on a loaded machine (1262 and 1255 rows of 1263); so
+would stopping at that progress message: zenoh-python runs each subscription's callbacks on a thread of its own, so
+the order of messages of different keys is not kept (the end came with 3 snapshots still to come, with a recorder
+SIGSTOPped 0.6 s in every 0.8). Transport only: the logging is viewer.log's."""
 
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import secrets
 import time
@@ -20,7 +22,8 @@ from cooplift.wire import Command, Keys, Plan, Progress, Snapshot
 from cooplift.zconfig import ZenohOptions, fetch_scenario, find_sim, open_session, watch_sim
 
 _LOG = logging.getLogger("cooplift.view")
-GONE_GRACE_S = 2.0  # the simhost gone (killed, or its wait for us over): what was on its way still comes this long
+END_WAIT_S = 10.0  # the run over: its last snapshot is on its way; at most this long
+GONE_GRACE_S = 2.0  # the simhost gone first (killed): what it had sent may still come for this long
 
 
 def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start_timeout_s: float = 30.0) -> int:
@@ -46,20 +49,20 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
         current: Snapshot | None = None
         plans: dict[int, Plan] = {}
         commands: dict[int, dict[str, Command]] = {}
-        gone_at = None  # when the simhost's token vanished
+        last_tick, until = math.inf, None  # the run's last tick once known; how long to wait for it [monotonic s]
         try:
-            while True:
+            while current is None or current.tick < last_tick:
                 try:  # Ctrl-C here: the recording so far is closed and kept
-                    kind, key, payload = inbox.get(timeout=None if gone_at is None else
-                                                   max(gone_at + GONE_GRACE_S - time.monotonic(), 0.0))
+                    kind, key, payload = inbox.get(timeout=None if until is None else
+                                                   max(until - time.monotonic(), 0.0))
                 except queue.Empty:
                     break
-                if kind == "gone":
-                    gone_at = time.monotonic()
+                if kind == "gone":  # killed, or its wait for us over: what is on its way, for a while
+                    until = until or time.monotonic() + GONE_GRACE_S
                 elif kind == "progress":
                     progress = gate.accept(Progress, keys.progress, payload)
                     if progress is not None and progress.ended:
-                        break  # every snapshot of the run came before it
+                        last_tick, until = progress.tick, time.monotonic() + END_WAIT_S
                 elif kind == "plan":
                     plan = gate.accept(Plan, keys.plan, payload)
                     if plan is not None and (current is None or plan.tick <= current.tick + wire.TICK_WINDOW):
