@@ -50,10 +50,12 @@ def test_a_slow_agent_misses_its_deadlines_and_the_team_still_carries_the_box(se
     """Every step of one agent slower than the tick's deadline: its commands come late (misses, counted); it sends
     them ahead of their tick, and meanwhile its drone flies the plan of the last one; the box stays up."""
     # three drones: with four, on the realtime clock beside a CPU hog, two of the on-time ones collided in the
-    # gather. Lockstep: a 40 ms deadline and steps 1.25 times it (the bench's 20 ms and 1.5 times: beside a hog the
-    # slow agent's step grew to twice the tick, it answered one state in two, 3 ticks ahead, and the team never
-    # settled, 1 run in 5; or it collided)
-    got = slow(seed, short_cruise, deadline_ms=40.0, over=1.25)
+    # gather. Lockstep: a 100 ms deadline (the scenario's tick) and steps 1.25 times it. A loaded machine's jitter is
+    # milliseconds whatever the deadline, and the slow agent keeps in step with the clock only while its step
+    # exceeds the deadline by more than that: with the bench's 20 ms and 1.5 times, beside a hog, its step grew to
+    # twice the tick and the team never settled (1 run in 5); with 40 ms and 1.25 times (10 ms to spare) the suite's
+    # own load once had d2 collide with d1 (CI, 2026-12-24). 100 ms: 3 of 3 beside stress-ng --cpu 3, 0.023 m.
+    got = slow(seed, short_cruise, deadline_ms=100.0, over=1.25)
     assert got["completed"], (got["failure"], got)
     assert got["deadline_misses"] > 50 and got["drones_lost"] == 0, got
     assert got["min_box_height_m"] > 0.5 and got["orphans"] == 0, got
