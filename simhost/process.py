@@ -433,9 +433,9 @@ class SimProcess:
             return report
 
     def _let_views_finish(self) -> None:
-        """Before the session closes (which drops what its links have not sent): until every viewer, having read
-        the run's last progress message, has gone, or VIEWS_FINISH_S. A viewer lagging on a loaded machine lost
-        the last snapshot of the demo's recording (1262 rows of 1263), and one frozen past the lease is gone anyway."""
+        """Before the session closes (which drops what its links have not sent): until every viewer, holding the
+        run's last snapshot, has gone, or VIEWS_FINISH_S. Closing at once, the demo's recorder lagging on a loaded
+        machine lost its last snapshot (1262 rows of 1263); one frozen past the lease is gone anyway."""
         end = time.perf_counter() + VIEWS_FINISH_S
         try:
             while self.views and (left := end - time.perf_counter()) > 0:
