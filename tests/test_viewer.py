@@ -262,3 +262,41 @@ def test_a_rigid_payload_is_recorded_oriented_with_its_ropes_at_the_hooks_and_it
     box, d1 = arrays["box/state"][-1, :3], arrays["d1/state"][-1, :3]
     assert abs(d1[0] - box[0]) > 1.3  # d1 flies above the bar's end, a metre out, plus its rope's lean (1.7 m here;
     # the slots of a point box: 0.9 m)
+
+
+def test_the_recorder_stops_once_it_holds_the_last_snapshot_the_end_names(tmp_path):
+    """viewer/process.py's Recorder with scripted messages and a real .rrd: the end (the last progress message) may
+    come before the last snapshots (zenoh-python hands each subscription's messages over on a thread of its own),
+    and the recorder waits for them; after a simhost that vanished without an end it waits a grace, not for ever."""
+    import msgspec
+
+    from cooplift import wire
+    from cooplift.scenario import load_scenario
+    from cooplift.simhost.host import SimHost
+    from cooplift.viewer.log import RunLog
+    from cooplift.viewer.process import GONE_GRACE_S, Recorder
+    from cooplift.wire import Keys, Phase, Progress
+
+    scenario = load_scenario(ROOT / "scenarios" / "paper-three.toml")
+    first = SimHost(scenario).snapshot()
+    world = [wire.encode(msgspec.structs.replace(first, tick=k, t_s=0.1 * k)) for k in range(6)]
+    end = wire.encode(Progress(tick=5, t_s=0.5, phase=Phase.DONE, waypoint=3, waypoints_total=3, drones=3,
+                               ended=True))
+    rrd = tmp_path / "r.rrd"
+    rec = Recorder(RunLog.open(scenario, rrd=rrd), Keys("r"), wire.Gate(lambda _: None))
+    assert rec.wait_s(0.0) is None  # the run is on: the next message may take as long as it takes
+    for payload in world[:3]:
+        rec.take("world", None, payload, now=1.0)
+    rec.take("progress", None, end, now=1.0)
+    assert not rec.done and rec.wait_s(1.0) > GONE_GRACE_S  # ticks 3-5 are still on their way
+    for payload in world[3:]:
+        assert not rec.done
+        rec.take("world", None, payload, now=1.1)
+    assert rec.done and rec.close() is None
+    assert rows_per_entity(rrd)["/world/drones/d1"] == 6
+
+    gone = Recorder(RunLog.open(scenario, rrd=tmp_path / "g.rrd"), Keys("r"), wire.Gate(lambda _: None))
+    gone.take("world", None, world[0], now=2.0)
+    gone.take("gone", None, None, now=2.0)
+    assert not gone.done and gone.wait_s(2.0) == GONE_GRACE_S
+    gone.close()

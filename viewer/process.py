@@ -46,46 +46,74 @@ def serve(opts: ZenohOptions, rrd: Path | None, stream: str | None = None, start
             z.liveliness().declare_token(keys.alive_view(secrets.token_hex(4))),
         ]
         _LOG.info(f"recording run {run!r} to {' and '.join(str(w) for w in (rrd, stream) if w)}")
-        current: Snapshot | None = None
-        plans: dict[int, Plan] = {}
-        commands: dict[int, dict[str, Command]] = {}
-        last_tick, until = math.inf, None  # the run's last tick once known; how long to wait for it [monotonic s]
+        rec = Recorder(log, keys, gate)
         try:
-            while current is None or current.tick < last_tick:
+            while not rec.done:
                 try:  # Ctrl-C here: the recording so far is closed and kept
-                    kind, key, payload = inbox.get(timeout=None if until is None else
-                                                   max(until - time.monotonic(), 0.0))
+                    item = inbox.get(timeout=rec.wait_s(time.monotonic()))
                 except queue.Empty:
                     break
-                if kind == "gone":  # killed, or its wait for us over: what is on its way, for a while
-                    until = until or time.monotonic() + GONE_GRACE_S
-                elif kind == "progress":
-                    progress = gate.accept(Progress, keys.progress, payload)
-                    if progress is not None and progress.ended:
-                        last_tick, until = progress.tick, time.monotonic() + END_WAIT_S
-                elif kind == "plan":
-                    plan = gate.accept(Plan, keys.plan, payload)
-                    if plan is not None and (current is None or plan.tick <= current.tick + wire.TICK_WINDOW):
-                        plans[plan.tick] = plan
-                elif kind == "cmd":
-                    cmd = gate.accept(Command, key, payload, drone_id=Keys.drone_of(key))
-                    if cmd is not None and (current is None or cmd.tick <= current.tick + wire.TICK_WINDOW):
-                        commands.setdefault(cmd.tick, {})[cmd.id] = cmd
-                else:
-                    snap = gate.accept(Snapshot, keys.world, payload)
-                    if snap is None or (current is not None and not
-                                        current.tick < snap.tick <= current.tick + wire.TICK_WINDOW):
-                        continue  # a repeated tick (the first one stands), or one from nowhere
-                    if current is not None:  # tick current.tick is over: everything for it has come
-                        log.tick(current, plans.pop(current.tick, None), commands.pop(current.tick, {}))
-                        plans = {t: p for t, p in plans.items() if t > current.tick}
-                        commands = {t: c for t, c in commands.items() if t > current.tick}
-                    current = snap
+                rec.take(*item, now=time.monotonic())
         finally:
-            if current is not None:
-                log.tick(current, plans.get(current.tick), commands.get(current.tick, {}))
-            problem = log.close()
+            problem = rec.close()
             if problem:
                 _LOG.info(f"warning: {problem}")
             _LOG.info(f"wrote {rrd}" if rrd else "stream closed")
     return 0
+
+
+class Recorder:
+    """The viewer's tick logic, without Zenoh (tests/test_viewer.py feeds it scripted messages): each message of the
+    run in, tick k logged once snapshot k+1 shows it is over, done once it holds the run's last snapshot."""
+
+    def __init__(self, log: RunLog, keys: Keys, gate: wire.Gate) -> None:
+        self.log, self.keys, self.gate = log, keys, gate
+        self.current: Snapshot | None = None
+        self.plans: dict[int, Plan] = {}
+        self.commands: dict[int, dict[str, Command]] = {}
+        self.last_tick, self.until = math.inf, None  # the run's last tick once known; how long to wait for it
+
+    @property
+    def done(self) -> bool:
+        return self.current is not None and self.current.tick >= self.last_tick
+
+    def wait_s(self, now: float) -> float | None:
+        """How long the next message may take (None: for ever, while the run is on)."""
+        return None if self.until is None else max(self.until - now, 0.0)
+
+    def take(self, kind: str, key: str | None, payload: bytes | None, now: float) -> None:
+        if kind == "gone":  # killed, or its wait for us over: what is on its way, for a while
+            self.until = self.until or now + GONE_GRACE_S
+        elif kind == "progress":
+            progress = self.gate.accept(Progress, self.keys.progress, payload)
+            if progress is not None and progress.ended:
+                self.last_tick, self.until = progress.tick, now + END_WAIT_S
+        elif kind == "plan":
+            plan = self.gate.accept(Plan, self.keys.plan, payload)
+            if plan is not None and self._near(plan.tick):
+                self.plans[plan.tick] = plan
+        elif kind == "cmd":
+            cmd = self.gate.accept(Command, key, payload, drone_id=Keys.drone_of(key))
+            if cmd is not None and self._near(cmd.tick):
+                self.commands.setdefault(cmd.tick, {})[cmd.id] = cmd
+        else:
+            self._snapshot(self.gate.accept(Snapshot, self.keys.world, payload))
+
+    def close(self) -> str | None:
+        """Log the last tick and close the log: what went wrong, or None."""
+        if self.current is not None:
+            self.log.tick(self.current, self.plans.get(self.current.tick), self.commands.get(self.current.tick, {}))
+        return self.log.close()
+
+    def _near(self, tick: int) -> bool:
+        return self.current is None or tick <= self.current.tick + wire.TICK_WINDOW
+
+    def _snapshot(self, snap: Snapshot | None) -> None:
+        current = self.current
+        if snap is None or (current is not None and not current.tick < snap.tick <= current.tick + wire.TICK_WINDOW):
+            return  # a repeated tick (the first one stands), or one from nowhere
+        if current is not None:  # tick current.tick is over: everything for it has come
+            self.log.tick(current, self.plans.pop(current.tick, None), self.commands.pop(current.tick, {}))
+            self.plans = {t: p for t, p in self.plans.items() if t > current.tick}
+            self.commands = {t: c for t, c in self.commands.items() if t > current.tick}
+        self.current = snap
