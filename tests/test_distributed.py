@@ -206,10 +206,10 @@ def test_a_viewer_started_late_and_stopped_early_changes_nothing(launched, tmp_p
 
 
 def test_the_simhost_keeps_its_session_until_its_viewers_have_read_the_end(launched, short_drones):
-    """A viewer stops at the run's last progress message; the simhost closes its session (which drops what its links
-    have not sent yet) only once every viewer has gone. Here the test's own token stands for a viewer that is late:
-    the simhost waits for it, and ends at once when it goes. (Closing at once, the demo's recorder once lost its
-    last snapshot on a loaded machine: 1262 rows of 1263.)"""
+    """A viewer stops once it holds the run's last snapshot; the simhost closes its session (which drops what
+    its links have not sent yet) only once every viewer has gone. Here the test's own token stands for a viewer
+    that is late: the simhost waits for it, and ends at once when it goes. (Closing at once, the demo's recorder
+    once lost its last snapshot on a loaded machine: 1262 rows of 1263.)"""
     run = launched(short_drones)
     sim_gone: queue.SimpleQueue = queue.SimpleQueue()
     watch = run.session.liveliness().declare_subscriber(

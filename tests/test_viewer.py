@@ -274,7 +274,7 @@ def test_the_recorder_stops_once_it_holds_the_last_snapshot_the_end_names(tmp_pa
     from cooplift.scenario import load_scenario
     from cooplift.simhost.host import SimHost
     from cooplift.viewer.log import RunLog
-    from cooplift.viewer.process import GONE_GRACE_S, Recorder
+    from cooplift.viewer.process import END_WAIT_S, GONE_GRACE_S, Recorder
     from cooplift.wire import Keys, Phase, Progress
 
     scenario = load_scenario(ROOT / "scenarios" / "paper-three.toml")
@@ -288,7 +288,7 @@ def test_the_recorder_stops_once_it_holds_the_last_snapshot_the_end_names(tmp_pa
     for payload in world[:3]:
         rec.take("world", None, payload, now=1.0)
     rec.take("progress", None, end, now=1.0)
-    assert not rec.done and rec.wait_s(1.0) > GONE_GRACE_S  # ticks 3-5 are still on their way
+    assert not rec.done and rec.wait_s(1.0) == END_WAIT_S  # ticks 3-5 are still on their way
     for payload in world[3:]:
         assert not rec.done
         rec.take("world", None, payload, now=1.1)

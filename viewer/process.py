@@ -83,7 +83,7 @@ class Recorder:
 
     def take(self, kind: str, key: str | None, payload: bytes | None, now: float) -> None:
         if kind == "gone":  # killed, or its wait for us over: what is on its way, for a while
-            self.until = self.until or now + GONE_GRACE_S
+            self.until = now + GONE_GRACE_S if self.until is None else self.until
         elif kind == "progress":
             progress = self.gate.accept(Progress, self.keys.progress, payload)
             if progress is not None and progress.ended:
